@@ -1,0 +1,581 @@
+"""Argoverse 2 reader and writer: motion-forecasting scenario folders and sensor logs.
+
+A scenario folder holds ``scenario_<id>.parquet`` (one row per track and timestep) and
+``log_map_archive_<id>.json``. Sensor logs hold ``annotations.feather`` (cuboids in the ego
+frame of each sweep), ``city_SE3_egovehicle.feather`` (ego poses) and ``map/*.json``; they
+are cut into forecasting windows that are written as scenario folders, so every later tool
+reads one format.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pih.errors import DataFormatError, DataRepairWarning, SceneError
+from pih.scene import (
+    AGENT_TYPES,
+    CATEGORY_FOCAL,
+    CATEGORY_SCORED,
+    LANE_TYPES,
+    NO_LANE,
+    AgentTracks,
+    LaneGraph,
+    MapAreas,
+    Scene,
+    unpad,
+)
+
+SCENARIO_COLUMNS = (
+    "observed", "track_id", "object_type", "object_category", "timestep", "position_x",
+    "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp",
+    "end_timestamp", "num_timestamps", "focal_track_id", "city", "map_id", "slice_id",
+)
+#: Optional columns this project adds (AV2 readers ignore them): agent box size when known.
+SIZE_COLUMNS = ("length_m", "width_m")
+DESCRIPTION_KEY = b"pih_description"
+#: Parquet schema metadata key holding Scene.extras as JSON (e.g. the synthetic behaviour label).
+EXTRAS_KEY = b"pih_extras"
+
+
+# ------------------------------------------------------------------------------ file helpers
+
+
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise DataFormatError(path, "file is missing")
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataFormatError(path, f"not valid JSON ({e.__class__.__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise DataFormatError(path, "map JSON must be an object")
+    return data
+
+
+def _read_table(path: Path, kind: str):
+    """Read a parquet or feather file into a pyarrow Table with one-line errors."""
+    import pyarrow as pa
+    import pyarrow.feather as feather
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise DataFormatError(path, "file is missing")
+    try:
+        return pq.read_table(path) if kind == "parquet" else feather.read_table(path)
+    except (pa.ArrowInvalid, pa.ArrowIOError, OSError) as e:
+        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+        raise DataFormatError(path, f"not a readable {kind} file ({msg})") from None
+
+
+def _require_columns(table, path: Path, columns: tuple[str, ...]) -> None:
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise DataFormatError(path, f"missing columns {missing}")
+
+
+def _points(items: list[dict], path: Path, what: str) -> np.ndarray:
+    try:
+        pts = np.array([[p["x"], p["y"], p.get("z", 0.0)] for p in items], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataFormatError(path, f"{what} has a malformed point ({e})") from None
+    return pts.reshape(-1, 3)
+
+
+# -------------------------------------------------------------------------------------- map
+
+
+@dataclass(frozen=True)
+class MapData:
+    """Everything a map archive holds, as the scene model's parts."""
+
+    lanes: LaneGraph
+    areas: MapAreas
+
+
+def read_map(path: Path | str) -> MapData:
+    """Read an AV2 map archive JSON. Centrelines are derived from the two lane boundaries.
+
+    Repair (documented, with one DataRepairWarning): successor / predecessor / neighbour ids
+    that point at lanes absent from the archive are dropped, as the AV2 README prescribes.
+    """
+    path = Path(path)
+    data = _read_json(path)
+    raw = data.get("lane_segments")
+    if not isinstance(raw, dict) or len(raw) == 0:
+        raise DataFormatError(path, "map has no lane segments")
+    try:
+        ids = [int(v["id"]) for v in raw.values()]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataFormatError(path, f"a lane segment has no valid id ({e})") from None
+    known = set(ids)
+    dangling = 0
+
+    def refs(v: dict, key: str) -> list[int]:
+        nonlocal dangling
+        out = []
+        for x in v.get(key) or []:
+            if int(x) in known:
+                out.append(int(x))
+            else:
+                dangling += 1
+        return out
+
+    def neighbour(v: dict, key: str) -> int | None:
+        nonlocal dangling
+        x = v.get(key)
+        if x is None:
+            return None
+        if int(x) not in known:
+            dangling += 1
+            return None
+        return int(x)
+
+    cols: dict[str, list] = {k: [] for k in (
+        "left", "right", "inter", "type", "succ", "pred", "ln", "rn", "lm", "rm")}
+    for lane_id, v in zip(ids, raw.values()):
+        for side in ("left", "right"):
+            key = f"{side}_lane_boundary"
+            if key not in v:
+                raise DataFormatError(path, f"lane {lane_id} has no {key}")
+            pts = _points(v[key], path, f"lane {lane_id} {key}")
+            if len(pts) < 2:
+                raise DataFormatError(path, f"lane {lane_id} {key} has fewer than 2 points")
+            if not np.isfinite(pts).all():
+                raise DataFormatError(path, f"lane {lane_id} {key} has non-finite coordinates")
+            cols[side].append(pts)
+        lane_type = str(v.get("lane_type", "VEHICLE"))
+        if lane_type not in LANE_TYPES:
+            raise DataFormatError(path, f"lane {lane_id} has unknown lane_type {lane_type!r}")
+        cols["inter"].append(bool(v.get("is_intersection", False)))
+        cols["type"].append(lane_type)
+        cols["succ"].append(refs(v, "successors"))
+        cols["pred"].append(refs(v, "predecessors"))
+        cols["ln"].append(neighbour(v, "left_neighbor_id"))
+        cols["rn"].append(neighbour(v, "right_neighbor_id"))
+        cols["lm"].append(str(v.get("left_lane_mark_type", "UNKNOWN")))
+        cols["rm"].append(str(v.get("right_lane_mark_type", "UNKNOWN")))
+    if dangling:
+        warnings.warn(f"{path}: dropped {dangling} lane references to lanes absent from the map",
+                      DataRepairWarning, stacklevel=2)
+    try:
+        lanes = LaneGraph.build(ids, cols["left"], cols["right"], cols["inter"], cols["type"],
+                                cols["succ"], cols["pred"], cols["ln"], cols["rn"], cols["lm"], cols["rm"])
+    except SceneError as e:
+        raise DataFormatError(path, str(e)) from None
+
+    areas_raw = data.get("drivable_areas") or {}
+    cross_raw = data.get("pedestrian_crossings") or {}
+    try:
+        drivable = {int(v.get("id", k)): _points(v["area_boundary"], path, f"drivable area {k}")
+                    for k, v in areas_raw.items()}
+        cross = {int(v.get("id", k)): (_points(v["edge1"], path, f"crossing {k}"),
+                                       _points(v["edge2"], path, f"crossing {k}"))
+                 for k, v in cross_raw.items()}
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataFormatError(path, f"malformed drivable area or crossing ({e})") from None
+    return MapData(lanes=lanes, areas=MapAreas.build(drivable, cross))
+
+
+def map_to_json(lanes: LaneGraph, areas: MapAreas) -> dict:
+    """The AV2 map-archive dict of a lane graph and its areas (inverse of :func:`read_map`)."""
+
+    def pts(a: np.ndarray) -> list[dict]:
+        return [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2]) if len(p) > 2 else 0.0} for p in a]
+
+    lane_segments = {}
+    lb = unpad(lanes.left_boundary_m, lanes.left_boundary_valid)
+    rb = unpad(lanes.right_boundary_m, lanes.right_boundary_valid)
+    for i, lid in enumerate(lanes.lane_id):
+        lid = int(lid)
+        ln, rn = int(lanes.left_neighbor_id[i]), int(lanes.right_neighbor_id[i])
+        lane_segments[str(lid)] = {
+            "id": lid,
+            "is_intersection": bool(lanes.is_intersection[i]),
+            "lane_type": str(lanes.lane_type[i]),
+            "left_lane_boundary": pts(lb[i]),
+            "right_lane_boundary": pts(rb[i]),
+            "centerline": [{"x": float(x), "y": float(y), "z": 0.0} for x, y in lanes.centerline_m[i]],
+            "left_lane_mark_type": str(lanes.left_mark_type[i]),
+            "right_lane_mark_type": str(lanes.right_mark_type[i]),
+            "successors": [int(s) for s in lanes.successors[i][lanes.successors_valid[i]]],
+            "predecessors": [int(s) for s in lanes.predecessors[i][lanes.predecessors_valid[i]]],
+            "left_neighbor_id": None if ln == NO_LANE else ln,
+            "right_neighbor_id": None if rn == NO_LANE else rn,
+        }
+    drivable = {
+        str(int(i)): {"id": int(i), "area_boundary": pts(b)}
+        for i, b in zip(areas.drivable_area_id, unpad(areas.drivable_area_m, areas.drivable_area_valid))
+    }
+    cross = {
+        str(int(i)): {"id": int(i), "edge1": pts(e1), "edge2": pts(e2)}
+        for i, e1, e2 in zip(areas.crosswalk_id,
+                             unpad(areas.crosswalk_edge1_m, areas.crosswalk_edge1_valid),
+                             unpad(areas.crosswalk_edge2_m, areas.crosswalk_edge2_valid))
+    }
+    return {"drivable_areas": drivable, "lane_segments": lane_segments, "pedestrian_crossings": cross}
+
+
+# -------------------------------------------------------------------------------- scenarios
+
+
+def scenario_files(folder: Path | str) -> tuple[Path, Path]:
+    """(parquet, map json) of a scenario folder, with a one-line error if either is missing."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataFormatError(folder, "not a directory")
+    parquets = sorted(folder.glob("scenario_*.parquet"))
+    maps = sorted(folder.glob("log_map_archive_*.json"))
+    if not parquets:
+        raise DataFormatError(folder, "no scenario_*.parquet file in the folder")
+    if not maps:
+        raise DataFormatError(folder, "no log_map_archive_*.json file in the folder")
+    if len(parquets) > 1 or len(maps) > 1:
+        raise DataFormatError(folder, "more than one scenario or map file in the folder")
+    return parquets[0], maps[0]
+
+
+def is_scenario_dir(folder: Path) -> bool:
+    return folder.is_dir() and any(folder.glob("scenario_*.parquet"))
+
+
+def find_scenario_dirs(root: Path | str) -> list[Path]:
+    """Every scenario folder at or below ``root`` (sorted), or [root] if it is one itself."""
+    root = Path(root)
+    if not root.exists():
+        raise DataFormatError(root, "no such file or directory")
+    if is_scenario_dir(root):
+        return [root]
+    return sorted({p.parent for p in root.rglob("scenario_*.parquet")})
+
+
+def read_scenario(folder: Path | str) -> Scene:
+    """Read one AV2 motion-forecasting scenario folder into a Scene."""
+    parquet, map_path = scenario_files(folder)
+    table = _read_table(parquet, "parquet")
+    _require_columns(table, parquet, SCENARIO_COLUMNS)
+    if table.num_rows == 0:
+        raise DataFormatError(parquet, "scenario has no rows")
+    df = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    description = ""
+    meta = table.schema.metadata or {}
+    if DESCRIPTION_KEY in meta:
+        description = meta[DESCRIPTION_KEY].decode()
+    extras: dict = {}
+    if EXTRAS_KEY in meta:
+        try:
+            extras = dict(json.loads(meta[EXTRAS_KEY].decode()))
+        except (ValueError, TypeError):
+            raise DataFormatError(parquet, "pih_extras metadata is not a JSON object") from None
+
+    for c in ("scenario_id", "focal_track_id", "city", "num_timestamps"):
+        if len(set(df[c].tolist())) != 1:
+            raise DataFormatError(parquet, f"column {c} is not constant over the rows")
+    num_t = int(df["num_timestamps"][0])
+    ts = df["timestep"].astype(np.int64)
+    if ts.min() < 0 or ts.max() >= num_t:
+        raise DataFormatError(parquet, f"timestep outside 0..{num_t - 1}")
+    track_ids = df["track_id"].astype(str)
+    uniq, agent_idx = np.unique(track_ids, return_inverse=True)
+    key = agent_idx * num_t + ts
+    if len(np.unique(key)) != len(key):
+        dup = key[np.argsort(key)][np.flatnonzero(np.diff(np.sort(key)) == 0)[0]]
+        raise DataFormatError(parquet, f"duplicate rows for track {uniq[dup // num_t]} at timestep {dup % num_t}")
+    a = len(uniq)
+    for c in ("position_x", "position_y", "heading", "velocity_x", "velocity_y"):
+        col = df[c].astype(np.float64)
+        bad = ~np.isfinite(col)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DataFormatError(parquet, f"{c} is not finite (track {track_ids[i]}, timestep {ts[i]})")
+    pos = np.zeros((a, num_t, 2))
+    vel = np.zeros((a, num_t, 2))
+    head = np.zeros((a, num_t))
+    valid = np.zeros((a, num_t), dtype=bool)
+    pos[agent_idx, ts] = np.stack([df["position_x"], df["position_y"]], -1)
+    vel[agent_idx, ts] = np.stack([df["velocity_x"], df["velocity_y"]], -1)
+    head[agent_idx, ts] = df["heading"]
+    valid[agent_idx, ts] = True
+    obj_type = np.empty(a, dtype=object)
+    obj_type[agent_idx] = df["object_type"].astype(str)
+    bad_types = set(obj_type.tolist()) - set(AGENT_TYPES)
+    if bad_types:
+        raise DataFormatError(parquet, f"unknown object_type {sorted(bad_types)}")
+    category = np.zeros(a, dtype=np.int64)
+    category[agent_idx] = df["object_category"].astype(np.int64)
+    size = np.full((a, 2), np.nan)
+    if all(c in df for c in SIZE_COLUMNS):
+        size[agent_idx] = np.stack([df["length_m"], df["width_m"]], -1).astype(np.float64)
+
+    observed_steps = ts[df["observed"].astype(bool)]
+    num_observed = int(observed_steps.max()) + 1 if len(observed_steps) else 0
+    if num_observed == 0:
+        raise DataFormatError(parquet, "no row is marked observed")
+    focal = str(df["focal_track_id"][0])
+    hits = np.flatnonzero(uniq == focal)
+    if len(hits) == 0:
+        raise DataFormatError(parquet, f"focal track {focal} has no rows")
+    start_ns = float(df["start_timestamp"][0])
+    end_ns = float(df["end_timestamp"][0])
+    timestamps = np.round(np.linspace(start_ns, end_ns, num_t)).astype(np.int64) if num_t > 1 else np.array([int(start_ns)])
+
+    map_data = read_map(map_path)
+    try:
+        agents = AgentTracks(
+            track_id=uniq.astype(str), object_type=obj_type.astype(str), object_category=category,
+            position_m=pos, heading_rad=head, velocity_mps=vel, valid=valid, size_m=size,
+        )
+        return Scene(
+            scenario_id=str(df["scenario_id"][0]), city=str(df["city"][0]), timestamps_ns=timestamps,
+            num_observed=num_observed, focal_index=int(hits[0]), agents=agents, lanes=map_data.lanes,
+            areas=map_data.areas, description=description,
+            extras={**extras, "map_id": int(df["map_id"][0]), "slice_id": str(df["slice_id"][0])},
+        )
+    except SceneError as e:
+        raise DataFormatError(parquet, str(e)) from None
+
+
+def write_scenario(scene: Scene, out_root: Path | str) -> Path:
+    """Write ``scene`` as an AV2 scenario folder ``out_root/<scenario_id>/``; returns the folder."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folder = Path(out_root) / scene.scenario_id
+    folder.mkdir(parents=True, exist_ok=True)
+    ag = scene.agents
+    a_idx, t_idx = np.nonzero(ag.valid)  # row order: track, then timestep
+    n = len(a_idx)
+    size = ag.size_m[a_idx]
+    columns = {
+        "observed": t_idx < scene.num_observed,
+        "track_id": ag.track_id[a_idx].astype(str),
+        "object_type": ag.object_type[a_idx].astype(str),
+        "object_category": ag.object_category[a_idx].astype(np.int64),
+        "timestep": t_idx.astype(np.int64),
+        "position_x": ag.position_m[a_idx, t_idx, 0],
+        "position_y": ag.position_m[a_idx, t_idx, 1],
+        "heading": ag.heading_rad[a_idx, t_idx],
+        "velocity_x": ag.velocity_mps[a_idx, t_idx, 0],
+        "velocity_y": ag.velocity_mps[a_idx, t_idx, 1],
+        "scenario_id": np.full(n, scene.scenario_id),
+        "start_timestamp": np.full(n, float(scene.timestamps_ns[0])),
+        "end_timestamp": np.full(n, float(scene.timestamps_ns[-1])),
+        "num_timestamps": np.full(n, scene.num_timesteps, dtype=np.int64),
+        "focal_track_id": np.full(n, scene.focal_track_id),
+        "city": np.full(n, scene.city),
+        "map_id": np.full(n, int(scene.extras.get("map_id", 0)), dtype=np.uint64),
+        "slice_id": np.full(n, str(scene.extras.get("slice_id", ""))),
+    }
+    if np.isfinite(ag.size_m).all():
+        columns["length_m"] = size[:, 0]
+        columns["width_m"] = size[:, 1]
+    table = pa.table(columns)
+    meta = {EXTRAS_KEY: json.dumps(scene.extras, sort_keys=True).encode()}
+    if scene.description:
+        meta[DESCRIPTION_KEY] = scene.description.encode()
+    table = table.replace_schema_metadata(meta)
+    pq.write_table(table, folder / f"scenario_{scene.scenario_id}.parquet")
+    with open(folder / f"log_map_archive_{scene.scenario_id}.json", "w") as f:
+        json.dump(map_to_json(scene.lanes, scene.areas), f)
+    return folder
+
+
+# ------------------------------------------------------------------------------ sensor logs
+
+#: Sensor-log cuboid categories and the forecasting object type they become.
+SENSOR_CATEGORY_TYPES: dict[str, str] = {
+    "REGULAR_VEHICLE": "vehicle", "LARGE_VEHICLE": "vehicle", "BOX_TRUCK": "vehicle",
+    "TRUCK": "vehicle", "TRUCK_CAB": "vehicle", "VEHICULAR_TRAILER": "vehicle",
+    "ARTICULATED_BUS": "bus", "BUS": "bus", "SCHOOL_BUS": "bus",
+    "PEDESTRIAN": "pedestrian", "STROLLER": "pedestrian", "WHEELCHAIR": "pedestrian",
+    "OFFICIAL_SIGNALER": "pedestrian",
+    "BICYCLIST": "cyclist", "BICYCLE": "riderless_bicycle", "MOTORCYCLIST": "motorcyclist",
+    "MOTORCYCLE": "motorcyclist", "WHEELED_RIDER": "cyclist", "WHEELED_DEVICE": "cyclist",
+    "BOLLARD": "static", "CONSTRUCTION_CONE": "construction", "CONSTRUCTION_BARREL": "construction",
+    "SIGN": "static", "STOP_SIGN": "static", "MESSAGE_BOARD_TRAILER": "static",
+    "MOBILE_PEDESTRIAN_CROSSING_SIGN": "static", "TRAFFIC_LIGHT_TRAILER": "static",
+    "DOG": "unknown", "ANIMAL": "unknown", "RAILED_VEHICLE": "vehicle",
+}
+EGO_TRACK_ID = "ego"
+
+
+def _rotmat_from_quat(qw, qx, qy, qz) -> np.ndarray:
+    """[..., 3, 3] rotation matrices of unit quaternions."""
+    n = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+    return np.stack([
+        np.stack([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)], -1),
+        np.stack([2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)], -1),
+        np.stack([2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)], -1),
+    ], -2)
+
+
+@dataclass(frozen=True)
+class SensorLog:
+    """A sensor log as city-frame tracks over its annotated sweeps (the ego vehicle included).
+
+    timestamps_ns [T]; agents: AgentTracks over those T sweeps (velocities by central
+    differences of positions); map: the log's map.
+    """
+
+    log_id: str
+    city: str
+    timestamps_ns: np.ndarray
+    agents: AgentTracks
+    map: MapData
+
+
+def read_sensor_log(log_dir: Path | str) -> SensorLog:
+    """Read an AV2 sensor log: cuboids moved from each sweep's ego frame to the city frame."""
+    log_dir = Path(log_dir)
+    if not log_dir.is_dir():
+        raise DataFormatError(log_dir, "not a directory")
+    ann_path = log_dir / "annotations.feather"
+    pose_path = log_dir / "city_SE3_egovehicle.feather"
+    ann = _read_table(ann_path, "feather")
+    poses = _read_table(pose_path, "feather")
+    _require_columns(ann, ann_path, ("timestamp_ns", "track_uuid", "category", "length_m", "width_m",
+                                     "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"))
+    _require_columns(poses, pose_path, ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"))
+    maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
+    if not maps:
+        raise DataFormatError(log_dir / "map", "no log_map_archive_*.json in the log's map folder")
+    city = "unknown"
+    if "____" in maps[0].stem:
+        city = maps[0].stem.split("____")[1].split("_city")[0].lower()
+    a = {c: ann.column(c).to_numpy(zero_copy_only=False) for c in ann.column_names}
+    p = {c: poses.column(c).to_numpy(zero_copy_only=False) for c in poses.column_names}
+    for name, cols, path in ((ann_path, a, ann_path), (pose_path, p, pose_path)):
+        for c in ("qw", "qx", "qy", "qz", "tx_m", "ty_m"):
+            if not np.isfinite(cols[c].astype(np.float64)).all():
+                raise DataFormatError(path, f"column {c} has non-finite values")
+
+    timestamps = np.unique(a["timestamp_ns"].astype(np.int64))
+    pose_ts = p["timestamp_ns"].astype(np.int64)
+    order = np.argsort(pose_ts)
+    pose_ts = pose_ts[order]
+    pos_idx = np.searchsorted(pose_ts, timestamps)
+    hit = (pos_idx < len(pose_ts)) & (pose_ts[np.minimum(pos_idx, len(pose_ts) - 1)] == timestamps)
+    if not hit.all():
+        miss = timestamps[~hit]
+        raise DataFormatError(pose_path, f"no ego pose at {len(miss)} annotation timestamps (first {miss[0]})")
+    pi = order[pos_idx]
+    rot_city_ego = _rotmat_from_quat(*(p[c][pi].astype(np.float64) for c in ("qw", "qx", "qy", "qz")))  # [T,3,3]
+    t_city_ego = np.stack([p[c][pi].astype(np.float64) for c in ("tx_m", "ty_m", "tz_m")], -1)  # [T,3]
+    ego_yaw = np.arctan2(rot_city_ego[:, 1, 0], rot_city_ego[:, 0, 0])
+
+    ts_index = np.searchsorted(timestamps, a["timestamp_ns"].astype(np.int64))
+    uuids, track_idx = np.unique(a["track_uuid"].astype(str), return_inverse=True)
+    n_t, n_a = len(timestamps), len(uuids)
+    centre_ego = np.stack([a[c].astype(np.float64) for c in ("tx_m", "ty_m", "tz_m")], -1)
+    centre_city = np.einsum("nij,nj->ni", rot_city_ego[ts_index], centre_ego) + t_city_ego[ts_index]
+    rot_ego_obj = _rotmat_from_quat(*(a[c].astype(np.float64) for c in ("qw", "qx", "qy", "qz")))
+    rot_city_obj = rot_city_ego[ts_index] @ rot_ego_obj  # [n, 3, 3]
+    yaw_city = np.arctan2(rot_city_obj[:, 1, 0], rot_city_obj[:, 0, 0])
+
+    pos = np.zeros((n_a + 1, n_t, 2))
+    head = np.zeros((n_a + 1, n_t))
+    valid = np.zeros((n_a + 1, n_t), dtype=bool)
+    pos[track_idx, ts_index] = centre_city[:, :2]
+    head[track_idx, ts_index] = yaw_city
+    valid[track_idx, ts_index] = True
+    pos[n_a] = t_city_ego[:, :2]
+    head[n_a] = ego_yaw
+    valid[n_a] = True
+    size = np.full((n_a + 1, 2), np.nan)
+    size[track_idx] = np.stack([a["length_m"], a["width_m"]], -1).astype(np.float64)
+    size[n_a] = (4.9, 2.0)  # the Argo ego vehicle (Ford Fusion Hybrid)
+    cat = np.empty(n_a, dtype=object)
+    cat[track_idx] = a["category"].astype(str)
+    types = np.array([SENSOR_CATEGORY_TYPES.get(c, "unknown") for c in cat] + ["vehicle"], dtype=str)
+    vel = _central_velocity(pos, valid, timestamps)
+    agents = AgentTracks(
+        track_id=np.array(list(uuids) + [EGO_TRACK_ID], dtype=str), object_type=types,
+        object_category=np.ones(n_a + 1, dtype=np.int64), position_m=pos, heading_rad=head,
+        velocity_mps=vel, valid=valid, size_m=size,
+    )
+    return SensorLog(log_id=log_dir.name, city=city, timestamps_ns=timestamps, agents=agents,
+                     map=read_map(maps[0]))
+
+
+def _central_velocity(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndarray) -> np.ndarray:
+    """[A, T, 2] velocity by central differences where both neighbours are valid, else one-sided."""
+    t_s = timestamps_ns.astype(np.float64) * 1e-9
+    vel = np.zeros_like(pos)
+    if pos.shape[1] < 2:
+        return vel
+    dt = np.diff(t_s)  # [T-1]
+    fwd = np.diff(pos, axis=1) / dt[None, :, None]  # [A, T-1, 2]
+    fwd_ok = valid[:, 1:] & valid[:, :-1]
+    # Average of the backward and forward difference where both exist.
+    num = np.zeros_like(pos)
+    cnt = np.zeros(pos.shape[:2])
+    num[:, 1:] += np.where(fwd_ok[..., None], fwd, 0.0)
+    cnt[:, 1:] += fwd_ok
+    num[:, :-1] += np.where(fwd_ok[..., None], fwd, 0.0)
+    cnt[:, :-1] += fwd_ok
+    vel = np.where(cnt[..., None] > 0, num / np.maximum(cnt, 1)[..., None], 0.0)
+    return np.where(valid[..., None], vel, 0.0)
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """How a sensor log is cut into forecasting windows (one per moving vehicle and start)."""
+
+    num_observed: int = 20
+    num_future: int = 30
+    stride: int = 10
+    min_travel_m: float = 5.0
+    max_agents_radius_m: float = 100.0
+
+
+def cut_windows(log: SensorLog, cfg: WindowConfig = WindowConfig()) -> list[Scene]:
+    """Forecasting windows of a sensor log: every vehicle fully tracked over a window that
+    travels at least ``min_travel_m`` becomes the focal agent of one Scene."""
+    length = cfg.num_observed + cfg.num_future
+    ag = log.agents
+    scenes: list[Scene] = []
+    vehicle = np.isin(ag.object_type, ("vehicle", "bus"))
+    for start in range(0, log.timestamps_ns.shape[0] - length + 1, cfg.stride):
+        sl = slice(start, start + length)
+        win_valid = ag.valid[:, sl]
+        full = win_valid.all(-1)
+        travel = np.linalg.norm(ag.position_m[:, start + length - 1] - ag.position_m[:, start], axis=-1)
+        focal_candidates = np.flatnonzero(vehicle & full & (travel >= cfg.min_travel_m))
+        present = win_valid[:, cfg.num_observed - 1]
+        for f in focal_candidates:
+            here = ag.position_m[f, start + cfg.num_observed - 1]
+            near = present & (np.linalg.norm(ag.position_m[:, start + cfg.num_observed - 1] - here, axis=-1)
+                              <= cfg.max_agents_radius_m)
+            near |= np.arange(ag.num_agents) == f
+            keep = np.flatnonzero(near & win_valid.any(-1))
+            category = np.where(keep == f, CATEGORY_FOCAL, 1)
+            category = np.where((keep != f) & full[keep], CATEGORY_SCORED, category)
+            agents = AgentTracks(
+                track_id=ag.track_id[keep], object_type=ag.object_type[keep], object_category=category,
+                position_m=ag.position_m[keep, sl], heading_rad=ag.heading_rad[keep, sl],
+                velocity_mps=ag.velocity_mps[keep, sl], valid=ag.valid[keep, sl], size_m=ag.size_m[keep],
+            )
+            tid = str(ag.track_id[f])
+            short = tid if tid == EGO_TRACK_ID else tid[:8]
+            scenes.append(Scene(
+                scenario_id=f"{log.log_id[:8]}_{start:03d}_{short}", city=log.city,
+                timestamps_ns=log.timestamps_ns[sl], num_observed=cfg.num_observed,
+                focal_index=int(np.flatnonzero(keep == f)[0]), agents=agents, lanes=log.map.lanes,
+                areas=log.map.areas,
+                description=f"AV2 sensor log {log.log_id}, sweeps {start}..{start + length - 1}, focal {tid}",
+                extras={"map_id": 0, "slice_id": log.log_id},
+            ))
+    return scenes
+
+
+def convert_sensor_log(log_dir: Path | str, out_dir: Path | str, cfg: WindowConfig = WindowConfig()) -> list[Path]:
+    """Cut a sensor log into windows and write each as an AV2 scenario folder under ``out_dir``."""
+    scenes = cut_windows(read_sensor_log(log_dir), cfg)
+    return [write_scenario(s, out_dir) for s in scenes]

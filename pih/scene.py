@@ -1,0 +1,532 @@
+"""The one shape of a scenario that the rest of PiH sees: frozen struct-of-arrays dataclasses.
+
+Frames: every array here is in the dataset's world (city) frame, metres. Time runs at 10 Hz.
+Dimension legend: A agents, T timesteps, N lanes, C centreline points, P boundary points.
+Every padded array has a boolean ``*valid`` mask beside it (True = real entry).
+
+Map editing is pure: :func:`without_lanes` and :func:`drop_map` return new scenes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from pih.errors import SceneError
+
+AGENT_TYPES: tuple[str, ...] = (
+    "vehicle",
+    "pedestrian",
+    "cyclist",
+    "motorcyclist",
+    "bus",
+    "static",
+    "background",
+    "construction",
+    "riderless_bicycle",
+    "unknown",
+)
+LANE_TYPES: tuple[str, ...] = ("VEHICLE", "BIKE", "BUS")
+#: Object categories of AV2: 0 fragment, 1 unscored, 2 scored, 3 focal.
+CATEGORY_FOCAL = 3
+CATEGORY_SCORED = 2
+#: Centrelines are resampled to this many points so lanes stack into one [N, C, 2] array.
+CENTERLINE_POINTS = 20
+NO_LANE = -1
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise SceneError(msg)
+
+
+def _check_shape(name: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> None:
+    ok = arr.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, arr.shape))
+    _check(ok, f"{name} has shape {arr.shape}, expected {tuple('*' if s is None else s for s in shape)}")
+
+
+def _freeze(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.flags.writeable = False
+
+
+def polyline_length_m(points: np.ndarray) -> float:
+    """Arc length of a [P, 2+] polyline."""
+    if len(points) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=-1).sum())
+
+
+def resample_polyline(points: np.ndarray, count: int) -> np.ndarray:
+    """Resample a [P, D] polyline to ``count`` points equally spaced in arc length."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 1:
+        return np.repeat(pts, count, axis=0)
+    seg = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=-1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 1e-9:
+        return np.repeat(pts[:1], count, axis=0)
+    targets = np.linspace(0.0, s[-1], count)
+    return np.stack([np.interp(targets, s, pts[:, d]) for d in range(pts.shape[1])], axis=-1)
+
+
+def centerline_from_boundaries(left: np.ndarray, right: np.ndarray, count: int = CENTERLINE_POINTS) -> np.ndarray:
+    """Centreline as the mean of both boundaries resampled by arc length to ``count`` points."""
+    return 0.5 * (resample_polyline(left[:, :2], count) + resample_polyline(right[:, :2], count))
+
+
+def pad_polylines(lines: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stack variable-length [P_i, dim] polylines into ([N, P, dim], valid [N, P])."""
+    n = len(lines)
+    p = max((len(x) for x in lines), default=0)
+    p = max(p, 1)
+    out = np.zeros((n, p, dim), dtype=np.float64)
+    valid = np.zeros((n, p), dtype=bool)
+    for i, x in enumerate(lines):
+        x = np.asarray(x, dtype=np.float64).reshape(-1, dim)
+        out[i, : len(x)] = x
+        valid[i, : len(x)] = True
+    return out, valid
+
+
+def unpad(arr: np.ndarray, valid: np.ndarray) -> list[np.ndarray]:
+    """Inverse of :func:`pad_polylines`: one array of the valid rows per entry."""
+    return [a[v] for a, v in zip(arr, valid)]
+
+
+@dataclass(frozen=True, eq=False)
+class AgentTracks:
+    """Tracks of A agents over T timesteps, world frame.
+
+    track_id [A] str; object_type [A] str (one of AGENT_TYPES); object_category [A] int (0..3);
+    position_m [A, T, 2]; heading_rad [A, T]; velocity_mps [A, T, 2]; valid [A, T];
+    size_m [A, 2] (length, width), NaN where the source does not know it.
+    Invalid entries are zero; valid entries are finite.
+    """
+
+    track_id: np.ndarray
+    object_type: np.ndarray
+    object_category: np.ndarray
+    position_m: np.ndarray
+    heading_rad: np.ndarray
+    velocity_mps: np.ndarray
+    valid: np.ndarray
+    size_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        a = len(self.track_id)
+        _check(a > 0, "a scene needs at least one agent")
+        _check_shape("position_m", self.position_m, (a, None, 2))
+        t = self.position_m.shape[1]
+        _check_shape("heading_rad", self.heading_rad, (a, t))
+        _check_shape("velocity_mps", self.velocity_mps, (a, t, 2))
+        _check_shape("valid", self.valid, (a, t))
+        _check_shape("size_m", self.size_m, (a, 2))
+        _check_shape("object_type", self.object_type, (a,))
+        _check_shape("object_category", self.object_category, (a,))
+        _check(self.valid.dtype == bool, "valid must be a boolean mask")
+        _check(len(set(self.track_id.tolist())) == a, "track ids are not unique")
+        bad_types = set(self.object_type.tolist()) - set(AGENT_TYPES)
+        _check(not bad_types, f"unknown object types {sorted(bad_types)}")
+        for name in ("position_m", "heading_rad", "velocity_mps"):
+            arr = getattr(self, name)
+            vals = arr[self.valid]
+            if not np.all(np.isfinite(vals)):
+                bad = np.argwhere(~np.isfinite(arr.reshape(a, t, -1)).all(-1) & self.valid)[0]
+                raise SceneError(
+                    f"{name} is not finite for track {self.track_id[bad[0]]} at timestep {bad[1]}"
+                )
+        _freeze(self.position_m, self.heading_rad, self.velocity_mps, self.valid, self.size_m)
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.track_id)
+
+    @property
+    def num_timesteps(self) -> int:
+        return self.position_m.shape[1]
+
+    def index_of(self, track_id: str) -> int:
+        hits = np.flatnonzero(self.track_id == str(track_id))
+        if len(hits) == 0:
+            raise SceneError(f"track {track_id!r} is not in the scene")
+        return int(hits[0])
+
+
+@dataclass(frozen=True, eq=False)
+class LaneGraph:
+    """N lane segments and their topology, world frame.
+
+    lane_id [N] int64 (unique); centerline_m [N, C, 2] (C = CENTERLINE_POINTS, equal arc-length
+    spacing, derived from the boundaries); left/right_boundary_m [N, P, 3] with
+    left/right_boundary_valid [N, P]; is_intersection [N] bool; lane_type [N] str (LANE_TYPES);
+    left/right_mark_type [N] str; successors / predecessors [N, S] lane ids with
+    successors_valid / predecessors_valid [N, S]; left/right_neighbor_id [N] (NO_LANE = none).
+    Every id referenced must be a lane of the graph (readers repair dangling ids first).
+    """
+
+    lane_id: np.ndarray
+    centerline_m: np.ndarray
+    left_boundary_m: np.ndarray
+    left_boundary_valid: np.ndarray
+    right_boundary_m: np.ndarray
+    right_boundary_valid: np.ndarray
+    is_intersection: np.ndarray
+    lane_type: np.ndarray
+    left_mark_type: np.ndarray
+    right_mark_type: np.ndarray
+    successors: np.ndarray
+    successors_valid: np.ndarray
+    predecessors: np.ndarray
+    predecessors_valid: np.ndarray
+    left_neighbor_id: np.ndarray
+    right_neighbor_id: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.lane_id)
+        _check_shape("centerline_m", self.centerline_m, (n, CENTERLINE_POINTS, 2))
+        _check_shape("left_boundary_m", self.left_boundary_m, (n, None, 3))
+        _check_shape("right_boundary_m", self.right_boundary_m, (n, None, 3))
+        _check_shape("left_boundary_valid", self.left_boundary_valid, self.left_boundary_m.shape[:2])
+        _check_shape("right_boundary_valid", self.right_boundary_valid, self.right_boundary_m.shape[:2])
+        for name in ("is_intersection", "lane_type", "left_mark_type", "right_mark_type",
+                     "left_neighbor_id", "right_neighbor_id"):
+            _check_shape(name, getattr(self, name), (n,))
+        _check_shape("successors_valid", self.successors_valid, self.successors.shape)
+        _check_shape("predecessors_valid", self.predecessors_valid, self.predecessors.shape)
+        _check(self.successors.ndim == 2 and len(self.successors) == n, "successors must be [N, S]")
+        _check(self.predecessors.ndim == 2 and len(self.predecessors) == n, "predecessors must be [N, S]")
+        _check(len(np.unique(self.lane_id)) == n, "lane ids are not unique")
+        _check(bool(np.all(np.isfinite(self.centerline_m))), "a lane centreline is not finite")
+        for side in ("left", "right"):
+            b, v = getattr(self, f"{side}_boundary_m"), getattr(self, f"{side}_boundary_valid")
+            _check(bool(np.all(np.isfinite(b[v]))), f"a {side} lane boundary is not finite")
+            _check(bool(np.all(v.sum(-1) >= 2)) if n else True, f"a {side} lane boundary has < 2 points")
+        bad = set(self.lane_type.tolist()) - set(LANE_TYPES)
+        _check(not bad, f"unknown lane types {sorted(bad)}")
+        ids = set(self.lane_id.tolist())
+        for name, arr, mask in (
+            ("successor", self.successors, self.successors_valid),
+            ("predecessor", self.predecessors, self.predecessors_valid),
+            ("left neighbour", self.left_neighbor_id, self.left_neighbor_id != NO_LANE),
+            ("right neighbour", self.right_neighbor_id, self.right_neighbor_id != NO_LANE),
+        ):
+            missing = set(arr[mask].tolist()) - ids
+            _check(not missing, f"{name} ids {sorted(missing)[:5]} point at lanes absent from the graph")
+        _freeze(self.centerline_m, self.left_boundary_m, self.right_boundary_m, self.successors,
+                self.predecessors, self.successors_valid, self.predecessors_valid)
+
+    @property
+    def num_lanes(self) -> int:
+        return len(self.lane_id)
+
+    @cached_property
+    def index_by_id(self) -> dict[int, int]:
+        return {int(i): k for k, i in enumerate(self.lane_id)}
+
+    @cached_property
+    def successor_index(self) -> list[list[int]]:
+        """Successor lanes as row indices, one list per lane (for graph search)."""
+        idx = self.index_by_id
+        return [[idx[int(s)] for s in row[m]] for row, m in zip(self.successors, self.successors_valid)]
+
+    @cached_property
+    def lane_length_m(self) -> np.ndarray:
+        """[N] centreline arc length."""
+        return np.linalg.norm(np.diff(self.centerline_m, axis=1), axis=-1).sum(-1)
+
+    @staticmethod
+    def build(
+        lane_id: list[int],
+        left_boundaries: list[np.ndarray],
+        right_boundaries: list[np.ndarray],
+        is_intersection: list[bool],
+        lane_type: list[str],
+        successors: list[list[int]],
+        predecessors: list[list[int]],
+        left_neighbor_id: list[int | None],
+        right_neighbor_id: list[int | None],
+        left_mark_type: list[str] | None = None,
+        right_mark_type: list[str] | None = None,
+    ) -> "LaneGraph":
+        """Build a graph from per-lane lists; boundaries are [P, 2] or [P, 3] (z = 0 if absent)."""
+        n = len(lane_id)
+
+        def as3(b: np.ndarray) -> np.ndarray:
+            b = np.asarray(b, dtype=np.float64)
+            _check(b.ndim == 2 and b.shape[1] in (2, 3), f"a lane boundary has shape {b.shape}")
+            return b if b.shape[1] == 3 else np.concatenate([b, np.zeros((len(b), 1))], axis=1)
+
+        left = [as3(b) for b in left_boundaries]
+        right = [as3(b) for b in right_boundaries]
+        for i, (lb, rb) in enumerate(zip(left, right)):
+            _check(len(lb) >= 2 and len(rb) >= 2, f"lane {lane_id[i]} has a boundary of < 2 points")
+            _check(bool(np.isfinite(lb).all() and np.isfinite(rb).all()), f"lane {lane_id[i]} boundary is not finite")
+        lb, lbv = pad_polylines(left, 3)
+        rb, rbv = pad_polylines(right, 3)
+        centre = (
+            np.stack([centerline_from_boundaries(a, b) for a, b in zip(left, right)])
+            if n else np.zeros((0, CENTERLINE_POINTS, 2))
+        )
+
+        def pad_ids(rows: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+            s = max([len(r) for r in rows] + [1])
+            out = np.full((n, s), NO_LANE, dtype=np.int64)
+            valid = np.zeros((n, s), dtype=bool)
+            for i, r in enumerate(rows):
+                out[i, : len(r)] = r
+                valid[i, : len(r)] = True
+            return out, valid
+
+        succ, succ_v = pad_ids(successors)
+        pred, pred_v = pad_ids(predecessors)
+        marks_l = left_mark_type if left_mark_type is not None else ["UNKNOWN"] * n
+        marks_r = right_mark_type if right_mark_type is not None else ["UNKNOWN"] * n
+        return LaneGraph(
+            lane_id=np.asarray(lane_id, dtype=np.int64).reshape(n),
+            centerline_m=centre,
+            left_boundary_m=lb,
+            left_boundary_valid=lbv,
+            right_boundary_m=rb,
+            right_boundary_valid=rbv,
+            is_intersection=np.asarray(is_intersection, dtype=bool).reshape(n),
+            lane_type=np.asarray(lane_type, dtype=object).reshape(n).astype(str),
+            left_mark_type=np.asarray(marks_l, dtype=object).reshape(n).astype(str),
+            right_mark_type=np.asarray(marks_r, dtype=object).reshape(n).astype(str),
+            successors=succ,
+            successors_valid=succ_v,
+            predecessors=pred,
+            predecessors_valid=pred_v,
+            left_neighbor_id=np.asarray([NO_LANE if x is None else x for x in left_neighbor_id], dtype=np.int64).reshape(n),
+            right_neighbor_id=np.asarray([NO_LANE if x is None else x for x in right_neighbor_id], dtype=np.int64).reshape(n),
+        )
+
+    def select(self, keep: np.ndarray) -> "LaneGraph":
+        """The sub-graph of lanes where ``keep`` [N] is True; references to dropped lanes vanish."""
+        keep = np.asarray(keep, dtype=bool)
+        kept_ids = self.lane_id[keep]
+
+        def strip(ids: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            valid = valid & np.isin(ids, kept_ids)
+            return np.where(valid, ids, NO_LANE), valid
+
+        succ, succ_v = strip(self.successors[keep], self.successors_valid[keep])
+        pred, pred_v = strip(self.predecessors[keep], self.predecessors_valid[keep])
+        ln = self.left_neighbor_id[keep]
+        rn = self.right_neighbor_id[keep]
+        return LaneGraph(
+            lane_id=kept_ids,
+            centerline_m=self.centerline_m[keep],
+            left_boundary_m=self.left_boundary_m[keep],
+            left_boundary_valid=self.left_boundary_valid[keep],
+            right_boundary_m=self.right_boundary_m[keep],
+            right_boundary_valid=self.right_boundary_valid[keep],
+            is_intersection=self.is_intersection[keep],
+            lane_type=self.lane_type[keep],
+            left_mark_type=self.left_mark_type[keep],
+            right_mark_type=self.right_mark_type[keep],
+            successors=succ,
+            successors_valid=succ_v,
+            predecessors=pred,
+            predecessors_valid=pred_v,
+            left_neighbor_id=np.where(np.isin(ln, kept_ids), ln, NO_LANE),
+            right_neighbor_id=np.where(np.isin(rn, kept_ids), rn, NO_LANE),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class MapAreas:
+    """Map elements drawn for context only (the model does not read them), world frame.
+
+    drivable_area_id [G]; drivable_area_m [G, P, 3] with drivable_area_valid [G, P];
+    crosswalk_id [W]; crosswalk_edge1_m / crosswalk_edge2_m [W, Q, 3] with *_valid [W, Q].
+    """
+
+    drivable_area_id: np.ndarray
+    drivable_area_m: np.ndarray
+    drivable_area_valid: np.ndarray
+    crosswalk_id: np.ndarray
+    crosswalk_edge1_m: np.ndarray
+    crosswalk_edge1_valid: np.ndarray
+    crosswalk_edge2_m: np.ndarray
+    crosswalk_edge2_valid: np.ndarray
+
+    def __post_init__(self) -> None:
+        g, w = len(self.drivable_area_id), len(self.crosswalk_id)
+        _check_shape("drivable_area_m", self.drivable_area_m, (g, None, 3))
+        _check_shape("drivable_area_valid", self.drivable_area_valid, self.drivable_area_m.shape[:2])
+        for e in ("edge1", "edge2"):
+            _check_shape(f"crosswalk_{e}_m", getattr(self, f"crosswalk_{e}_m"), (w, None, 3))
+            _check_shape(f"crosswalk_{e}_valid", getattr(self, f"crosswalk_{e}_valid"),
+                         getattr(self, f"crosswalk_{e}_m").shape[:2])
+
+    @staticmethod
+    def build(
+        drivable_areas: dict[int, np.ndarray] | None = None,
+        crosswalks: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    ) -> "MapAreas":
+        """From {id: [P, 2|3] polygon} and {id: (edge1, edge2)} (z = 0 where absent)."""
+        drivable_areas = drivable_areas or {}
+        crosswalks = crosswalks or {}
+
+        def as3(b: np.ndarray) -> np.ndarray:
+            b = np.asarray(b, dtype=np.float64).reshape(len(b), -1)
+            return b if b.shape[1] == 3 else np.concatenate([b, np.zeros((len(b), 1))], axis=1)
+
+        da, dav = pad_polylines([as3(v) for v in drivable_areas.values()], 3)
+        e1, e1v = pad_polylines([as3(v[0]) for v in crosswalks.values()], 3)
+        e2, e2v = pad_polylines([as3(v[1]) for v in crosswalks.values()], 3)
+        return MapAreas(
+            drivable_area_id=np.asarray(list(drivable_areas), dtype=np.int64),
+            drivable_area_m=da, drivable_area_valid=dav,
+            crosswalk_id=np.asarray(list(crosswalks), dtype=np.int64),
+            crosswalk_edge1_m=e1, crosswalk_edge1_valid=e1v,
+            crosswalk_edge2_m=e2, crosswalk_edge2_valid=e2v,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """One scenario: agent tracks, lane graph and display-only map areas.
+
+    timestamps_ns [T]; steps 0..num_observed-1 are observed (the "current" step is
+    num_observed-1); focal_index indexes agents. ``description`` is free text (sample scenes
+    carry their behaviour there) and ``extras`` keeps source fields (map_id, slice_id).
+    """
+
+    scenario_id: str
+    city: str
+    timestamps_ns: np.ndarray
+    num_observed: int
+    focal_index: int
+    agents: AgentTracks
+    lanes: LaneGraph
+    areas: MapAreas
+    description: str = ""
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = self.agents.num_timesteps
+        _check_shape("timestamps_ns", self.timestamps_ns, (t,))
+        _check(0 < self.num_observed <= t, f"num_observed={self.num_observed} outside 1..{t}")
+        _check(0 <= self.focal_index < self.agents.num_agents, f"focal index {self.focal_index} out of range")
+        _check(bool(self.agents.valid[self.focal_index, self.current_step]),
+               f"focal track {self.focal_track_id} is not valid at the current step {self.current_step}")
+
+    @property
+    def current_step(self) -> int:
+        return self.num_observed - 1
+
+    @property
+    def num_timesteps(self) -> int:
+        return self.agents.num_timesteps
+
+    @property
+    def focal_track_id(self) -> str:
+        return str(self.agents.track_id[self.focal_index])
+
+    def future_steps(self, future_len: int) -> np.ndarray:
+        """Indices of the first ``future_len`` future timesteps (clipped to the scene)."""
+        return np.arange(self.num_observed, min(self.num_observed + future_len, self.num_timesteps))
+
+    def replace(self, **changes: object) -> "Scene":
+        return dataclasses.replace(self, **changes)
+
+
+# ---------------------------------------------------------------- map editing (pure functions)
+
+
+def without_lanes(scene: Scene, lane_ids: object) -> Scene:
+    """A new scene whose lane graph no longer holds (nor references) the given lane ids."""
+    drop = np.asarray(list(lane_ids) if not isinstance(lane_ids, np.ndarray) else lane_ids, dtype=np.int64)
+    keep = ~np.isin(scene.lanes.lane_id, drop)
+    if keep.all():
+        return scene
+    return scene.replace(lanes=scene.lanes.select(keep))
+
+
+def lanes_near_points(lanes: LaneGraph, points_m: np.ndarray, radius_m: float) -> np.ndarray:
+    """[N] bool: lanes whose centreline passes within ``radius_m`` of any of ``points_m`` [Q, 2].
+
+    Distance is measured to the centreline's segments, not only its vertices.
+    """
+    if lanes.num_lanes == 0 or len(points_m) == 0:
+        return np.zeros(lanes.num_lanes, dtype=bool)
+    a = lanes.centerline_m[:, :-1]  # [N, C-1, 2]
+    b = lanes.centerline_m[:, 1:]
+    ab = b - a
+    p = np.asarray(points_m, dtype=np.float64)[:, None, None, :]  # [Q, 1, 1, 2]
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # [Q, N, C-1]
+    d = np.linalg.norm(a + t[..., None] * ab - p, axis=-1)
+    return (d.min(axis=(0, 2)) <= radius_m)
+
+
+def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int = 30,
+                      radius_m: float = 5.0) -> np.ndarray:
+    """Lane ids the map-drop protocol removes at ``drop_rate`` (DESIGN.md, Evaluation).
+
+    From the lanes passing within ``radius_m`` of the focal agent's ground-truth future, choose
+    round(drop_rate * number of lanes in the scene) with a generator seeded by ``seed`` (all of
+    them if fewer). Rates are fractions: 0.1 means 10 %.
+    """
+    if not 0.0 <= drop_rate <= 1.0:
+        raise SceneError(f"drop rate {drop_rate} is outside 0..1 (it is a fraction, 0.1 = 10 %)")
+    n_drop = int(round(drop_rate * scene.lanes.num_lanes))
+    if n_drop == 0:
+        return np.zeros(0, dtype=np.int64)
+    steps = scene.future_steps(future_len)
+    valid = scene.agents.valid[scene.focal_index, steps]
+    future = scene.agents.position_m[scene.focal_index, steps][valid]
+    near = np.flatnonzero(lanes_near_points(scene.lanes, future, radius_m))
+    if len(near) <= n_drop:
+        return scene.lanes.lane_id[near]
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(near, size=n_drop, replace=False)
+    return np.sort(scene.lanes.lane_id[chosen])
+
+
+def drop_map(scene: Scene, drop_rate: float, seed: int, future_len: int = 30, radius_m: float = 5.0) -> Scene:
+    """The scene after the map-drop protocol at ``drop_rate`` (see :func:`map_drop_lane_ids`)."""
+    return without_lanes(scene, map_drop_lane_ids(scene, drop_rate, seed, future_len, radius_m))
+
+
+def transform_scene(scene: Scene, rotation_rad: float, translation_m: tuple[float, float]) -> Scene:
+    """The scene rigidly moved: p' = R(rotation) p + t. Used by invariance tests and augmentation."""
+    c, s = np.cos(rotation_rad), np.sin(rotation_rad)
+    rot = np.array([[c, -s], [s, c]])
+    t = np.asarray(translation_m, dtype=np.float64)
+
+    def tf2(x: np.ndarray) -> np.ndarray:
+        return x @ rot.T + t
+
+    def tf3(x: np.ndarray) -> np.ndarray:
+        out = x.copy()
+        out[..., :2] = tf2(x[..., :2])
+        return out
+
+    ag = scene.agents
+    v = ag.valid
+    agents = dataclasses.replace(
+        ag,
+        position_m=np.where(v[..., None], tf2(ag.position_m), 0.0),
+        velocity_mps=np.where(v[..., None], ag.velocity_mps @ rot.T, 0.0),
+        heading_rad=np.where(v, np.arctan2(np.sin(ag.heading_rad + rotation_rad), np.cos(ag.heading_rad + rotation_rad)), 0.0),
+    )
+    ln = scene.lanes
+    lanes = dataclasses.replace(
+        ln,
+        centerline_m=tf2(ln.centerline_m),
+        left_boundary_m=np.where(ln.left_boundary_valid[..., None], tf3(ln.left_boundary_m), 0.0),
+        right_boundary_m=np.where(ln.right_boundary_valid[..., None], tf3(ln.right_boundary_m), 0.0),
+    )
+    ar = scene.areas
+    areas = dataclasses.replace(
+        ar,
+        drivable_area_m=tf3(ar.drivable_area_m),
+        crosswalk_edge1_m=tf3(ar.crosswalk_edge1_m),
+        crosswalk_edge2_m=tf3(ar.crosswalk_edge2_m),
+    )
+    return scene.replace(agents=agents, lanes=lanes, areas=areas)

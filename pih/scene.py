@@ -10,6 +10,7 @@ Map editing is pure: :func:`without_lanes` and :func:`drop_map` return new scene
 from __future__ import annotations
 
 import dataclasses
+import zlib
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -469,8 +470,8 @@ def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int
     """Lane ids the map-drop protocol removes at ``drop_rate`` (DESIGN.md, Evaluation).
 
     From the lanes passing within ``radius_m`` of the focal agent's ground-truth future, choose
-    round(drop_rate * number of lanes in the scene) with a generator seeded by ``seed`` (all of
-    them if fewer). Rates are fractions: 0.1 means 10 %.
+    round(drop_rate * number of lanes in the scene) with a generator seeded by ``seed`` and the
+    scenario id (all of them if fewer). Rates are fractions: 0.1 means 10 %.
     """
     if not 0.0 <= drop_rate <= 1.0:
         raise SceneError(f"drop rate {drop_rate} is outside 0..1 (it is a fraction, 0.1 = 10 %)")
@@ -483,7 +484,7 @@ def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int
     near = np.flatnonzero(lanes_near_points(scene.lanes, future, radius_m))
     if len(near) <= n_drop:
         return scene.lanes.lane_id[near]
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng([seed, zlib.crc32(scene.scenario_id.encode())])
     chosen = rng.choice(near, size=n_drop, replace=False)
     return np.sort(scene.lanes.lane_id[chosen])
 

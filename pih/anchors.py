@@ -1,0 +1,172 @@
+"""Lateral path anchors: road-following candidates from the lane graph, free-move K-means anchors.
+
+Both kinds are fixed-distance paths in the agent frame: M waypoints at arc lengths
+s_j = spacing * (j + 1) (60 m by default). Road-following candidates come from a depth-first
+search along lane successors and change when lanes are dropped; free-move anchors are fitted
+once on training paths and do not depend on the map, which is what keeps PiH robust when the
+HD map is broken.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pih.geometry import Frame2D, point_to_polylines, sample_at_arc_lengths
+from pih.scene import LaneGraph
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """Geometry of lateral paths and of the road-following search."""
+
+    num_waypoints: int = 30  # M
+    spacing_m: float = 2.0
+    max_road_following: int = 16
+    start_radius_m: float = 4.5  # lanes this close to the agent can start a path
+    max_heading_diff_deg: float = 60.0  # ... if their direction agrees with the heading
+    blend_m: float = 20.0  # paths start at the agent and converge onto their lane over this
+    dedup_m: float = 1.0  # paths closer than this (mean) are the same path
+    max_sequences: int = 64  # bound on the depth-first search
+
+    @property
+    def arc_lengths_m(self) -> np.ndarray:
+        """[M] arc lengths of the path waypoints."""
+        return self.spacing_m * (np.arange(self.num_waypoints) + 1.0)
+
+    @property
+    def length_m(self) -> float:
+        return self.spacing_m * self.num_waypoints
+
+
+@dataclass(frozen=True)
+class RoadFollowingCandidates:
+    """Up to L_r road-following paths of one scene, agent frame.
+
+    path_m [L_r, M, 2]; real [L_r, M] (waypoint lies on a mapped lane, not the straight
+    extension); valid [L_r]; lane_ids [L_r, S] the lanes each path follows (-1 padded);
+    fallback: True when no lane could start a path and slot 0 holds a straight line along the
+    agent's heading (so a map-only model still has one anchor).
+    """
+
+    path_m: np.ndarray
+    real: np.ndarray
+    valid: np.ndarray
+    lane_ids: np.ndarray
+    fallback: bool
+
+
+def straight_path(cfg: AnchorConfig) -> np.ndarray:
+    """[M, 2] path straight along the agent's heading (+x)."""
+    s = cfg.arc_lengths_m
+    return np.stack([s, np.zeros_like(s)], axis=-1)
+
+
+def road_following_candidates(lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfig,
+                              centerlines_agent: np.ndarray | None = None) -> RoadFollowingCandidates:
+    """Depth-first search along successors from the lanes under the agent (DESIGN: anchors).
+
+    ``centerlines_agent`` [N, C, 2] may be passed when the caller already moved the
+    centrelines into the agent frame.
+    """
+    m, l_max = cfg.num_waypoints, cfg.max_road_following
+    path_out = np.zeros((l_max, m, 2))
+    real_out = np.zeros((l_max, m), dtype=bool)
+    valid_out = np.zeros(l_max, dtype=bool)
+    seq_len_max = 12
+    lanes_out = np.full((l_max, seq_len_max), -1, dtype=np.int64)
+
+    def fallback() -> RoadFollowingCandidates:
+        path_out[0] = straight_path(cfg)
+        valid_out[0] = True
+        return RoadFollowingCandidates(path_out, real_out, valid_out, lanes_out, True)
+
+    if lanes.num_lanes == 0:
+        return fallback()
+    cl = frame.agent_from_world(lanes.centerline_m) if centerlines_agent is None else centerlines_agent
+    dist, s_foot, tangent = point_to_polylines(cl, np.zeros(2))
+    agree = tangent[:, 0] >= np.cos(np.deg2rad(cfg.max_heading_diff_deg))
+    starts = np.flatnonzero((dist <= cfg.start_radius_m) & agree)
+    if len(starts) == 0:
+        return fallback()
+    starts = starts[np.argsort(dist[starts])]
+    lengths = lanes.lane_length_m
+    succ = lanes.successor_index
+    need = cfg.length_m
+
+    # Depth-first search: each sequence is a list of lane rows starting at a start lane.
+    sequences: list[tuple[int, list[int]]] = []
+    for st in starts:
+        stack = [(int(st), [int(st)], lengths[st] - s_foot[st])]
+        while stack and len(sequences) < cfg.max_sequences:
+            lane, seq, covered = stack.pop()
+            nxt = [x for x in succ[lane] if x not in seq]
+            if covered >= need or not nxt or len(seq) >= seq_len_max:
+                sequences.append((int(st), seq))
+                continue
+            for x in reversed(nxt):
+                stack.append((x, seq + [x], covered + lengths[x]))
+
+    s_query = cfg.arc_lengths_m
+    paths, reals, seqs = [], [], []
+    for st, seq in sequences:
+        # Polyline: the start lane from the agent's foot point on, then whole successors.
+        first = cl[st]
+        s_first = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(first, axis=0), axis=-1))])
+        foot_xy = np.array([np.interp(s_foot[st], s_first, first[:, 0]), np.interp(s_foot[st], s_first, first[:, 1])])
+        pieces = [foot_xy[None], first[s_first > s_foot[st] + 1e-6]]
+        pieces += [cl[x][1:] for x in seq[1:]]
+        poly = np.concatenate(pieces, axis=0)
+        if len(poly) < 2:
+            poly = np.stack([foot_xy, foot_xy + tangent[st]])
+        pts, real = sample_at_arc_lengths(poly, s_query)
+        # Start at the agent: the foot point's offset from the agent fades out over blend_m.
+        w = np.clip(1.0 - s_query / cfg.blend_m, 0.0, 1.0)[:, None]
+        pts = pts - w * foot_xy[None]
+        paths.append(pts)
+        reals.append(real)
+        seqs.append(seq)
+
+    # Deduplicate near-identical paths, keep the first (nearest start lane, DFS order).
+    kept: list[int] = []
+    arr = np.stack(paths)  # [S, M, 2]
+    for i in range(len(arr)):
+        if len(kept) >= l_max:
+            break
+        if kept:
+            d = np.linalg.norm(arr[kept] - arr[i][None], axis=-1).mean(-1)
+            if d.min() < cfg.dedup_m:
+                continue
+        kept.append(i)
+    for slot, i in enumerate(kept):
+        path_out[slot] = arr[i]
+        real_out[slot] = reals[i]
+        valid_out[slot] = True
+        ids = lanes.lane_id[seqs[i]]
+        lanes_out[slot, : len(ids)] = ids
+    return RoadFollowingCandidates(path_out, real_out, valid_out, lanes_out, False)
+
+
+# ------------------------------------------------------------------------ free-move anchors
+
+
+def fit_free_move_anchors(paths_m: np.ndarray, num_anchors: int = 64, seed: int = 0) -> np.ndarray:
+    """K-means (scikit-learn) over ground-truth paths [S, M, 2] in the agent frame -> [K, M, 2].
+
+    Paths must already be resampled at the anchor arc lengths (see features.gt_path); callers
+    pass only moving agents' paths (a standing agent has no path).
+    """
+    from sklearn.cluster import KMeans
+
+    if paths_m.ndim != 3 or paths_m.shape[-1] != 2:
+        raise ValueError(f"paths must be [S, M, 2], got {paths_m.shape}")
+    if len(paths_m) < num_anchors:
+        raise ValueError(f"need at least {num_anchors} paths to fit {num_anchors} anchors, got {len(paths_m)}")
+    flat = paths_m.reshape(len(paths_m), -1)
+    km = KMeans(n_clusters=num_anchors, n_init=4, random_state=seed).fit(flat)
+    centres = km.cluster_centers_.reshape(num_anchors, paths_m.shape[1], 2)
+    # Order by lateral end position (left to right) so anchor indices read sensibly in the UI.
+    order = np.lexsort((centres[:, -1, 0], -centres[:, -1, 1]))
+    return centres[order].astype(np.float32)
+

@@ -1,0 +1,137 @@
+"""Feature cache: scenario folders -> one .npy per batch field, read memory-mapped by training.
+
+``pih cache --data DIR --out CACHE`` fills it in parallel over processes with a progress bar.
+The cache records the FeatureConfig it was built with; training refuses a cache whose config
+differs from the model's.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pih.config import from_dict, to_dict
+from pih.errors import DataFormatError, PiHError
+from pih.features import BATCH_FIELDS, FeatureConfig, scene_features
+
+META_FILE = "meta.json"
+
+
+def _features_of(args: tuple[str, FeatureConfig]):
+    """Worker: (path, cfg) -> (path, {field: array}, scenario id, behaviour) or (path, error)."""
+    import warnings
+
+    from pih.data.av2 import read_scenario
+
+    path, cfg = args
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            scene = read_scenario(path)
+        f = scene_features(scene, cfg)
+        if not f.has_future:
+            raise DataFormatError(path, f"scene has no {cfg.future_steps}-step future after its current step")
+        arrays = {name: np.asarray(getattr(f, name)) for name in BATCH_FIELDS}
+        return path, arrays, scene.scenario_id, str(scene.extras.get("behaviour", ""))
+    except PiHError as e:
+        return path, str(e), None, None
+
+
+def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(), workers: int = 2,
+                progress: bool = True, limit: int | None = None) -> int:
+    """Featurise every scenario folder under ``data_dir`` into ``out``; returns the scene count.
+
+    Unreadable scenes are skipped and listed in meta.json under "skipped" (never silently).
+    """
+    from pih.data.av2 import find_scenario_dirs
+
+    dirs = [str(d) for d in find_scenario_dirs(data_dir)]
+    if limit is not None:
+        dirs = dirs[:limit]
+    if not dirs:
+        raise DataFormatError(data_dir, "no scenario folders found")
+    tmp = Path(str(out) + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    jobs = [(d, cfg) for d in dirs]
+    results: dict[str, np.ndarray] = {}
+    ids, behaviours, skipped = [], [], []
+    n_ok = 0
+    ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
+    pool = ctx.Pool(workers) if workers > 1 else None
+    it = pool.imap(_features_of, jobs, chunksize=16) if pool else map(_features_of, jobs)
+    try:
+        for path, arrays, sid, beh in tqdm(it, total=len(jobs), desc="features", unit="scene", disable=not progress):
+            if sid is None:
+                skipped.append(arrays)
+                continue
+            if not results:
+                for name, a in arrays.items():
+                    results[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=a.dtype,
+                                                              shape=(len(jobs),) + a.shape)
+            for name, a in arrays.items():
+                results[name][n_ok] = a
+            ids.append(sid)
+            behaviours.append(beh)
+            n_ok += 1
+    finally:
+        if pool:
+            pool.close()
+            pool.join()
+    if n_ok == 0:
+        shutil.rmtree(tmp)
+        raise DataFormatError(data_dir, f"no usable scenes ({len(skipped)} skipped; first: {skipped[:1]})")
+    # Truncate to the scenes that made it (rewrite headers with the true length).
+    for name, arr in results.items():
+        arr.flush()
+        full = np.load(tmp / f"{name}.npy", mmap_mode="r")
+        np.save(tmp / f"{name}.tmp.npy", np.ascontiguousarray(full[:n_ok]))
+        del full
+        os.replace(tmp / f"{name}.tmp.npy", tmp / f"{name}.npy")
+    meta = {"feature_config": to_dict(cfg), "num_scenes": n_ok, "scenario_ids": ids, "behaviours": behaviours,
+            "skipped": skipped, "source": str(data_dir)}
+    (tmp / META_FILE).write_text(json.dumps(meta))
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return n_ok
+
+
+@dataclass
+class FeatureCache:
+    """A built cache: arrays[field] is [S, ...] (memory-mapped), plus its meta data."""
+
+    path: Path
+    arrays: dict[str, np.ndarray]
+    feature_config: FeatureConfig
+    scenario_ids: list[str]
+    behaviours: list[str]
+
+    @property
+    def num_scenes(self) -> int:
+        return len(self.scenario_ids)
+
+
+def load_cache(path: Path | str, in_memory: bool = False) -> FeatureCache:
+    """Open a cache folder (memory-mapped unless ``in_memory``)."""
+    path = Path(path)
+    meta_path = path / META_FILE
+    if not meta_path.is_file():
+        raise DataFormatError(path, "not a feature cache (no meta.json); build one with `pih cache`")
+    meta = json.loads(meta_path.read_text())
+    arrays = {}
+    for name in BATCH_FIELDS:
+        f = path / f"{name}.npy"
+        if not f.is_file():
+            raise DataFormatError(f, "cache field is missing; rebuild the cache")
+        arrays[name] = np.load(f, mmap_mode=None if in_memory else "r")
+    return FeatureCache(path=path, arrays=arrays, feature_config=from_dict(FeatureConfig, meta["feature_config"]),
+                        scenario_ids=meta["scenario_ids"], behaviours=meta["behaviours"])

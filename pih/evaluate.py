@@ -1,0 +1,153 @@
+"""`pih eval` and the map-drop robustness sweep: read scenes, (optionally) break their maps with
+the map-drop protocol, featurise once, and score the model, its variants or the baselines."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pih.baselines import BASELINES, predict_baseline
+from pih.errors import DataFormatError, PiHError
+from pih.features import FeatureConfig, SceneFeatures, scene_features
+from pih.metrics import MetricAccumulator
+from pih.predictor import Predictor, SelectorSettings
+from pih.scene import Scene, drop_map
+
+ROBUSTNESS_RATES = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)
+
+
+@dataclass
+class SceneSet:
+    """Scenes read from a folder, and the folders that could not be read (with the reason)."""
+
+    scenes: list[Scene]
+    skipped: list[str]
+
+
+def _read(path: str):
+    from pih.data.av2 import read_scenario
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return read_scenario(path)
+    except PiHError as e:
+        return str(e)
+
+
+def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, progress: bool = True) -> SceneSet:
+    """Every readable scenario folder under ``root`` (sorted); unreadable ones are listed."""
+    from pih.data.av2 import find_scenario_dirs
+
+    dirs = [str(d) for d in find_scenario_dirs(root)][:limit]
+    if not dirs:
+        raise DataFormatError(root, "no scenario folders found")
+    if workers > 1 and len(dirs) > 32:
+        with mp.get_context("fork" if hasattr(os, "fork") else None).Pool(workers) as pool:
+            results = list(tqdm(pool.imap(_read, dirs, chunksize=16), total=len(dirs), desc="read", unit="scene",
+                                disable=not progress))
+    else:
+        results = [_read(d) for d in tqdm(dirs, desc="read", unit="scene", disable=not progress)]
+    scenes = [r for r in results if isinstance(r, Scene)]
+    skipped = [r for r in results if isinstance(r, str)]
+    return SceneSet(scenes, skipped)
+
+
+def featurise(scenes: list[Scene], cfg: FeatureConfig, drop_rate: float = 0.0, seed: int = 0,
+              progress: bool = False) -> list[SceneFeatures]:
+    """Features of every scene after the map-drop protocol at ``drop_rate`` (0 = intact map)."""
+    out = []
+    for s in tqdm(scenes, desc=f"features@{drop_rate:.0%}", unit="scene", disable=not progress):
+        if drop_rate > 0:
+            s = drop_map(s, drop_rate, seed, future_len=cfg.future_steps)
+        f = scene_features(s, cfg)
+        if not f.has_future:
+            raise DataFormatError(s.scenario_id, f"scene has no {cfg.future_steps}-step future to score")
+        out.append(f)
+    return out
+
+
+def score(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
+          batch_size: int = 64) -> dict:
+    """Metrics summary of a Predictor (or a baseline name: cv, cv-k6) on featurised scenes."""
+    acc = MetricAccumulator(k=sel.num_modes)
+    for start in range(0, len(features), batch_size):
+        chunk = features[start : start + batch_size]
+        gt = np.stack([f.future_xy for f in chunk]).astype(np.float64)
+        gt_valid = np.stack([f.future_valid for f in chunk])
+        if isinstance(model, str):
+            pred, scores, valid = predict_baseline(model, chunk, gt.shape[1])
+        else:
+            out = model.run(chunk, sel)
+            pred, scores, valid = out.trajectories.numpy(), out.scores.numpy(), out.trajectory_valid.numpy()
+        acc.add(pred, scores, valid, gt, gt_valid)
+    return acc.summary()
+
+
+def model_name(model: Predictor | str) -> str:
+    return model if isinstance(model, str) else model.name
+
+
+def resolve_model(checkpoint: Path | None, variant: str | None, baseline: str | None) -> Predictor | str:
+    """The thing `pih eval` scores: a baseline, a checkpoint, or a bundled variant."""
+    if baseline is not None:
+        if baseline not in BASELINES:
+            raise PiHError(f"unknown baseline {baseline!r}; choose one of {', '.join(BASELINES)}")
+        return baseline
+    if checkpoint is not None:
+        pred = Predictor.from_checkpoint(checkpoint)
+        if variant is not None and pred.train_cfg.variant != variant:
+            raise PiHError(f"{checkpoint}: holds variant {pred.train_cfg.variant!r}, not {variant!r}")
+        return pred
+    return Predictor.from_checkpoint(None, variant or "full")
+
+
+def evaluate(data: Path, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0, limit: int | None = None,
+             sel: SelectorSettings = SelectorSettings(), progress: bool = True) -> dict:
+    """The `pih eval` JSON: metrics plus num_scenes, drop_rate, model, data, skipped."""
+    if not 0.0 <= drop_rate <= 1.0:
+        raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
+    ss = load_scenes(data, limit, progress=progress)
+    if not ss.scenes:
+        raise DataFormatError(data, f"no readable scenes ({len(ss.skipped)} skipped)")
+    cfg = model.feature_config if isinstance(model, Predictor) else FeatureConfig()
+    feats = featurise(ss.scenes, cfg, drop_rate, seed, progress=progress)
+    result = score(model, feats, sel)
+    result.update({"drop_rate": drop_rate, "model": model_name(model), "data": str(data), "skipped": ss.skipped})
+    return result
+
+
+def robustness_sweep(scenes: list[Scene], models: list[Predictor | str], rates=ROBUSTNESS_RATES, seed: int = 0,
+                     sel: SelectorSettings = SelectorSettings(), progress: bool = True) -> dict:
+    """{model: {rate: summary}} with features built once per rate and shared by all models."""
+    cfgs = {id(m): (m.feature_config if isinstance(m, Predictor) else FeatureConfig()) for m in models}
+    out: dict[str, dict[str, dict]] = {model_name(m): {} for m in models}
+    for rate in rates:
+        by_cfg: dict[FeatureConfig, list[SceneFeatures]] = {}
+        for m in models:
+            cfg = cfgs[id(m)]
+            if cfg not in by_cfg:
+                by_cfg[cfg] = featurise(scenes, cfg, rate, seed, progress=progress)
+            out[model_name(m)][f"{rate:.2f}"] = score(m, by_cfg[cfg], sel)
+    return out
+
+
+def relative_increase(sweep: dict, metric: str = "minFDE", block: str = "K6") -> dict[str, dict[str, float]]:
+    """{model: {rate: metric(rate) / metric(0) - 1}} of a robustness sweep."""
+    rel = {}
+    for name, by_rate in sweep.items():
+        base = by_rate["0.00"][block][metric]
+        rel[name] = {r: (v[block][metric] / base - 1.0) if base > 0 else float("nan") for r, v in by_rate.items()}
+    return rel
+
+
+def write_json(obj: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2))

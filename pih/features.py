@@ -1,0 +1,345 @@
+"""Scene -> model inputs and ground truth, in the focal agent's frame (DESIGN: Inputs, Labels).
+
+Pure functions of a Scene: no model code, no I/O. Dimension legend: B batch, A agents,
+T observed steps, F future steps, P neighbours (P_obs), R road segments (P_road), D points per
+segment, L lateral anchors, M waypoints per path.
+
+Feature layouts are named (AGENT_FEATURES, ROAD_FEATURES); code that needs a channel asks for
+it by name through ``AGENT_INDEX`` / ``ROAD_INDEX``, never by a bare slice.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import torch
+
+from pih.anchors import AnchorConfig, RoadFollowingCandidates, road_following_candidates
+from pih.errors import SceneError
+from pih.geometry import Frame2D, batched_interp_polylines, sample_at_arc_lengths, wrap_angle
+from pih.scene import LANE_TYPES, LaneGraph, Scene
+
+AGENT_TYPE_GROUPS: dict[str, int] = {
+    "vehicle": 0, "bus": 1, "pedestrian": 2, "cyclist": 3, "motorcyclist": 3,
+    "riderless_bicycle": 3, "static": 4, "background": 4, "construction": 4, "unknown": 4,
+}
+NUM_TYPE_GROUPS = 5
+AGENT_FEATURES: tuple[str, ...] = (
+    "x", "y", "vx", "vy", "ax", "ay", "cos_yaw", "sin_yaw", "valid",
+    "type_vehicle", "type_bus", "type_pedestrian", "type_cyclist", "type_other",
+)
+ROAD_FEATURES: tuple[str, ...] = (
+    "x", "y", "dir_x", "dir_y", "is_intersection", "turn_left", "turn_straight", "turn_right",
+    "lane_vehicle", "lane_bike", "lane_bus",
+)
+AGENT_INDEX = {n: i for i, n in enumerate(AGENT_FEATURES)}
+ROAD_INDEX = {n: i for i, n in enumerate(ROAD_FEATURES)}
+TURN_THRESHOLD_RAD = np.deg2rad(30.0)
+DT_S = 0.1
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Input window and tensor sizes (paper §3.1, §5.3). Saved inside every checkpoint."""
+
+    obs_steps: int = 20  # T
+    future_steps: int = 30  # F
+    num_neighbours: int = 32  # P_obs
+    num_road_segments: int = 128  # P_road
+    road_points: int = 10  # D
+    road_piece_m: float = 20.0  # lanes are split into pieces at most this long
+    road_radius_m: float = 100.0
+    standing_path_m: float = 2.0  # a ground-truth path shorter than this is "standing"
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)
+
+
+@dataclass(frozen=True)
+class SceneFeatures:
+    """Model inputs (and, when the scene has a future, ground truth) for one focal agent.
+
+    origin_m [2], yaw_rad: agent_from_world (origin at the focal agent's current position, +x
+    along its current heading).
+    x_tar [T, I_A], x_tar_valid [T]; x_obs [P, T, I_A], x_obs_valid [P, T], obs_agent_index [P]
+    (row in scene.agents, -1 pad); x_road [R, D, I_R], x_road_valid [R, D], road_lane_id [R]
+    (-1 pad); road_paths [L_r, M, 2], road_paths_valid [L_r], road_paths_real [L_r, M],
+    road_path_lane_ids [L_r, S], road_fallback.
+    Ground truth (has_future): future_xy [F, 2], future_valid [F], gt_path [M, 2], gt_path_real
+    [M] (waypoint reached by the ground truth), standing (no path: lateral terms masked).
+    """
+
+    origin_m: np.ndarray
+    yaw_rad: float
+    x_tar: np.ndarray
+    x_tar_valid: np.ndarray
+    x_obs: np.ndarray
+    x_obs_valid: np.ndarray
+    obs_agent_index: np.ndarray
+    x_road: np.ndarray
+    x_road_valid: np.ndarray
+    road_lane_id: np.ndarray
+    road_paths: np.ndarray
+    road_paths_valid: np.ndarray
+    road_paths_real: np.ndarray
+    road_path_lane_ids: np.ndarray
+    road_fallback: bool
+    has_future: bool
+    future_xy: np.ndarray
+    future_valid: np.ndarray
+    gt_path: np.ndarray
+    gt_path_real: np.ndarray
+    standing: bool
+
+    @property
+    def frame(self) -> Frame2D:
+        return Frame2D(self.origin_m, self.yaw_rad)
+
+
+# ----------------------------------------------------------------------------- agents
+
+
+def agent_features(scene: Scene, agent_rows: np.ndarray, frame: Frame2D, steps: np.ndarray,
+                   steps_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[A, T, I_A] features of the given agents over ``steps`` in the agent frame, and [A, T] valid.
+
+    ``steps_ok`` [T] is False for steps before the scene starts (left padding).
+    """
+    ag = scene.agents
+    st = np.where(steps_ok, steps, 0)
+    valid = ag.valid[agent_rows][:, st] & steps_ok[None]  # [A, T]
+    pos = frame.agent_from_world(ag.position_m[agent_rows][:, st])  # [A, T, 2]
+    vel = frame.vectors_agent_from_world(ag.velocity_mps[agent_rows][:, st])
+    yaw = ag.heading_rad[agent_rows][:, st] - frame.yaw_rad
+    acc = np.zeros_like(vel)
+    both = valid[:, 1:] & valid[:, :-1]
+    acc[:, 1:] = np.where(both[..., None], np.diff(vel, axis=1) / DT_S, 0.0)
+    types = np.array([AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows]], dtype=np.int64)
+    one_hot = np.eye(NUM_TYPE_GROUPS)[types]  # [A, 5]
+    feats = np.concatenate([
+        pos, vel, acc, np.cos(yaw)[..., None], np.sin(yaw)[..., None], valid[..., None].astype(np.float64),
+        np.broadcast_to(one_hot[:, None], valid.shape + (NUM_TYPE_GROUPS,)),
+    ], axis=-1)
+    feats = np.where(valid[..., None], feats, 0.0)
+    return feats.astype(np.float32), valid
+
+
+# ------------------------------------------------------------------------------- roads
+
+
+@dataclass(frozen=True)
+class LanePieces:
+    """Lanes split into pieces of at most road_piece_m, each resampled to D points (world frame).
+
+    points_m [Q, D, 2]; lane_row [Q] row of its lane; attributes [Q, 7] (is_intersection, turn
+    one-hot, lane-type one-hot) constant along a piece.
+    """
+
+    points_m: np.ndarray
+    lane_row: np.ndarray
+    attributes: np.ndarray
+
+
+_PIECES_CACHE: "weakref.WeakKeyDictionary[LaneGraph, dict]" = weakref.WeakKeyDictionary()
+
+
+def lane_turn_direction(centerlines_m: np.ndarray) -> np.ndarray:
+    """[N] turn of each lane from its geometry: 0 left, 1 straight, 2 right (heading change
+    between the first and last centreline segment beyond +-30 degrees)."""
+    d0 = centerlines_m[:, 1] - centerlines_m[:, 0]
+    d1 = centerlines_m[:, -1] - centerlines_m[:, -2]
+    change = wrap_angle(np.arctan2(d1[:, 1], d1[:, 0]) - np.arctan2(d0[:, 1], d0[:, 0]))
+    return np.where(change > TURN_THRESHOLD_RAD, 0, np.where(change < -TURN_THRESHOLD_RAD, 2, 1))
+
+
+def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
+    """World-frame lane pieces of a graph; cached per graph object (the viewer re-predicts often)."""
+    key = (piece_m, points)
+    per_graph = _PIECES_CACHE.setdefault(lanes, {})
+    if key in per_graph:
+        return per_graph[key]
+    n = lanes.num_lanes
+    length = lanes.lane_length_m  # [N]
+    n_pieces = np.maximum(1, np.ceil(length / piece_m - 1e-6)).astype(np.int64)  # [N]
+    lane_row = np.repeat(np.arange(n), n_pieces)  # [Q]
+    piece_k = np.arange(len(lane_row)) - np.repeat(np.cumsum(n_pieces) - n_pieces, n_pieces)
+    piece_len = (length / n_pieces)[lane_row]  # [Q]
+    frac = np.linspace(0.0, 1.0, points)  # [D]
+    s = (piece_k[:, None] + frac[None]) * piece_len[:, None]  # [Q, D]
+    owner = np.repeat(lane_row, points)
+    pts = batched_interp_polylines(lanes.centerline_m, s.reshape(-1), owner).reshape(len(lane_row), points, 2)
+    turn = lane_turn_direction(lanes.centerline_m) if n else np.zeros(0, dtype=np.int64)
+    ltype = np.array([LANE_TYPES.index(t) for t in lanes.lane_type], dtype=np.int64)
+    attrs = np.concatenate([
+        lanes.is_intersection[:, None].astype(np.float64), np.eye(3)[turn], np.eye(len(LANE_TYPES))[ltype],
+    ], axis=-1)[lane_row] if n else np.zeros((0, 1 + 3 + len(LANE_TYPES)))
+    out = LanePieces(points_m=pts, lane_row=lane_row, attributes=attrs)
+    per_graph[key] = out
+    return out
+
+
+def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """([R, D, I_R] features, [R, D] valid, [R] lane id) of the R nearest pieces within range."""
+    r, d = cfg.num_road_segments, cfg.road_points
+    x = np.zeros((r, d, len(ROAD_FEATURES)), dtype=np.float32)
+    valid = np.zeros((r, d), dtype=bool)
+    lane_id = np.full(r, -1, dtype=np.int64)
+    if lanes.num_lanes == 0:
+        return x, valid, lane_id
+    pieces = lane_pieces(lanes, cfg.road_piece_m, d)
+    pts = frame.agent_from_world(pieces.points_m)  # [Q, D, 2]
+    dist = np.linalg.norm(pts, axis=-1).min(-1)  # [Q]
+    near = np.flatnonzero(dist <= cfg.road_radius_m)
+    if len(near) > r:
+        near = near[np.argpartition(dist[near], r - 1)[:r]]
+    near = near[np.argsort(dist[near], kind="stable")]
+    k = len(near)
+    p = pts[near]  # [k, D, 2]
+    direc = np.gradient(p, axis=1)
+    direc /= np.maximum(np.linalg.norm(direc, axis=-1, keepdims=True), 1e-9)
+    attrs = np.broadcast_to(pieces.attributes[near][:, None], (k, d, pieces.attributes.shape[-1]))
+    x[:k] = np.concatenate([p, direc, attrs], axis=-1)
+    valid[:k] = True
+    lane_id[:k] = lanes.lane_id[pieces.lane_row[near]]
+    return x, valid, lane_id
+
+
+# --------------------------------------------------------------------------- ground truth
+
+
+def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
+    """Drop points closer than ``min_step_m`` to the last kept one, so that observation noise of
+    a slow or standing agent does not add arc length to its path."""
+    kept = [points[0]]
+    for p in points[1:]:
+        if np.hypot(*(p - kept[-1])) >= min_step_m:
+            kept.append(p)
+    if len(kept) == 1 or np.hypot(*(points[-1] - kept[-1])) > 1e-9:
+        kept.append(points[-1])
+    return np.stack(kept)
+
+
+def gt_path(future_xy: np.ndarray, future_valid: np.ndarray, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Fixed-distance ground-truth path from the agent's (origin) future positions.
+
+    Returns (path [M, 2], real [M], standing). Past the ground truth's length the path is
+    extended straight along its last direction (real = False there). A standing agent (path
+    shorter than standing_path_m) gets a straight path along its heading and no real waypoint.
+    """
+    a = cfg.anchors
+    s = a.arc_lengths_m
+    pts = np.concatenate([np.zeros((1, 2)), future_xy[future_valid]], axis=0)
+    poly = distance_gated(pts)
+    total = float(np.linalg.norm(np.diff(poly, axis=0), axis=-1).sum()) if len(poly) > 1 else 0.0
+    if total < cfg.standing_path_m:
+        return np.stack([s, np.zeros_like(s)], -1), np.zeros(len(s), dtype=bool), True
+    path, real = sample_at_arc_lengths(poly, s)
+    return path, real, False
+
+
+# ---------------------------------------------------------------------------- the builder
+
+
+def scene_features(scene: Scene, cfg: FeatureConfig = FeatureConfig(), with_future: bool = True) -> SceneFeatures:
+    """All model inputs (and ground truth) of the scene's focal agent at its current step."""
+    ag = scene.agents
+    cur = scene.current_step
+    f = scene.focal_index
+    frame = Frame2D(ag.position_m[f, cur], ag.heading_rad[f, cur])
+    steps = np.arange(cur - cfg.obs_steps + 1, cur + 1)
+    steps_ok = steps >= 0
+
+    x_tar, x_tar_valid = agent_features(scene, np.array([f]), frame, steps, steps_ok)
+    # Neighbours: the P nearest other agents valid at the current step.
+    others = np.flatnonzero(ag.valid[:, cur] & (np.arange(ag.num_agents) != f))
+    dist = np.linalg.norm(ag.position_m[others, cur] - ag.position_m[f, cur], axis=-1)
+    others = others[np.argsort(dist, kind="stable")][: cfg.num_neighbours]
+    p = cfg.num_neighbours
+    x_obs = np.zeros((p, cfg.obs_steps, len(AGENT_FEATURES)), dtype=np.float32)
+    x_obs_valid = np.zeros((p, cfg.obs_steps), dtype=bool)
+    obs_index = np.full(p, -1, dtype=np.int64)
+    if len(others):
+        fo, vo = agent_features(scene, others, frame, steps, steps_ok)
+        x_obs[: len(others)], x_obs_valid[: len(others)] = fo, vo
+        obs_index[: len(others)] = others
+
+    x_road, x_road_valid, road_lane_id = road_features(scene.lanes, frame, cfg)
+    rf: RoadFollowingCandidates = road_following_candidates(scene.lanes, frame, cfg.anchors)
+
+    m = cfg.anchors.num_waypoints
+    fut_steps = np.arange(cur + 1, cur + 1 + cfg.future_steps)
+    has_future = with_future and fut_steps[-1] < scene.num_timesteps
+    future_xy = np.zeros((cfg.future_steps, 2))
+    future_valid = np.zeros(cfg.future_steps, dtype=bool)
+    path = np.zeros((m, 2))
+    path_real = np.zeros(m, dtype=bool)
+    standing = False
+    if has_future:
+        future_valid = ag.valid[f, fut_steps].copy()
+        future_xy = np.where(future_valid[:, None], frame.agent_from_world(ag.position_m[f, fut_steps]), 0.0)
+        if not future_valid[-1]:
+            raise SceneError(f"focal track {scene.focal_track_id} is not valid at the last future step")
+        path, path_real, standing = gt_path(future_xy, future_valid, cfg)
+
+    return SceneFeatures(
+        origin_m=frame.origin_m, yaw_rad=frame.yaw_rad,
+        x_tar=x_tar[0], x_tar_valid=x_tar_valid[0], x_obs=x_obs, x_obs_valid=x_obs_valid,
+        obs_agent_index=obs_index, x_road=x_road, x_road_valid=x_road_valid, road_lane_id=road_lane_id,
+        road_paths=rf.path_m.astype(np.float32), road_paths_valid=rf.valid, road_paths_real=rf.real,
+        road_path_lane_ids=rf.lane_ids, road_fallback=rf.fallback, has_future=has_future,
+        future_xy=future_xy.astype(np.float32), future_valid=future_valid,
+        gt_path=path.astype(np.float32), gt_path_real=path_real, standing=standing,
+    )
+
+
+# ------------------------------------------------------------------------------- batching
+
+
+@dataclass
+class PiHBatch:
+    """A batch of model inputs as tensors (the fields of SceneFeatures that the network reads).
+
+    x_tar [B, T, I_A], x_tar_valid [B, T]; x_obs [B, P, T, I_A], x_obs_valid [B, P, T];
+    x_road [B, R, D, I_R], x_road_valid [B, R, D]; road_paths [B, L_r, M, 2],
+    road_paths_valid [B, L_r]; future_xy [B, F, 2], future_valid [B, F]; gt_path [B, M, 2],
+    gt_path_real [B, M]; standing [B]; has_future [B].
+    """
+
+    x_tar: torch.Tensor
+    x_tar_valid: torch.Tensor
+    x_obs: torch.Tensor
+    x_obs_valid: torch.Tensor
+    x_road: torch.Tensor
+    x_road_valid: torch.Tensor
+    road_paths: torch.Tensor
+    road_paths_valid: torch.Tensor
+    future_xy: torch.Tensor
+    future_valid: torch.Tensor
+    gt_path: torch.Tensor
+    gt_path_real: torch.Tensor
+    standing: torch.Tensor
+    has_future: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.x_tar.shape[0]
+
+    def to(self, device: torch.device | str) -> "PiHBatch":
+        return PiHBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+
+BATCH_FIELDS = tuple(f.name for f in fields(PiHBatch))
+
+
+def collate(items: list[SceneFeatures]) -> PiHBatch:
+    """Stack per-scene features into a PiHBatch (all per-scene arrays share their shapes)."""
+    out = {}
+    for name in BATCH_FIELDS:
+        arr = np.stack([np.asarray(getattr(x, name)) for x in items])
+        out[name] = torch.from_numpy(arr.astype(np.float32) if arr.dtype.kind == "f" else arr)
+    return PiHBatch(**out)
+
+
+def batch_from_arrays(arrays: dict[str, np.ndarray], index: np.ndarray | slice) -> PiHBatch:
+    """A PiHBatch from a feature cache (dict of stacked arrays) at ``index``."""
+    return PiHBatch(**{n: torch.from_numpy(np.ascontiguousarray(arrays[n][index])) for n in BATCH_FIELDS})

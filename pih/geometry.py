@@ -1,0 +1,112 @@
+"""Small vectorised geometry helpers shared by features, anchors, labels and metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Angle wrapped into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def rotation_2d(yaw_rad: float) -> np.ndarray:
+    """[2, 2] rotation by ``yaw_rad`` (counter-clockwise)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+class Frame2D:
+    """A rigid 2-D frame: ``agent_from_world`` maps world points into the agent frame."""
+
+    def __init__(self, origin_m: np.ndarray, yaw_rad: float) -> None:
+        self.origin_m = np.asarray(origin_m, dtype=np.float64).reshape(2)
+        self.yaw_rad = float(yaw_rad)
+        # Row-vector convention: p_agent = (p_world - origin) @ R, R = rotation(yaw).
+        self._rot = rotation_2d(self.yaw_rad)
+
+    def agent_from_world(self, points_m: np.ndarray) -> np.ndarray:
+        return (np.asarray(points_m) - self.origin_m) @ self._rot
+
+    def world_from_agent(self, points_m: np.ndarray) -> np.ndarray:
+        return np.asarray(points_m) @ self._rot.T + self.origin_m
+
+    def vectors_agent_from_world(self, vectors: np.ndarray) -> np.ndarray:
+        return np.asarray(vectors) @ self._rot
+
+    def vectors_world_from_agent(self, vectors: np.ndarray) -> np.ndarray:
+        return np.asarray(vectors) @ self._rot.T
+
+
+def cumulative_arc_length(points: np.ndarray) -> np.ndarray:
+    """[..., P] arc length from the first point of [..., P, 2] polylines."""
+    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
+    return np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+
+
+def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points of a [P, 2] polyline at arc lengths ``s_query`` [Q].
+
+    Beyond the polyline's end the last segment is extended straight (the DESIGN rule for
+    short paths). Returns (points [Q, 2], real [Q]) where real marks s <= polyline length.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    s = cumulative_arc_length(pts)
+    total = s[-1]
+    out = np.empty((len(s_query), 2))
+    real = s_query <= total + 1e-9
+    if total < 1e-6:
+        out[:] = pts[0]
+        return out, real & (total > 0)
+    sq = np.minimum(s_query, total)
+    out[:, 0] = np.interp(sq, s, pts[:, 0])
+    out[:, 1] = np.interp(sq, s, pts[:, 1])
+    over = s_query > total
+    if over.any():
+        # Direction of the last non-degenerate segment.
+        seg = np.diff(pts, axis=0)
+        seg_len = np.linalg.norm(seg, axis=-1)
+        k = np.flatnonzero(seg_len > 1e-6)[-1]
+        d = seg[k] / seg_len[k]
+        out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
+    return out, real
+
+
+def batched_interp_polylines(points: np.ndarray, s_query: np.ndarray, owner: np.ndarray) -> np.ndarray:
+    """Points on many polylines at once.
+
+    points [N, C, 2] polylines; s_query [Q] arc lengths (clipped to each line's length); owner [Q]
+    which polyline each query is on. Returns [Q, 2]. One np.interp over offset arc lengths.
+    """
+    n, c, _ = points.shape
+    s = cumulative_arc_length(points)  # [N, C]
+    total = s[:, -1]
+    # Make arc lengths strictly increasing across the concatenation of all lines.
+    big = float(total.max() + 10.0) if n else 1.0
+    s_flat = (s + np.arange(n)[:, None] * big).reshape(-1)
+    # Guard zero-length segments (repeated points) so np.interp sees increasing xs.
+    s_flat = s_flat + np.tile(np.arange(c) * 1e-9, n)
+    q = np.clip(s_query, 0.0, total[owner]) + owner * big
+    x = np.interp(q, s_flat, points[..., 0].reshape(-1))
+    y = np.interp(q, s_flat, points[..., 1].reshape(-1))
+    return np.stack([x, y], axis=-1)
+
+
+def point_to_polylines(points: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest point on each of N polylines [N, C, 2] to one query point [2].
+
+    Returns (distance [N], arc length of the foot point [N], unit tangent there [N, 2]).
+    """
+    a = points[:, :-1]
+    ab = points[:, 1:] - a  # [N, C-1, 2]
+    ab2 = np.maximum((ab * ab).sum(-1), 1e-12)
+    t = np.clip(((query - a) * ab).sum(-1) / ab2, 0.0, 1.0)  # [N, C-1]
+    foot = a + t[..., None] * ab
+    d = np.linalg.norm(foot - query, axis=-1)
+    k = d.argmin(-1)
+    rows = np.arange(len(points))
+    seg_len = np.sqrt(ab2)
+    s_start = np.concatenate([np.zeros((len(points), 1)), np.cumsum(seg_len, -1)], -1)
+    s_foot = s_start[rows, k] + t[rows, k] * seg_len[rows, k]
+    tangent = ab[rows, k] / seg_len[rows, k, None]
+    return d[rows, k], s_foot, tangent

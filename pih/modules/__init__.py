@@ -1,0 +1,1 @@
+"""The stages of PiH, one file each: encoders, lateral, longitudinal, decoder, selector."""

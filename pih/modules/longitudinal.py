@@ -1,0 +1,33 @@
+"""Longitudinal MCG predictor (paper §4.2): goals along a path, conditioned on that path.
+
+Goal candidates are the M waypoints of a lateral path (anchor + offset). Each is encoded,
+refined by MCG with the path's embedding E'_P,k as context, and scored with an offset. The
+goal-only (TNT-like) variant reuses it with lane-centreline points as candidates and the
+scene embedding as context.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pih.layers import MCG, MLP
+from pih.modules.lateral import waypoint_inputs
+
+
+class LongitudinalPredictor(nn.Module):
+    """(context [N, H], candidates [N, G, 2], arc fraction [N, G], valid [N, G]) ->
+    logits [N, G], offsets [N, G, 2], refined goal embeddings E'_g [N, G, H]."""
+
+    def __init__(self, hidden: int, mcg_blocks: int) -> None:
+        super().__init__()
+        self.goal_encoder = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden))
+        self.fusion = MCG(hidden, mcg_blocks)
+        self.head = MLP(hidden, hidden, 3)
+
+    def forward(self, context: torch.Tensor, candidates: torch.Tensor, arc_frac: torch.Tensor, valid: torch.Tensor):
+        e_g = self.goal_encoder(waypoint_inputs(candidates, arc_frac))  # [N, G, H]
+        _, e_g2 = self.fusion(context, e_g, valid)
+        out = self.head(e_g2)
+        logits = out[..., 0].masked_fill(~valid, float("-inf"))
+        return logits, out[..., 1:], e_g2

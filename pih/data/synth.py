@@ -73,8 +73,8 @@ BEHAVIOUR_MAPS: dict[str, tuple[str, ...]] = {
 #: Window step (0-based, within the written 110) at which each behaviour's key event happens.
 EVENT_STEP_RANGE: dict[str, tuple[int, int]] = {
     "lane_keep": (50, 80), "left_turn": (48, 58), "right_turn": (48, 58), "lane_change": (50, 60),
-    "stop": (63, 79), "merge": (56, 72), "curved_road": (48, 56), "u_turn": (51, 60),
-    "no_successor": (52, 64), "pull_off": (52, 62),
+    "stop": (63, 80), "merge": (56, 72), "curved_road": (48, 56), "u_turn": (45, 50),
+    "no_successor": (52, 64), "pull_off": (50, 58),
 }
 #: Final focal position must be at least this far from every lane centreline for off-map moves.
 OFF_MAP_MIN_DIST_M = 5.0
@@ -341,8 +341,8 @@ def _map_curved(mb: _MapBuilder, rng: np.random.Generator, min_lanes: int) -> No
     pieces = [(float(rng.uniform(110, 170)), 0.0, 0.0)]
     sign = rng.choice([-1.0, 1.0])
     for c in range(int(rng.integers(1, 3))):
-        radius = float(rng.uniform(35, 100))
-        angle = math.radians(float(rng.uniform(45, 120)))
+        radius = float(rng.uniform(30, 90))
+        angle = math.radians(float(rng.uniform(55, 120)))
         trans = float(rng.uniform(12, 25))
         arc = max(radius * angle - trans, 10.0)
         k = sign / radius
@@ -711,6 +711,8 @@ def _blend(a: _Raw, b: _Raw, s0: float, length: float) -> tuple[_Raw, float]:
     s1 = s0 + length
     q1, _, _ = a.at(np.array([s1]))
     sb1, lat = _project(b.pts, q1[0])
+    if sb1 < length - 1.0 or sb1 > b.s[-1] - 0.5:
+        return a, math.inf  # ``b`` does not run alongside the whole blend: no sensible path
     n = max(int(math.ceil(length / 1.0)), 2)
     u = np.linspace(0.0, 1.0, n + 1)[1:]
     pa, la, sla = a.at(s0 + u * length)
@@ -882,7 +884,7 @@ def _plan_focal(rng: np.random.Generator, info: _MapInfo, behaviour: str) -> _Pl
     anchor = int(cands[int(rng.integers(len(cands)))])
     speed_range = {
         "lane_keep": (8, 16), "left_turn": (8, 13), "right_turn": (8, 13), "lane_change": (9, 16),
-        "stop": (7, 14), "merge": (9, 15), "curved_road": (9, 16), "u_turn": (6, 11),
+        "stop": (7, 14), "merge": (9, 15), "curved_road": (9, 16), "u_turn": (6, 10),
         "no_successor": (7, 13), "pull_off": (7, 12),
     }[behaviour]
     v_f = float(rng.uniform(*speed_range))
@@ -959,7 +961,8 @@ def _plan_focal(rng: np.random.Generator, info: _MapInfo, behaviour: str) -> _Pl
         r_free = float(rng.uniform(4.5, 7.0))
 
         def trigger(s_now: float, v_now: float) -> tuple[_Raw, list, bool] | None:
-            s_u = s_now + 1.0
+            # Brake comfortably to the turning speed, then start the arc.
+            s_u = s_now + 1.0 + max(v_now * v_now - 2.5 * 5.5, 0.0) / (2 * 2.2)
             p_u = lane_raw.at(np.array([s_u]))[0][0]
             q = lane_raw.at(np.array([s_u + 2.0]))[0][0]
             y_u = math.atan2(q[1] - p_u[1], q[0] - p_u[0])
@@ -969,7 +972,8 @@ def _plan_focal(rng: np.random.Generator, info: _MapInfo, behaviour: str) -> _Pl
             back_dir = -np.array([math.cos(y_u), math.sin(y_u)])
             tail = _Raw.free(arc[-1] + back_dir * np.arange(1.0, 260.0, 2.0)[:, None])
             if opp >= 0:
-                q_route = _route_forward(rng, info, opp, _needed_length(v_f), "straight")
+                q_back = [q for q in info.pred[opp] if not info.inter[q]][:1]
+                q_route = q_back + _route_forward(rng, info, opp, _needed_length(v_f), "straight", seen=set(q_back))
                 tail, _ = _blend(tail, _raw_route(info, q_route), 0.0, blend_m)
             plan.side = "into the opposite lane" if opp >= 0 else "onto the unmapped far side"
             return _Raw.join(lane_raw.cut(s_u), _Raw.free(arc), tail), [], False
@@ -980,7 +984,7 @@ def _plan_focal(rng: np.random.Generator, info: _MapInfo, behaviour: str) -> _Pl
         inside = float(rng.uniform(6, 14))
 
         def trigger(s_now: float, v_now: float) -> tuple[_Raw, list, bool] | None:
-            s_p = s_now + 1.0
+            s_p = s_now + 1.0 + max(v_now * v_now - 2.5 * 8.0, 0.0) / (2 * 2.2)
             p0 = lane_raw.at(np.array([s_p]))[0][0]
             q = lane_raw.at(np.array([s_p + 2.0]))[0][0]
             lane = int(lane_raw.at(np.array([s_p]))[1][0])
@@ -1255,6 +1259,7 @@ def _prepare_paths(info: _MapInfo, raws: list[_Raw], offsets: np.ndarray, a_lat:
     env = np.minimum.accumulate((vc2 + 2 * b_comf[:, None] * s_grid)[:, ::-1], axis=1)[:, ::-1]
     v_cap = np.sqrt(np.maximum(env - 2 * b_comf[:, None] * s_grid, 0.0))
     M = np.full((b, info.lanes.num_lanes), np.nan)
+    cover = np.zeros((b, info.lanes.num_lanes))  # within-lane arc length where the path joins the lane
     for i in range(b):
         on = lane_at[i] >= 0
         if not on.any():
@@ -1262,11 +1267,12 @@ def _prepare_paths(info: _MapInfo, raws: list[_Raw], offsets: np.ndarray, a_lat:
         ls, first = np.unique(lane_at[i][on], return_index=True)
         k = np.flatnonzero(on)[first]
         M[i, ls] = k * ds - slane_at[i, k]
+        cover[i, ls] = np.where(k > 0, slane_at[i, k] - 1.0, 0.0)
         for l in ls:
             for q in info.siblings[l]:
                 if np.isnan(M[i, q]):
                     M[i, q] = M[i, l] + info.length[l] - info.length[q]
-    return path, tang, lane_at, slane_at, v_cap, M
+    return path, tang, lane_at, slane_at, v_cap, M, cover
 
 
 def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: list[_Agent]) -> _SimOut:
@@ -1278,7 +1284,7 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
     offsets = np.array([ag.lateral_offset_m for ag in agents])
     a_lat = np.array([ag.a_lat for ag in agents])
     b_comf = np.array([ag.b_comf for ag in agents])
-    path, tang, lane_at, slane_at, v_cap, M = _prepare_paths(info, [ag.raw for ag in agents], offsets, a_lat,
+    path, tang, lane_at, slane_at, v_cap, M, cover = _prepare_paths(info, [ag.raw for ag in agents], offsets, a_lat,
                                                              b_comf, n_pts)
     # Stops: the agents' own, plus traffic lights for those that obey them.
     sig = _signal_stops(rng, info, plan, lane_at)
@@ -1330,11 +1336,11 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
             if made is None:
                 raise _Retry("the focal's manoeuvre has no room where the focal is")
             raw0, extra, keep_old = made
-            p0, t0, l0, sl0, vc0, m0 = _prepare_paths(info, [raw0], offsets[:1], a_lat[:1], b_comf[:1], n_pts)
+            p0, t0, l0, sl0, vc0, m0, c0 = _prepare_paths(info, [raw0], offsets[:1], a_lat[:1], b_comf[:1], n_pts)
             px[:n_pts], py[:n_pts] = p0[0, :, 0], p0[0, :, 1]
             tx[:n_pts], ty[:n_pts] = t0[0, :, 0], t0[0, :, 1]
             lane_flat[:n_pts], slane_flat[:n_pts], vcap_flat[:n_pts] = l0[0], sl0[0], vc0[0]
-            M[0] = m0[0]
+            M[0], cover[0] = m0[0], c0[0]
             path[0], v_cap[0] = p0[0], vc0[0]
             if not keep_old:
                 stop_s[0], stop_on[0] = 1e9, SIM_STEPS + 1
@@ -1348,8 +1354,9 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
         lane_cur = lane_flat[kf]
         out_x[t], out_y[t], out_yaw[t], out_v[t], out_s[t], out_lane[t] = x, y, yaw, v, s, lane_cur
         # Leader on the same lanes: centre gap g[i, j] along agent i's path to agent j.
-        g = M[:, lane_cur] + (slane_flat[kf] - s[:, None])
-        ok = (g > 0.1) & (lane_cur >= 0) & not_self
+        slane_cur = slane_flat[kf]
+        g = M[:, lane_cur] + (slane_cur - s[:, None])
+        ok = (g > 0.1) & (lane_cur >= 0) & not_self & (slane_cur >= cover[:, lane_cur])
         g = np.where(ok, g, np.inf)
         j = g.argmin(1)
         g_v = g[ar, j] - half - half[j]
@@ -1459,7 +1466,7 @@ def _check_label(plan: _Plan, info: _MapInfo, pos: np.ndarray, yaw: np.ndarray, 
     d_fut = math.degrees(h[-1] - h[c])
     d_hist = math.degrees(h[c] - h[0])
     max_dev = math.degrees(np.abs(h[c:] - h[c]).max())
-    if speed[c] < 2.0:
+    if speed[c] < (1.5 if b == "stop" else 2.0):
         raise _Retry(f"focal is nearly standing at the current step ({speed[c]:.1f} m/s)")
     if info.distance_to_lanes(pos[:NUM_OBSERVED:3]).max() > 1.8:
         raise _Retry("focal is off the lanes in the observed part")
@@ -1475,7 +1482,7 @@ def _check_label(plan: _Plan, info: _MapInfo, pos: np.ndarray, yaw: np.ndarray, 
         "right_turn": not (-140 <= d_fut <= -60) or abs(d_hist) > 30,
         "u_turn": not (150 <= d_fut <= 215) or abs(d_hist) > 30,
         "stop": speed[NUM_OBSERVED:].min() >= 0.5,
-        "curved_road": abs(d_fut) < 30 or crosses_inter,
+        "curved_road": abs(d_fut) < 25 or crosses_inter,
         "merge": not (NUM_OBSERVED <= event <= 100),
         "no_successor": not (NUM_OBSERVED <= event <= 85) or end_off < OFF_MAP_MIN_DIST_M,
         "pull_off": not (NUM_OBSERVED <= event <= 85) or end_off < OFF_MAP_MIN_DIST_M,
@@ -1668,3 +1675,200 @@ def generate_scene(seed: int, index: int, map_path: Path | None = None, behaviou
 @lru_cache(maxsize=4)
 def _read_map_cached(path: str) -> MapData:
     return read_map(path)
+
+
+# -------------------------------------------------------------------------------- data sets
+
+
+def _write_one(job: tuple[int, int, str, str | None]) -> str:
+    seed, index, out, map_path = job
+    scene = generate_scene(seed, index, Path(map_path) if map_path else None)
+    return str(write_scenario(scene, out))
+
+
+def generate_dataset(n: int, seed: int, out: Path, map_path: Path | None = None, workers: int = 2,
+                     progress: bool = True) -> list[Path]:
+    """Generate scenes 0..n-1 of ``seed`` and write each as an AV2 scenario folder under ``out``.
+
+    Scene i depends only on (seed, i), so the output is identical for any ``workers`` count.
+    Returns the folders in index order.
+    """
+    from tqdm import tqdm
+
+    if n < 0:
+        raise SynthError(f"the number of scenes must be >= 0, got {n}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if map_path is not None:
+        _read_map_cached(str(map_path))  # fail early, with the reader's one-line error
+    jobs = [(int(seed), i, str(out), str(map_path) if map_path is not None else None) for i in range(n)]
+    bar = tqdm(total=n, desc="synthesising scenes", unit="scene", disable=not progress)
+    results: list[str] = []
+    try:
+        if workers <= 1 or n < 2:
+            for job in jobs:
+                results.append(_write_one(job))
+                bar.update(1)
+        else:
+            ctx = mp.get_context("spawn")
+            chunk = max(1, min(32, n // (workers * 8)))
+            with ctx.Pool(processes=workers) as pool:
+                for folder in pool.imap(_write_one, jobs, chunksize=chunk):
+                    results.append(folder)
+                    bar.update(1)
+    finally:
+        bar.close()
+    return [Path(r) for r in results]
+
+
+def _cv_endpoint_error(scene: Scene, horizon_steps: int) -> float | None:
+    """Constant-velocity endpoint error of the focal: extrapolate the velocity at the current
+    step for ``horizon_steps`` steps of 0.1 s; None when the scene is too short or invalid there."""
+    c = scene.current_step
+    end = c + horizon_steps
+    f = scene.focal_index
+    if end >= scene.num_timesteps or not (scene.agents.valid[f, c] and scene.agents.valid[f, end]):
+        return None
+    p, v = scene.agents.position_m[f], scene.agents.velocity_mps[f]
+    return float(np.linalg.norm(p[c] + v[c] * horizon_steps * DT_S - p[end]))
+
+
+def _summary(errors: list[float]) -> dict:
+    e = np.asarray(errors, dtype=np.float64)
+    if len(e) == 0:
+        return {"count": 0, "median_m": None, "mean_m": None}
+    return {"count": int(len(e)), "median_m": float(np.median(e)), "mean_m": float(e.mean())}
+
+
+def _real_scenes(real_dirs: list[Path]) -> list[Scene]:
+    """AV2 scenario folders and sensor-log windows found at or below each of ``real_dirs``."""
+    scenes: list[Scene] = []
+    for root in real_dirs:
+        root = Path(root)
+        logs = [root] if (root / "annotations.feather").is_file() else sorted(
+            p.parent for p in root.rglob("annotations.feather"))
+        for log in logs:
+            scenes += cut_windows(read_sensor_log(log))
+        if not logs or any(root.rglob("scenario_*.parquet")):
+            scenes += [read_scenario(d) for d in find_scenario_dirs(root)]
+    return scenes
+
+
+def dataset_stats(data_dir: Path, real_dirs: list[Path] | None = None, horizon_steps: int = 30) -> dict:
+    """Focal behaviour mix and constant-velocity difficulty of a synthetic data set.
+
+    ``cv_error``: focal endpoint error after ``horizon_steps`` steps (0.1 s each) of
+    constant-velocity extrapolation from the current step (num_observed - 1), median and mean
+    in metres, overall and per behaviour. With ``real_dirs`` (AV2 scenario folders and/or
+    sensor logs, whose windows are cut with :func:`pih.data.av2.cut_windows`) the same figure
+    is computed on the real windows, so one can check that synthetic data is not easier.
+    """
+    import warnings
+
+    from pih.errors import DataRepairWarning
+
+    dirs = find_scenario_dirs(data_dir)
+    if not dirs:
+        raise SynthError(f"{data_dir}: no scenario folders found")
+    counts: dict[str, int] = {}
+    errors: list[float] = []
+    per_behaviour: dict[str, list[float]] = {}
+    agents: list[int] = []
+    speeds: list[float] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataRepairWarning)
+        for d in dirs:
+            scene = read_scenario(d)
+            b = str(scene.extras.get("behaviour", "unlabelled"))
+            counts[b] = counts.get(b, 0) + 1
+            agents.append(scene.agents.num_agents)
+            speeds.append(float(np.linalg.norm(scene.agents.velocity_mps[scene.focal_index, scene.current_step])))
+            err = _cv_endpoint_error(scene, horizon_steps)
+            if err is not None:
+                errors.append(err)
+                per_behaviour.setdefault(b, []).append(err)
+        real = _real_scenes(real_dirs) if real_dirs else []
+    n = len(dirs)
+    stats = {
+        "data_dir": str(data_dir),
+        "num_scenes": n,
+        "horizon_steps": horizon_steps,
+        "behaviour_fraction": {b: counts[b] / n for b in sorted(counts)},
+        "behaviour_count": dict(sorted(counts.items())),
+        "agents_per_scene_mean": float(np.mean(agents)),
+        "focal_speed_mps_median": float(np.median(speeds)),
+        "cv_error": _summary(errors),
+        "cv_error_by_behaviour": {b: _summary(v) for b, v in sorted(per_behaviour.items())},
+    }
+    if real_dirs:
+        real_err = [e for e in (_cv_endpoint_error(s, horizon_steps) for s in real) if e is not None]
+        stats["real"] = {"dirs": [str(p) for p in real_dirs], "num_windows": len(real), "cv_error": _summary(real_err)}
+    return stats
+
+
+def format_stats(stats: dict) -> str:
+    """A terminal table of :func:`dataset_stats`."""
+    def fmt(x: float | None) -> str:
+        return "   -  " if x is None else f"{x:6.2f}"
+
+    h = stats["horizon_steps"] * DT_S
+    lines = [f"{stats['num_scenes']} scenes in {stats['data_dir']}  "
+             f"(mean {stats['agents_per_scene_mean']:.1f} agents, focal median speed "
+             f"{stats['focal_speed_mps_median']:.1f} m/s)",
+             f"{'behaviour':14s} {'share':>6s} {'count':>6s}  CV {h:.0f} s error: {'median':>6s} {'mean':>6s} m"]
+    for b, frac in stats["behaviour_fraction"].items():
+        e = stats["cv_error_by_behaviour"].get(b, {})
+        lines.append(f"{b:14s} {frac * 100:5.1f}% {stats['behaviour_count'][b]:6d}  {'':14s}"
+                     f"{fmt(e.get('median_m'))} {fmt(e.get('mean_m'))}")
+    e = stats["cv_error"]
+    lines.append(f"{'synthetic':14s} {'':6s} {e['count']:6d}  {'':14s}{fmt(e['median_m'])} {fmt(e['mean_m'])}")
+    if "real" in stats:
+        r = stats["real"]["cv_error"]
+        lines.append(f"{'real AV2':14s} {'':6s} {r['count']:6d}  {'':14s}{fmt(r['median_m'])} {fmt(r['mean_m'])}")
+        if e["median_m"] is not None and r["median_m"] is not None:
+            verdict = "harder" if e["median_m"] >= r["median_m"] else "EASIER"
+            lines.append(f"synthetic is {verdict} than real for constant velocity "
+                         f"(median {e['median_m']:.2f} vs {r['median_m']:.2f} m)")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- samples
+
+#: The bundled sample scenes: (behaviour, title, seed); each is ``generate_scene(seed, 0, behaviour=...)``.
+SAMPLE_SCENES: list[tuple[str, str, int]] = [
+    ("lane_keep", "Lane keeping behind a braking leader", 101),
+    ("left_turn", "Left turn at a four-way intersection", 102),
+    ("left_turn", "Left turn at a T junction", 112),
+    ("right_turn", "Right turn at an intersection", 103),
+    ("right_turn", "Right turn onto a side road", 113),
+    ("lane_change", "Lane change on a multi-lane road", 104),
+    ("lane_change", "Lane change past a slower vehicle", 114),
+    ("stop", "Stop at a red light or behind a stopping vehicle", 105),
+    ("stop", "Stop and wait", 115),
+    ("merge", "Merge from an on-ramp", 106),
+    ("curved_road", "Following a curving road", 107),
+    ("u_turn", "U-turn with no lane for it", 108),
+    ("u_turn", "U-turn across the road", 118),
+    ("no_successor", "Driving on past the end of the mapped road", 109),
+    ("pull_off", "Pulling off into an unmapped driveway", 110),
+    ("pull_off", "Pulling off the road into a lot", 120),
+]
+
+
+def write_sample_scenes(out: Path) -> Path:
+    """Write the :data:`SAMPLE_SCENES` to ``out/<scenario_id>/`` and ``out/index.json``; returns ``out``.
+
+    Deterministic: the same files on every run (a test regenerates and compares them).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    index = []
+    for behaviour, title, seed in SAMPLE_SCENES:
+        scene = generate_scene(seed, 0, behaviour=behaviour)
+        write_scenario(scene, out)
+        index.append({"scenario_id": scene.scenario_id, "behaviour": behaviour, "title": title,
+                      "description": scene.description})
+    with open(out / "index.json", "w") as f:
+        json.dump(index, f, indent=2)
+        f.write("\n")
+    return out

@@ -29,7 +29,7 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     steps: int = 20000
     batch_size: int = 64  # per process
-    lr: float = 1e-3
+    lr: float = 5e-4
     min_lr: float = 1e-5
     grad_clip: float = 5.0
     seed: int = 0
@@ -63,6 +63,7 @@ def save_checkpoint(path: Path | str, model: PiH, train_cfg: TrainConfig, step: 
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -23,6 +23,12 @@ app = typer.Typer(
 )
 scenes_app = typer.Typer(help="Inspect scenario folders.", no_args_is_help=True)
 app.add_typer(scenes_app, name="scenes")
+anchors_app = typer.Typer(help="Free-move path anchors (K-means over training paths).", no_args_is_help=True)
+app.add_typer(anchors_app, name="anchors")
+
+VariantOpt = Annotated[Optional[str], typer.Option(
+    help="Model variant: full, road_only, free_only, no_temporal, goal_only, goal_only_temporal, fm28, fm38, fm48.")]
+CheckpointOpt = Annotated[Optional[Path], typer.Option(help="A PiH checkpoint (default: the bundled one).")]
 
 
 def _fail(msg: str) -> None:
@@ -116,8 +122,131 @@ def convert_sensor_cmd(
     print(f"wrote {len(paths)} windows to {out}")
 
 
+@app.command("cache")
+def cache_cmd(
+    data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders.")],
+    out: Annotated[Path, typer.Option(help="Cache folder to (re)write.")],
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+) -> None:
+    """Featurise scenes into a memory-mapped cache that training reads."""
+    from pih.cache import build_cache
+
+    n = build_cache(data, out, workers=workers, limit=limit)
+    print(f"cached {n} scenes in {out}")
+
+
+@anchors_app.command("fit")
+def anchors_fit_cmd(
+    cache: Annotated[Path, typer.Option(help="A feature cache (pih cache) of training scenes.")],
+    out: Annotated[Path, typer.Option(help="Where to write the anchors (.npy, [K, M, 2] agent frame).")],
+    num: Annotated[int, typer.Option(help="Number of free-move anchors (K-means clusters).")] = 64,
+    seed: Annotated[int, typer.Option(help="K-means seed.")] = 0,
+) -> None:
+    """Fit free-move anchors with K-means over the ground-truth paths of moving agents."""
+    import numpy as np
+
+    from pih.anchors import fit_free_move_anchors
+    from pih.cache import load_cache
+    from pih.train import free_move_paths
+
+    paths = free_move_paths(load_cache(cache))
+    anchors = fit_free_move_anchors(paths, num, seed)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.save(out, anchors)
+    print(f"fitted {num} anchors on {len(paths)} paths -> {out}")
+
+
+@app.command("train")
+def train_cmd(
+    cache: Annotated[Path, typer.Option(help="Training feature cache (pih cache).")],
+    out: Annotated[Path, typer.Option(help="Run folder: last.pt (resumable) and model.pt (weights).")],
+    val_cache: Annotated[Optional[Path], typer.Option(help="Validation feature cache.")] = None,
+    variant: VariantOpt = "full",
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 20000,
+    batch_size: Annotated[int, typer.Option(help="Batch size per process.")] = 64,
+    lr: Annotated[float, typer.Option(help="Initial learning rate (cosine schedule).")] = 5e-4,
+    seed: Annotated[int, typer.Option(help="Seed of data order, anchors and weights.")] = 0,
+    val_every: Annotated[int, typer.Option(help="Validate every N steps.")] = 1000,
+    threads: Annotated[Optional[int], typer.Option(help="torch CPU threads per process.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue out/last.pt exactly.")] = False,
+) -> None:
+    """Train PiH (or a variant). Run under `torchrun --nproc-per-node N` for data-parallel training."""
+    from pih.checkpoint import TrainConfig, variant_config
+    from pih.train import train
+
+    cfg = TrainConfig(variant=variant or "full", model=variant_config(variant or "full"), steps=steps,
+                      batch_size=batch_size, lr=lr, seed=seed, val_every=val_every)
+    path = train(cfg, cache, out, val_cache, resume=resume, threads=threads)
+    print(f"wrote {path}")
+
+
+@app.command("eval")
+def eval_cmd(
+    data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
+    checkpoint: CheckpointOpt = None,
+    variant: VariantOpt = None,
+    baseline: Annotated[Optional[str], typer.Option(help="Score a baseline instead: cv (K=1) or cv-k6.")] = None,
+    drop_rate: Annotated[float, typer.Option(help="Map-drop protocol rate, a fraction (0.1 = 10 %).")] = 0.0,
+    seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
+    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the metrics JSON here.")] = None,
+) -> None:
+    """minADE/minFDE/MR at K=6 and K=1, brier-minFDE and lateral DE of a model or baseline."""
+    from pih.evaluate import evaluate, resolve_model, write_json
+
+    model = resolve_model(checkpoint, variant, baseline)
+    res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit)
+    if json_out:
+        write_json(res, json_out)
+    k6, k1 = res["K6"], res["K1"]
+    print(f"{res['model']} on {res['num_scenes']} scenes (drop {drop_rate:.0%}): "
+          f"K6 minADE {k6['minADE']:.3f} minFDE {k6['minFDE']:.3f} MR {k6['MR']:.3f} brier {k6['brier_minFDE']:.3f} | "
+          f"K1 minADE {k1['minADE']:.3f} minFDE {k1['minFDE']:.3f} MR {k1['MR']:.3f}")
+    lat = "  ".join(f"{k}m {v[0]:.2f} (n={v[1]})" if v[0] is not None else f"{k}m - (n=0)"
+                    for k, v in res["lateral_DE"].items())
+    print(f"lateral DE: {lat}")
+    if res["skipped"]:
+        print(f"skipped {len(res['skipped'])} unreadable scenes", file=sys.stderr)
+
+
+@app.command("bench")
+def bench_cmd(
+    scenes: Annotated[Optional[Path], typer.Option(help="Scenes to run on (default: the bundled sample scenes).")] = None,
+    checkpoint: CheckpointOpt = None,
+    repeats: Annotated[int, typer.Option(help="Batch-1 predictions to take the median of.")] = 100,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures here.")] = None,
+) -> None:
+    """Latency per stage, throughput, FLOPs vs matmul rate, training samples/s."""
+    from pih.bench import default_bench_scenes, run_bench
+    from pih.evaluate import write_json
+    from pih.predictor import Predictor
+
+    res = run_bench(Predictor.from_checkpoint(checkpoint), default_bench_scenes(scenes or sample_scenes_dir()),
+                    repeats=repeats)
+    if json_out:
+        write_json(res, json_out)
+    print(json.dumps(res, indent=2))
+
+
+def sample_scenes_dir() -> Path:
+    """The bundled sample scenes: ./sample_scenes of a checkout (or $PIH_SAMPLE_SCENES)."""
+    import os
+
+    env = os.environ.get("PIH_SAMPLE_SCENES")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent.parent / "sample_scenes"
+    if here.is_dir():
+        return here
+    return Path("sample_scenes")
+
+
 def main() -> None:
     """Console entry point: run the app, turning project errors into one-line messages."""
+    from pih.runtime import tune_allocator
+
+    tune_allocator()
     warnings.simplefilter("once")
     warnings.showwarning = lambda message, category, *args, **kw: print(
         f"pih: warning: {message}", file=sys.stderr)

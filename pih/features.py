@@ -342,4 +342,4 @@ def collate(items: list[SceneFeatures]) -> PiHBatch:
 
 def batch_from_arrays(arrays: dict[str, np.ndarray], index: np.ndarray | slice) -> PiHBatch:
     """A PiHBatch from a feature cache (dict of stacked arrays) at ``index``."""
-    return PiHBatch(**{n: torch.from_numpy(np.ascontiguousarray(arrays[n][index])) for n in BATCH_FIELDS})
+    return PiHBatch(**{n: torch.from_numpy(np.array(arrays[n][index])) for n in BATCH_FIELDS})  # copies: writable

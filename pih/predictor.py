@@ -15,6 +15,7 @@ import torch
 from pih.checkpoint import TrainConfig, bundled_checkpoint, load_model
 from pih.features import SceneFeatures, collate, scene_features
 from pih.model import PiH, PiHOutput
+from pih.runtime import tune_allocator
 from pih.scene import Scene
 
 
@@ -49,6 +50,7 @@ class Predictor:
     """A loaded PiH model with its config; thread-safe for inference (no state is mutated)."""
 
     def __init__(self, model: PiH, train_cfg: TrainConfig, name: str = "") -> None:
+        tune_allocator()
         self.model = model.eval()
         self.train_cfg = train_cfg
         self.name = name or train_cfg.variant

@@ -8,7 +8,6 @@ states, and every rank of a distributed run sees different samples of the same o
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from pathlib import Path
@@ -67,10 +66,12 @@ def _dist_env() -> tuple[int, int, int]:
 
 
 def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_path: Path | None = None,
-          resume: bool = False, progress: bool = True, threads: int | None = None) -> Path:
+          resume: bool = False, progress: bool = True, threads: int | None = None,
+          stop_at: int | None = None) -> Path:
     """Train a model; returns the path of the final weights-only checkpoint ``out_dir/model.pt``.
 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
+    ``stop_at`` ends this run early at that step (after saving last.pt), to be resumed later.
     """
     rank, world, local_rank = _dist_env()
     distributed = world > 1
@@ -108,7 +109,7 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
             raise PiHError(f"{last_path}: nothing to resume (no training checkpoint)")
         payload = read_checkpoint(last_path)
         saved = from_dict(TrainConfig, payload["train_config"])
-        if dataclasses.replace(saved, steps=cfg.steps) != cfg:
+        if saved != cfg:
             raise PiHError(f"{last_path}: was trained with another config; resume with the same options")
         model.load_state_dict(payload["state_dict"])
         optimizer.load_state_dict(payload["optimizer"])
@@ -129,7 +130,8 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
     throughput = 0.0
     running: dict[str, float] = {}
     model.train()
-    while step < cfg.steps:
+    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    while step < end:
         idx = step_indices(cache.num_scenes, step, cfg.batch_size, world, rank, cfg.seed)
         batch: PiHBatch = batch_from_arrays(cache.arrays, idx).to(device)
         losses = step_module(batch)
@@ -154,10 +156,11 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
             history.append({"step": step, "loss": dict(running), "val": metrics, "samples_per_s": throughput})
             bar.write(f"step {step}: val minADE {metrics['K6']['minADE']:.3f} minFDE {metrics['K6']['minFDE']:.3f} "
                       f"MR {metrics['K6']['MR']:.3f} (K=6, {metrics['num_scenes']} scenes)")
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+        if step % cfg.checkpoint_every == 0 or step == end:
             save(last_path, with_state=True)
     bar.close()
-    save(out_dir / "model.pt", with_state=False)
+    if step == cfg.steps:
+        save(out_dir / "model.pt", with_state=False)
     if distributed:
         dist.barrier()
     return out_dir / "model.pt"

@@ -1,32 +1,42 @@
 """Polyline encoder of the spatial encoder: a 1-D convolution over a sequence, masked max pool.
 
-One convolution layer (kernel 3) before the pool keeps the road encoder cheap enough for
-batch inference on a CPU (128 segments x D points per scene); the pooled vector then goes
-through an MLP.
+The kernel-3 convolution is written as one linear layer over each point and its two
+neighbours (channels last): the same operation as ``nn.Conv1d(in, hidden, 3, padding=1)``,
+but a single large matmul without layout copies, which is what a CPU runs fast for the
+128 road segments x D points of every scene. The pooled vector then goes through an MLP.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from pih.layers.context_gating import masked_max
 from pih.layers.mlp import MLP
 
 
-class PolylineEncoder(nn.Module):
-    """[..., S, I] sequences (time steps or road waypoints) with valid [..., S] -> [..., H]."""
+def neighbourhood(x: torch.Tensor) -> torch.Tensor:
+    """[..., S, I] -> [..., S, 3I]: each point with its predecessor and successor (zero padded)."""
+    padded = F.pad(x, (0, 0, 1, 1))  # [..., S+2, I]
+    return torch.cat([padded[..., :-2, :], x, padded[..., 2:, :]], dim=-1)
 
-    def __init__(self, in_dim: int, hidden: int, kernel: int = 3) -> None:
+
+class PolylineEncoder(nn.Module):
+    """[..., S, I] sequences (time steps or road waypoints) with valid [..., S] -> [..., H].
+
+    Invalid points must be zero in ``x`` (the feature builder guarantees it).
+    """
+
+    def __init__(self, in_dim: int, hidden: int) -> None:
         super().__init__()
-        self.conv = nn.Conv1d(in_dim, hidden, kernel, padding=kernel // 2)
+        self.conv = nn.Linear(3 * in_dim, hidden)  # kernel-3 convolution over S
         self.out = MLP(hidden, hidden, hidden)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        lead, (s, i) = x.shape[:-2], x.shape[-2:]
-        flat = (x * valid.unsqueeze(-1)).reshape(-1, s, i).transpose(1, 2)  # [N, I, S]
-        h = torch.relu(self.conv(flat)).transpose(1, 2).reshape(*lead, s, -1)  # [..., S, H]
-        return self.out(masked_max(h, valid, dim=-2))
+        h = torch.relu(self.conv(neighbourhood(x)))  # [..., S, H]
+        bias = torch.zeros(valid.shape + (1,), dtype=h.dtype, device=h.device).masked_fill(~valid.unsqueeze(-1), -1e9)
+        pooled = (h + bias).amax(dim=-2) * valid.any(-1, keepdim=True).to(h.dtype)  # [..., H]
+        return self.out(pooled)
 
 
 class PointSetEncoder(nn.Module):

@@ -1,0 +1,95 @@
+"""`pih bench`: per-stage latency at batch 1, batched throughput, FLOPs vs the machine's own
+matmul rate, and training throughput, measured in one run on the same scenes."""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from pih.features import collate
+from pih.predictor import Predictor, SelectorSettings
+from pih.scene import Scene
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
+    """Dense float32 matmul rate of this machine (the same torch threads as the model)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    ms = _median_ms(lambda: a @ b, repeats)
+    return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def run_bench(predictor: Predictor, scenes: list[Scene], repeats: int = 50, batch: int = 64,
+              train_steps: int = 5, sel: SelectorSettings = SelectorSettings()) -> dict:
+    """All figures of `pih bench` (see the module docstring), as a JSON-ready dict."""
+    if not scenes:
+        raise ValueError("bench needs at least one scene")
+    # Batch-1 latency per stage, cycling through the scenes; medians per stage.
+    stage: dict[str, list[float]] = {"features": [], "network": [], "selector": [], "total": []}
+    predictor.predict(scenes[0], sel)
+    for i in range(repeats):
+        t = predictor.predict(scenes[i % len(scenes)], sel).timings_ms
+        for k in stage:
+            stage[k].append(t[k])
+    latency = {k: float(np.median(v)) for k, v in stage.items()}
+
+    # Batched throughput of the whole pipeline (features + network + selector).
+    batch_scenes = [scenes[i % len(scenes)] for i in range(batch)]
+    feats = [predictor.features(s) for s in batch_scenes]
+
+    def pipeline() -> None:
+        predictor.run([predictor.features(s) for s in batch_scenes], sel)
+
+    pipe_ms = _median_ms(pipeline, max(3, repeats // 10))
+    net_ms = _median_ms(lambda: predictor.run(feats, sel), max(3, repeats // 10))
+    batch_t = collate(feats)
+    with FlopCounterMode(display=False) as counter, torch.inference_mode():
+        predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
+    flops = counter.get_total_flops()
+
+    # Training throughput (teacher-forced loss + backward + Adam step) on a copy of the model.
+    import copy
+
+    model = copy.deepcopy(predictor.model).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def train_step() -> None:
+        loss = model.loss(batch_t).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    train_ms = _median_ms(train_step, train_steps)
+    return {
+        "latency_ms": latency,
+        "throughput_scenes_per_s": batch / (pipe_ms * 1e-3),
+        "network_gflop_per_scene": flops / batch / 1e9,
+        "achieved_gflops": flops / (net_ms * 1e-3) / 1e9,
+        "matmul_gflops": matmul_gflops(),
+        "train_samples_per_s": batch / (train_ms * 1e-3),
+        "batch": batch,
+        "num_scenes": len(scenes),
+        "torch_threads": torch.get_num_threads(),
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + f", {torch.get_num_threads()} threads",
+        "model": predictor.name,
+    }
+
+
+def default_bench_scenes(root: Path) -> list[Scene]:
+    from pih.evaluate import load_scenes
+
+    return load_scenes(root, progress=False).scenes

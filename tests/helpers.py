@@ -1,0 +1,50 @@
+"""Small hand-built scenes for tests: a straight two-lane road and a focal vehicle on it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pih.scene import AgentTracks, LaneGraph, MapAreas, Scene
+
+
+def straight_lanes(length_m: float = 100.0, pieces: int = 4, width_m: float = 3.5) -> LaneGraph:
+    """Two parallel eastbound lanes (y = 0 and y = width) cut into ``pieces`` segments each."""
+    ids, lefts, rights, succ, pred, ln, rn = [], [], [], [], [], [], []
+    seg = length_m / pieces
+    for lane in range(2):
+        y = lane * width_m
+        for k in range(pieces):
+            lid = 100 * (lane + 1) + k
+            x0, x1 = -20.0 + k * seg, -20.0 + (k + 1) * seg
+            xs = np.linspace(x0, x1, 6)
+            lefts.append(np.stack([xs, np.full(6, y + width_m / 2)], -1))
+            rights.append(np.stack([xs, np.full(6, y - width_m / 2)], -1))
+            ids.append(lid)
+            succ.append([lid + 1] if k < pieces - 1 else [])
+            pred.append([lid - 1] if k > 0 else [])
+            ln.append(200 + k if lane == 0 else None)
+            rn.append(100 + k if lane == 1 else None)
+    return LaneGraph.build(ids, lefts, rights, [False] * len(ids), ["VEHICLE"] * len(ids), succ, pred, ln, rn)
+
+
+def straight_scene(speed_mps: float = 10.0, steps: int = 50, observed: int = 20, neighbours: int = 2,
+                   lanes: LaneGraph | None = None) -> Scene:
+    """Focal vehicle at constant speed along y = 0 (current position x = 0), plus neighbours."""
+    t = np.arange(steps) - (observed - 1)
+    a = 1 + neighbours
+    pos = np.zeros((a, steps, 2))
+    pos[0, :, 0] = speed_mps * t * 0.1
+    for i in range(1, a):
+        pos[i, :, 0] = 15.0 * i + 8.0 * t * 0.1
+        pos[i, :, 1] = 3.5 * (i % 2)
+    vel = np.zeros((a, steps, 2))
+    vel[0, :, 0] = speed_mps
+    vel[1:, :, 0] = 8.0
+    agents = AgentTracks(
+        track_id=np.array([f"a{i}" for i in range(a)]), object_type=np.array(["vehicle"] * a),
+        object_category=np.array([3] + [2] * (a - 1)), position_m=pos, heading_rad=np.zeros((a, steps)),
+        velocity_mps=vel, valid=np.ones((a, steps), dtype=bool), size_m=np.tile([4.5, 2.0], (a, 1)),
+    )
+    return Scene(scenario_id="straight", city="test", timestamps_ns=np.arange(steps, dtype=np.int64) * 100_000_000,
+                 num_observed=observed, focal_index=0, agents=agents, lanes=lanes or straight_lanes(),
+                 areas=MapAreas.build())

@@ -1,0 +1,109 @@
+"""Features: agent frame, masks, neighbours and road selection, ground-truth paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pih.features import (AGENT_INDEX, ROAD_INDEX, FeatureConfig, collate, gt_path, lane_turn_direction,
+                          scene_features)
+from pih.scene import transform_scene, without_lanes
+from tests.helpers import straight_scene
+
+
+def test_agent_frame_and_shapes():
+    s = straight_scene(speed_mps=10.0)
+    f = scene_features(s)
+    cfg = FeatureConfig()
+    assert f.x_tar.shape == (cfg.obs_steps, 14) and f.x_obs.shape == (32, cfg.obs_steps, 14)
+    assert f.x_road.shape == (128, 10, 11)
+    # The current position is the origin, heading +x; history lies behind along -x.
+    np.testing.assert_allclose(f.x_tar[-1, [AGENT_INDEX["x"], AGENT_INDEX["y"]]], [0, 0], atol=1e-6)
+    np.testing.assert_allclose(f.x_tar[0, AGENT_INDEX["x"]], -19.0, atol=1e-5)  # 19 steps of 1 m
+    np.testing.assert_allclose(f.x_tar[:, AGENT_INDEX["vx"]], 10.0, atol=1e-5)
+    # Future 3 s at 10 m/s ends 30 m ahead.
+    np.testing.assert_allclose(f.future_xy[-1], [30.0, 0.0], atol=1e-5)
+
+
+def test_invariance_to_world_rotation_and_translation():
+    s = straight_scene()
+    a = scene_features(s)
+    b = scene_features(transform_scene(s, 1.1, (300.0, -120.0)))
+    for name in ("x_tar", "x_obs", "future_xy", "gt_path", "road_paths"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-3, err_msg=name)
+    np.testing.assert_allclose(a.x_road[a.x_road_valid], b.x_road[b.x_road_valid], atol=1e-3)
+
+
+def test_neighbour_padding_and_order():
+    s = straight_scene(neighbours=3)
+    f = scene_features(s)
+    assert f.x_obs_valid.any(-1).sum() == 3 and not f.x_obs_valid[3:].any()
+    assert (f.x_obs[3:] == 0).all()
+    d = np.linalg.norm(f.x_obs[:3, -1, :2], axis=-1)
+    assert np.all(np.diff(d) >= 0)  # nearest first
+    assert list(f.obs_agent_index[:4]) == [1, 2, 3, -1]
+
+
+def test_history_before_the_scene_start_is_masked():
+    s = straight_scene(observed=5, steps=40)
+    f = scene_features(s)
+    assert f.x_tar_valid.sum() == 5 and not f.x_tar_valid[:-5].any()
+    assert (f.x_tar[:-5] == 0).all()
+
+
+def test_road_segments_are_split_and_selected_within_range():
+    s = straight_scene()
+    f = scene_features(s, FeatureConfig(road_radius_m=12.0))
+    used = f.x_road_valid.any(-1)
+    pts = f.x_road[used][..., [ROAD_INDEX["x"], ROAD_INDEX["y"]]]
+    assert np.linalg.norm(pts, axis=-1).min(-1).max() <= 12.0
+    # 25 m lanes are split into two pieces of 12.5 m; each piece is resampled to D points.
+    seg = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=-1)
+    np.testing.assert_allclose(seg, 12.5, atol=1e-6)
+    assert (f.x_road[used][..., ROAD_INDEX["turn_straight"]] == 1).all()
+
+
+def test_no_lanes_gives_empty_road_and_a_fallback_path():
+    s = straight_scene()
+    bare = without_lanes(s, s.lanes.lane_id)
+    f = scene_features(bare)
+    assert not f.x_road_valid.any()
+    assert f.road_fallback and f.road_paths_valid.sum() == 1
+    np.testing.assert_allclose(f.road_paths[0, :, 1], 0.0)
+
+
+def test_gt_path_moving_short_and_standing():
+    cfg = FeatureConfig()
+    fut = np.stack([np.arange(1, 31) * 1.0, np.zeros(30)], -1)  # 30 m straight
+    path, real, standing = gt_path(fut, np.ones(30, bool), cfg)
+    assert not standing and real.sum() == 15  # waypoints at 2..30 m are real
+    np.testing.assert_allclose(path[:, 0], np.arange(1, 31) * 2.0, atol=1e-9)  # extended straight
+    # Observation noise on a standing car must not make it "move".
+    rng = np.random.default_rng(0)
+    noisy = rng.normal(0, 0.1, (30, 2))
+    _, real, standing = gt_path(noisy, np.ones(30, bool), cfg)
+    assert standing and not real.any()
+
+
+def test_turn_direction_from_geometry():
+    t = np.linspace(0, np.pi / 2, 20)
+    left = np.stack([np.sin(t), 1 - np.cos(t)], -1) * 10
+    right = left * np.array([1, -1])
+    straight = np.stack([np.linspace(0, 10, 20), np.zeros(20)], -1)
+    assert list(lane_turn_direction(np.stack([left, straight, right]))) == [0, 1, 2]
+
+
+def test_collate_stacks_and_keeps_dtypes():
+    s = straight_scene()
+    b = collate([scene_features(s)] * 3)
+    assert b.batch_size == 3 and b.x_road.dtype.is_floating_point and b.x_road_valid.dtype == __import__("torch").bool
+    assert tuple(b.road_paths.shape) == (3, 16, 30, 2)
+
+
+def test_real_scene_features(real_scene):
+    f = scene_features(real_scene)
+    s = real_scene
+    present = int(s.agents.valid[:, s.current_step].sum()) - 1
+    assert f.has_future and f.x_obs_valid.any(-1).sum() == min(32, present)
+    assert f.x_road_valid.any(-1).sum() > 20
+    assert f.road_paths_valid.sum() >= 1

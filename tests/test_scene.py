@@ -1,0 +1,103 @@
+"""Scene model: validation on construction, pure map editing, the map-drop protocol."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pih.errors import SceneError
+from pih.scene import (LaneGraph, drop_map, lanes_near_points, map_drop_lane_ids, transform_scene,
+                       without_lanes)
+from tests.helpers import straight_lanes, straight_scene
+
+
+def test_nan_position_of_a_valid_step_is_rejected():
+    s = straight_scene()
+    pos = s.agents.position_m.copy()
+    pos[1, 3, 0] = np.nan
+    with pytest.raises(SceneError, match="position_m is not finite for track a1 at timestep 3"):
+        dataclasses.replace(s.agents, position_m=pos)
+
+
+def test_nan_in_an_invalid_step_is_allowed():
+    s = straight_scene()
+    pos, valid = s.agents.position_m.copy(), s.agents.valid.copy()
+    pos[1, 3] = np.nan
+    valid[1, 3] = False
+    dataclasses.replace(s.agents, position_m=pos, valid=valid)
+
+
+def test_focal_must_be_valid_at_current_step():
+    s = straight_scene()
+    valid = s.agents.valid.copy()
+    valid[0, s.current_step] = False
+    with pytest.raises(SceneError, match="not valid at the current step"):
+        s.replace(agents=dataclasses.replace(s.agents, valid=valid))
+
+
+def test_dangling_successor_is_rejected():
+    with pytest.raises(SceneError, match="successor ids \\[999\\]"):
+        LaneGraph.build([1], [np.array([[0, 1], [10, 1]])], [np.array([[0, -1], [10, -1]])], [False], ["VEHICLE"],
+                        [[999]], [[]], [None], [None])
+
+
+def test_without_lanes_removes_lanes_and_every_reference():
+    s = straight_scene()
+    out = without_lanes(s, [101, 200])
+    ids = set(out.lanes.lane_id.tolist())
+    assert 101 not in ids and 200 not in ids and len(ids) == s.lanes.num_lanes - 2
+    refs = set(out.lanes.successors[out.lanes.successors_valid].tolist())
+    refs |= set(out.lanes.predecessors[out.lanes.predecessors_valid].tolist())
+    refs |= set(out.lanes.left_neighbor_id.tolist()) | set(out.lanes.right_neighbor_id.tolist())
+    assert not refs & {101, 200}
+    # Lane 100's successor was 101: now it has none. The original is untouched.
+    row = out.lanes.index_by_id[100]
+    assert not out.lanes.successors_valid[row].any()
+    assert 101 in s.lanes.lane_id
+
+
+def test_lanes_near_points_measures_distance_to_segments_not_vertices():
+    lanes = straight_lanes()
+    # A point 2 m above lane y=0, midway between centreline vertices.
+    near = lanes_near_points(lanes, np.array([[3.0, 2.0]]), radius_m=2.1)
+    hit_ids = set(lanes.lane_id[near].tolist())
+    assert 100 in hit_ids and 200 in hit_ids  # lane 200 is at y=3.5: 1.5 m away
+    assert not lanes_near_points(lanes, np.array([[3.0, 10.0]]), radius_m=2.0).any()
+
+
+def test_map_drop_count_and_locality_and_determinism():
+    s = straight_scene()
+    n = s.lanes.num_lanes  # 8
+    # 10 % of 8 lanes -> round(0.8) = 1 lane, chosen among lanes near the future.
+    ids = map_drop_lane_ids(s, 0.10, seed=3)
+    assert len(ids) == 1
+    fut = s.agents.position_m[0, s.future_steps(30)]
+    near = set(s.lanes.lane_id[lanes_near_points(s.lanes, fut, 5.0)].tolist())
+    assert set(ids.tolist()) <= near
+    assert np.array_equal(ids, map_drop_lane_ids(s, 0.10, seed=3))
+    # A huge rate drops all near lanes (there are fewer than requested) and nothing else.
+    all_ids = map_drop_lane_ids(s, 1.0, seed=0)
+    assert set(all_ids.tolist()) == near and len(near) < n
+    assert drop_map(s, 0.0, 0) is s
+    with pytest.raises(SceneError, match="fraction"):
+        map_drop_lane_ids(s, 10.0, 0)
+
+
+def test_map_drop_seed_changes_the_choice():
+    s = straight_scene()
+    choices = {tuple(map_drop_lane_ids(s, 0.15, seed=k).tolist()) for k in range(12)}
+    assert len(choices) > 1
+
+
+def test_transform_scene_moves_everything_rigidly():
+    s = straight_scene()
+    t = transform_scene(s, np.pi / 2, (5.0, -2.0))
+    np.testing.assert_allclose(t.agents.position_m[0, s.current_step], [5.0, -2.0], atol=1e-9)
+    np.testing.assert_allclose(t.agents.heading_rad[0, 0], np.pi / 2, atol=1e-9)
+    np.testing.assert_allclose(t.agents.velocity_mps[0, 0], [0.0, 10.0], atol=1e-9)
+    # Distances between lane points are preserved.
+    d0 = np.linalg.norm(s.lanes.centerline_m[0, 0] - s.lanes.centerline_m[5, 3])
+    d1 = np.linalg.norm(t.lanes.centerline_m[0, 0] - t.lanes.centerline_m[5, 3])
+    assert d0 == pytest.approx(d1)

@@ -266,14 +266,15 @@ class _Road:
     bwd: list[list[int]]
 
 
-def _road_cuts(rng: np.random.Generator, length: int, must: tuple[int, ...] = ()) -> list[int]:
-    """Piece boundaries (reference indices, 1 m apart) of 25–60 m; ``must`` cuts are kept."""
+def _road_cuts(rng: np.random.Generator, length: int, must: tuple[int, ...] = (), max_piece: int = 57) -> list[int]:
+    """Piece boundaries (reference indices, 1 m apart) of 20–``max_piece`` m; ``must`` cuts are kept.
+    Curved roads use shorter pieces so that their outer lanes stay under 60 m."""
     cuts = sorted({0, length, *[m for m in must if 0 < m < length]})
     out = [0]
     for a, b in zip(cuts[:-1], cuts[1:]):
         pos = a
-        while b - pos > 60:
-            step = int(rng.integers(25, 61))
+        while b - pos > max_piece:
+            step = int(rng.integers(20, max_piece + 1))
             if b - (pos + step) < 12:
                 step = (b - pos) // 2
             pos += step
@@ -350,7 +351,8 @@ def _map_curved(mb: _MapBuilder, rng: np.random.Generator, min_lanes: int) -> No
         sign = -sign if rng.random() < 0.7 else sign
     pts, yaw = _integrate(np.array([0.0, 0.0]), 0.0, pieces)
     n_fwd, n_bwd = _lane_counts(rng, min_lanes)
-    road = _add_road(mb, pts, yaw, n_fwd, n_bwd, float(rng.uniform(*LANE_WIDTH_M)), _road_cuts(rng, len(pts) - 1))
+    road = _add_road(mb, pts, yaw, n_fwd, n_bwd, float(rng.uniform(*LANE_WIDTH_M)),
+                     _road_cuts(rng, len(pts) - 1, max_piece=44))
     _maybe_crosswalk(mb, rng, road)
 
 
@@ -1834,24 +1836,25 @@ def format_stats(stats: dict) -> str:
 
 # ---------------------------------------------------------------------------------- samples
 
-#: The bundled sample scenes: (behaviour, title, seed); each is ``generate_scene(seed, 0, behaviour=...)``.
+#: The bundled sample scenes: (behaviour, title, seed); each is ``generate_scene(seed, 0, behaviour=...)``
+#: (the index adds the map kind to the title; the description says how the behaviour comes about).
 SAMPLE_SCENES: list[tuple[str, str, int]] = [
-    ("lane_keep", "Lane keeping behind a braking leader", 101),
-    ("left_turn", "Left turn at a four-way intersection", 102),
-    ("left_turn", "Left turn at a T junction", 112),
-    ("right_turn", "Right turn at an intersection", 103),
-    ("right_turn", "Right turn onto a side road", 113),
-    ("lane_change", "Lane change on a multi-lane road", 104),
-    ("lane_change", "Lane change past a slower vehicle", 114),
-    ("stop", "Stop at a red light or behind a stopping vehicle", 105),
-    ("stop", "Stop and wait", 115),
+    ("lane_keep", "Lane keeping", 101),
+    ("left_turn", "Left turn", 102),
+    ("left_turn", "Left turn", 204),
+    ("right_turn", "Right turn", 103),
+    ("right_turn", "Right turn", 113),
+    ("lane_change", "Lane change", 104),
+    ("lane_change", "Lane change", 114),
+    ("stop", "Stop", 207),
+    ("stop", "Stop", 105),
     ("merge", "Merge from an on-ramp", 106),
     ("curved_road", "Following a curving road", 107),
-    ("u_turn", "U-turn with no lane for it", 108),
-    ("u_turn", "U-turn across the road", 118),
+    ("u_turn", "U-turn", 108),
+    ("u_turn", "U-turn", 118),
     ("no_successor", "Driving on past the end of the mapped road", 109),
     ("pull_off", "Pulling off into an unmapped driveway", 110),
-    ("pull_off", "Pulling off the road into a lot", 120),
+    ("pull_off", "Pulling off into an unmapped driveway", 120),
 ]
 
 
@@ -1866,8 +1869,9 @@ def write_sample_scenes(out: Path) -> Path:
     for behaviour, title, seed in SAMPLE_SCENES:
         scene = generate_scene(seed, 0, behaviour=behaviour)
         write_scenario(scene, out)
-        index.append({"scenario_id": scene.scenario_id, "behaviour": behaviour, "title": title,
-                      "description": scene.description})
+        kind = str(scene.extras["map_kind"]).replace("_", " ")
+        index.append({"scenario_id": scene.scenario_id, "behaviour": behaviour,
+                      "title": f"{title} ({kind} map)", "description": scene.description})
     with open(out / "index.json", "w") as f:
         json.dump(index, f, indent=2)
         f.write("\n")

@@ -229,6 +229,40 @@ def bench_cmd(
     print(json.dumps(res, indent=2))
 
 
+@app.command("view")
+def view_cmd(
+    scenes: Annotated[Optional[Path], typer.Option(help="Folder of scenario folders (default: bundled sample scenes).")] = None,
+    checkpoint: CheckpointOpt = None,
+    compare_checkpoint: Annotated[Optional[Path], typer.Option(
+        help="Model for the robustness compare mode (default: the bundled road-following-only variant).")] = None,
+    host: Annotated[str, typer.Option(help="Interface to bind; 127.0.0.1 keeps the app local.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port (a busy port moves to the next free one).")] = 8080,
+    record_dir: Annotated[Path, typer.Option(help="Where the Record button writes .rrd files.")] = Path("recordings"),
+    session_recording: Annotated[bool, typer.Option(
+        "--session-recording/--no-session-recording",
+        help="Log every prediction to a session .rrd in --record-dir (an `edit` timeline).")] = True,
+) -> None:
+    """Open the interactive debugger: browse scenes, inspect each PiH stage, break the map live."""
+    from viewer.app import serve
+
+    serve(scenes_dir=scenes or sample_scenes_dir(), checkpoint=checkpoint, compare_checkpoint=compare_checkpoint,
+          host=host, port=port, record_dir=record_dir, session_recording=session_recording)
+
+
+@app.command("record")
+def record_cmd(
+    scene_dirs: Annotated[list[Path], typer.Argument(help="Scenario folders (or folders holding them).")],
+    out: Annotated[Path, typer.Option(help="Output .rrd file.")],
+    checkpoint: CheckpointOpt = None,
+    drop_sweep: Annotated[bool, typer.Option("--drop-sweep", help="Also log each map-drop rate on a drop_rate timeline.")] = False,
+) -> None:
+    """Write a Rerun recording of every PiH stage for the given scenes."""
+    from pih.record import record_scenes
+
+    path = record_scenes(scene_dirs, out, checkpoint=checkpoint, drop_sweep=drop_sweep)
+    print(f"wrote {path}")
+
+
 def sample_scenes_dir() -> Path:
     """The bundled sample scenes: ./sample_scenes of a checkout (or $PIH_SAMPLE_SCENES)."""
     import os

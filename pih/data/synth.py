@@ -153,7 +153,7 @@ def _offset(pts: np.ndarray, yaw: np.ndarray, d) -> np.ndarray:
     return pts + d[..., None] * np.stack([-np.sin(yaw), np.cos(yaw)], -1)
 
 
-def _hermite(p0, yaw0, p1, yaw1, n: int = 64, scale: float = 1.0) -> np.ndarray:
+def _hermite(p0, yaw0, p1, yaw1, n: int = 64) -> np.ndarray:
     """[n, 2] cubic curve from p0 heading yaw0 to p1 heading yaw1, tangents sized for a near-circular arc."""
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     d = float(np.linalg.norm(p1 - p0))
@@ -163,7 +163,6 @@ def _hermite(p0, yaw0, p1, yaw1, n: int = 64, scale: float = 1.0) -> np.ndarray:
     else:
         radius = d / (2.0 * math.sin(min(theta, math.pi - 1e-3) / 2.0))
         ctrl = 4.0 / 3.0 * math.tan(theta / 4.0) * radius
-    ctrl *= scale
     c0 = p0 + ctrl * np.array([math.cos(yaw0), math.sin(yaw0)])
     c1 = p1 - ctrl * np.array([math.cos(yaw1), math.sin(yaw1)])
     u = np.linspace(0.0, 1.0, n)[:, None]
@@ -528,8 +527,8 @@ def _generate_map(rng: np.random.Generator, kind: str, min_lanes: int = 1) -> Ma
 def generate_map(rng: np.random.Generator, kind: str | None = None) -> MapData:
     """A procedural road map of ``kind`` (one of :data:`MAP_KINDS`; random if None).
 
-    Lanes are 25–60 m pieces linked by successors, with boundaries one lane width apart
-    (3.3–3.8 m), neighbour links between parallel same-direction lanes, both travel directions,
+    Lanes are 20–57 m pieces (shorter on curves, so that outer lanes stay under 60 m) linked
+    by successors, with boundaries one lane width apart (3.3–3.8 m), neighbour links between parallel same-direction lanes, both travel directions,
     1–3 lanes per direction, intersections with left/right/straight connector lanes
     (is_intersection), drivable-area polygons and a few crosswalks. The whole map is rotated
     by a random angle about the origin.

@@ -210,6 +210,23 @@ def eval_cmd(
         print(f"skipped {len(res['skipped'])} unreadable scenes", file=sys.stderr)
 
 
+@app.command("robustness")
+def robustness_cmd(
+    data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
+    out: Annotated[Path, typer.Option(help="Folder for robustness.json / .md / .png.")] = Path("reports/robustness"),
+    model: Annotated[Optional[list[str]], typer.Option(
+        help="Models to compare (repeatable): full, road_only (bundled), cv, cv-k6, or a checkpoint path.")] = None,
+    seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
+    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+) -> None:
+    """Map-drop sweep 0-10 %: table and plot of each metric's relative increase."""
+    from pih.robustness import run_robustness, sweep_table
+
+    res = run_robustness(data, model or ["full", "road_only"], out, seed=seed, limit=limit)
+    print(sweep_table(res["sweep"]))
+    print(f"wrote {out}/robustness.json, robustness.md, robustness.png")
+
+
 @app.command("bench")
 def bench_cmd(
     scenes: Annotated[Optional[Path], typer.Option(help="Scenes to run on (default: the bundled sample scenes).")] = None,

@@ -1,0 +1,86 @@
+"""`pih robustness`: the map-drop sweep (0-10 %) for several models, as JSON, a Markdown table
+and a PNG plot of each metric's relative increase over the intact map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pih.errors import PiHError
+from pih.evaluate import (ROBUSTNESS_RATES, load_scenes, model_name, relative_increase, resolve_model,
+                          robustness_sweep, write_json)
+from pih.predictor import Predictor
+
+METRICS = (("K6", "minADE"), ("K6", "minFDE"), ("K6", "MR"), ("K1", "minFDE"))
+
+
+def resolve_spec(spec: str) -> Predictor | str:
+    """A model spec: a baseline (cv, cv-k6), a bundled variant (full, road_only) or a checkpoint path."""
+    if spec in ("cv", "cv-k6"):
+        return spec
+    if spec in ("full", "road_only"):
+        return resolve_model(None, spec, None)
+    path = Path(spec)
+    if not path.exists():
+        raise PiHError(f"model {spec!r} is neither a baseline, a bundled variant nor a checkpoint file")
+    return resolve_model(path, None, None)
+
+
+def sweep_table(sweep: dict, rates=ROBUSTNESS_RATES) -> str:
+    """Markdown: each model's minADE/minFDE (K=6) per rate and the relative increase at the top rate."""
+    top = f"{rates[-1]:.2f}"
+    head = "| model | " + " | ".join(f"{r:.0%}" for r in rates) + f" | rel. increase at {float(top):.0%} |"
+    lines = []
+    for block, metric in METRICS:
+        rel = relative_increase(sweep, metric, block)
+        lines += [f"\n**{metric} (K={block[1:]})**\n", head, "|---" * (len(rates) + 2) + "|"]
+        for name, by_rate in sweep.items():
+            vals = " | ".join(f"{by_rate[f'{r:.2f}'][block][metric]:.3f}" for r in rates)
+            lines.append(f"| {name} | {vals} | {rel[name][top]:+.2f}x |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_sweep(sweep: dict, path: Path, rates=ROBUSTNESS_RATES, title: str = "") -> None:
+    """PNG: minADE and minFDE (K=6) against drop rate, and their relative increase."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    xs = [100 * r for r in rates]
+    for name, by_rate in sweep.items():
+        for ax, metric in zip(axes[:2], ("minADE", "minFDE")):
+            ax.plot(xs, [by_rate[f"{r:.2f}"]["K6"][metric] for r in rates], marker="o", label=name)
+        rel = relative_increase(sweep, "minFDE", "K6")[name]
+        axes[2].plot(xs, [rel[f"{r:.2f}"] for r in rates], marker="o", label=name)
+    for ax, lab in zip(axes, ("minADE (m, K=6)", "minFDE (m, K=6)", "minFDE relative increase")):
+        ax.set_xlabel("map drop rate (%)")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[2].axhline(0.3, color="grey", ls="--", lw=1, label="paper: PiH +0.3x")
+    axes[0].legend()
+    axes[2].legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_robustness(data: Path, specs: list[str], out_dir: Path, seed: int = 0, limit: int | None = None,
+                   progress: bool = True) -> dict:
+    """Sweep, then write robustness.json, robustness.md and robustness.png into ``out_dir``."""
+    models = [resolve_spec(s) for s in specs]
+    ss = load_scenes(data, limit, progress=progress)
+    sweep = robustness_sweep(ss.scenes, models, seed=seed, progress=progress)
+    result = {"data": str(data), "num_scenes": len(ss.scenes), "seed": seed, "rates": list(ROBUSTNESS_RATES),
+              "models": [model_name(m) for m in models], "sweep": sweep, "skipped": ss.skipped}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(result, out_dir / "robustness.json")
+    md = (f"# Map-drop robustness\n\nData: `{data}` ({len(ss.scenes)} scenes), map-drop seed {seed}, "
+          f"rates {', '.join(f'{r:.0%}' for r in ROBUSTNESS_RATES)} (DESIGN.md protocol).\n" + sweep_table(sweep)
+          + "\n![robustness](robustness.png)\n")
+    (out_dir / "robustness.md").write_text(md)
+    plot_sweep(sweep, out_dir / "robustness.png", title=f"{data} ({len(ss.scenes)} scenes)")
+    return result

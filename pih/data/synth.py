@@ -1053,6 +1053,10 @@ def _plan_focal(rng: np.random.Generator, info: _MapInfo, behaviour: str) -> _Pl
         lo, hi = EVENT_STEP_RANGE[behaviour] if cause != "yield" else (50, 58)
         plan.trigger_step = plan.window_start + int(rng.integers(lo, hi + 1))
         focal.s_init = max(0.0, s_event - 0.92 * v_f * plan.trigger_step * DT_S)
+    elif behaviour == "lane_keep":
+        # Nothing to time: any window of the lane-following run will do.
+        plan.window_start = int(rng.integers(0, WINDOW_SLACK + 1))
+        focal.s_init = max(0.0, s_event - 0.92 * v_f * (plan.window_start + NUM_OBSERVED) * DT_S)
     return plan
 
 
@@ -1259,8 +1263,9 @@ def _prepare_paths(info: _MapInfo, raws: list[_Raw], offsets: np.ndarray, a_lat:
     s_grid = np.arange(n_pts) * ds
     env = np.minimum.accumulate((vc2 + 2 * b_comf[:, None] * s_grid)[:, ::-1], axis=1)[:, ::-1]
     v_cap = np.sqrt(np.maximum(env - 2 * b_comf[:, None] * s_grid, 0.0))
-    M = np.full((b, info.lanes.num_lanes), np.nan)
-    cover = np.zeros((b, info.lanes.num_lanes))  # within-lane arc length where the path joins the lane
+    # One extra all-NaN column, read for "no lane" (index -1).
+    M = np.full((b, info.lanes.num_lanes + 1), np.nan)
+    cover = np.zeros((b, info.lanes.num_lanes + 1))  # within-lane arc length where the path joins the lane
     for i in range(b):
         on = lane_at[i] >= 0
         if not on.any():
@@ -1324,7 +1329,7 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
     w_prev = np.zeros(a)
     released = np.zeros((a, k_max), dtype=bool)
     waited = np.zeros((a, k_max))
-    not_self = ~np.eye(a, dtype=bool)
+    is_self = np.eye(a, dtype=bool)
     win = np.arange(-1, 5)[None, :]
     has_stops = bool((stop_s < 1e8).any())
     out_x, out_y = np.empty((SIM_STEPS, a)), np.empty((SIM_STEPS, a))
@@ -1356,9 +1361,8 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
         out_x[t], out_y[t], out_yaw[t], out_v[t], out_s[t], out_lane[t] = x, y, yaw, v, s, lane_cur
         # Leader on the same lanes: centre gap g[i, j] along agent i's path to agent j.
         slane_cur = slane_flat[kf]
-        g = M[:, lane_cur] + (slane_cur - s[:, None])
-        ok = (g > 0.1) & (lane_cur >= 0) & not_self & (slane_cur >= cover[:, lane_cur])
-        g = np.where(ok, g, np.inf)
+        g = M[:, lane_cur] + (slane_cur - s[:, None])  # lane -1 reads M's all-NaN last column
+        g[~((g > 0.1) & (slane_cur >= cover[:, lane_cur])) | is_self] = np.inf
         j = g.argmin(1)
         g_v = g[ar, j] - half - half[j]
         dv = v - v[j]
@@ -1370,9 +1374,12 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
                 if switching.any():
                     released |= switching & (g_s < (v * v / 8.0)[:, None])
             active = (stop_on <= t) & (stop_off > t) & ~released & (g_s > -2.0)
-            waited += active & (g_s < (gap0 + 3.0)[:, None]) & (v < 0.3)[:, None]
-            released |= waited >= stop_wait
-            g_stop = np.where(active & ~released, g_s, np.inf).min(1)
+            slow = v < 0.3
+            if slow.any():
+                waited += active & (g_s < (gap0 + 3.0)[:, None]) & slow[:, None]
+                released |= waited >= stop_wait
+                active &= ~released
+            g_stop = np.where(active, g_s, np.inf).min(1)
         else:
             g_stop = inf_row
         # IDM acceleration against the tighter of both constraints.
@@ -1432,6 +1439,8 @@ def _event_step(plan: _Plan, sim: _SimOut) -> int:
     """Sim step of the focal's key event: passing ``s_event`` or, for stops, coming to rest."""
     if plan.trigger_step is not None and plan.cause != "yield":
         return plan.trigger_step
+    if plan.behaviour == "lane_keep" and plan.window_start is not None:
+        return plan.window_start + NUM_OBSERVED
     if plan.behaviour == "stop":
         v = sim.speed[0]
         hits = np.flatnonzero((v < 0.5) & (np.maximum.accumulate(v) > 3.0))
@@ -1445,7 +1454,7 @@ def _event_step(plan: _Plan, sim: _SimOut) -> int:
 def _timing_shift(plan: _Plan, sim: _SimOut) -> float:
     """Metres to move the focal (and its leader and follower) along its route so that its event
     falls in the middle of the window range; 0 when the first run already times it well."""
-    if plan.trigger is not None:
+    if plan.trigger is not None or plan.window_start is not None:
         return 0.0
     lo, hi = EVENT_STEP_RANGE[plan.behaviour]
     mid = int((lo + hi) / 2 + WINDOW_SLACK / 2)
@@ -1849,7 +1858,7 @@ SAMPLE_SCENES: list[tuple[str, str, int]] = [
     ("right_turn", "Right turn", 103),
     ("right_turn", "Right turn", 113),
     ("lane_change", "Lane change", 104),
-    ("lane_change", "Lane change", 114),
+    ("lane_change", "Lane change", 300),
     ("stop", "Stop", 207),
     ("stop", "Stop", 105),
     ("merge", "Merge from an on-ramp", 106),

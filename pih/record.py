@@ -1,0 +1,659 @@
+"""Rerun recordings of PiH: every stage of a prediction, logged under one entity tree.
+
+Three writers share the same logging functions (:func:`log_prediction_stages` logs the stages
+of one prediction; :func:`log_map` / :func:`log_tracks` / :func:`log_boxes` the scene):
+
+* :func:`record_scenes` (``pih record``): one recording per run, one entity subtree per scene
+  (``scenes/<scenario_id>/...``) and one blueprint tab per scene. A ``frame`` timeline (10 Hz)
+  plays the whole scenario, the prediction appears at the current frame; with ``drop_sweep`` a
+  ``drop_rate`` timeline (sequence = rate in per cent) holds the prediction and metrics at every
+  rate of :data:`pih.evaluate.ROBUSTNESS_RATES`, with the dropped lanes drawn in red.
+* :class:`SceneRecorder` (the viewer's session recording): predictions on an ``edit`` timeline.
+* :func:`record_prediction_file` (the viewer's Record button): one prediction, like a scene of
+  ``pih record``.
+
+Entity tree of one scene (``R = scenes/<scenario_id>``)::
+
+    R/map/lanes              centrelines (label: lane id; intersections tinted)
+    R/map/lane_boundaries    left and right boundaries
+    R/map/drivable_areas     closed polygons
+    R/map/crosswalks         closed polygons
+    R/map/dropped_lanes      lanes the map-drop protocol removed (drop_rate timeline)
+    R/agents/<id>/history    observed track (focal: orange)
+    R/agents/<id>/future_gt  ground-truth future
+    R/agents/boxes           oriented boxes (frame timeline: one per frame)
+    R/pih/anchors/road_following, R/pih/anchors/free_move   anchor paths, coloured by probability
+    R/pih/lateral/paths      top-L̄ lateral paths (label: probability)
+    R/pih/lateral/probabilities   bar chart of the path probabilities
+    R/pih/longitudinal/goals goal points, coloured by p(P)·p(g|P) (heatmap)
+    R/pih/decoder/trajectories    all decoded trajectories, coloured by joint probability
+    R/pih/selector/clusters  the same trajectories coloured by selector cluster
+    R/pih/prediction         final K trajectories (label: rank and score)
+    R/pih/prediction/endpoints
+    R/metrics/K6/..., R/metrics/K1/..., R/metrics/lateral_DE/<s>m, R/metrics/displacement_m/...
+    R/timings_ms/<stage>
+    R/description            markdown text: scene, model, timings, metrics
+    R/compare/pih/..., R/compare/metrics/...  (SceneRecorder only: the second model)
+
+Coordinates are re-centred on the focal agent's position at the current step
+(:func:`scene_origin`, subtracted in float64 before the float32 cast): city coordinates are in
+the thousands of metres and float32 would lose centimetres there. The origin is written in the
+description panel.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import uuid
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from pih.display import DEFAULT_SIZE_M, AgentBoxes, map_geometry, scene_metrics, stage_geometry
+from pih.errors import DataFormatError, PiHError
+from pih.predictor import Prediction
+from pih.scene import Scene
+
+FRAME_TIMELINE = "frame"
+DROP_TIMELINE = "drop_rate"
+EDIT_TIMELINE = "edit"
+FPS = 10.0
+
+_FOCAL = (255, 140, 0)
+_TYPE_COLOURS: dict[str, tuple[int, int, int]] = {
+    "vehicle": (80, 150, 230), "bus": (40, 90, 200), "pedestrian": (230, 80, 180), "cyclist": (60, 190, 120),
+    "motorcyclist": (60, 160, 160), "riderless_bicycle": (120, 200, 120),
+}
+_OTHER = (150, 150, 150)
+_MODE_COLOURS = np.array([(228, 26, 28), (55, 126, 184), (77, 175, 74), (152, 78, 163), (255, 127, 0),
+                          (166, 86, 40), (247, 129, 191), (153, 153, 153)], dtype=np.uint8)
+
+#: Draw order (higher on top).
+_Z = {"area": 0.0, "crosswalk": 1.0, "boundary": 2.0, "lane": 3.0, "dropped": 4.0, "history": 10.0, "future": 11.0,
+      "box": 12.0, "anchor": 20.0, "decoded": 21.0, "cluster": 22.0, "path": 23.0, "goal": 24.0, "prediction": 30.0}
+
+
+def drop_rate_sequence(rate: float) -> int:
+    """Sequence value of a drop rate on the ``drop_rate`` timeline (per cent: 0.04 -> 4)."""
+    return int(round(rate * 100))
+
+
+def _rr():
+    import rerun as rr
+
+    return rr
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def scene_origin(scene: Scene) -> np.ndarray:
+    """[2] float64: the point subtracted from every logged coordinate (focal agent, current step)."""
+    return np.asarray(scene.agents.position_m[scene.focal_index, scene.current_step], dtype=np.float64).copy()
+
+
+def local_xy(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """World points [..., 2] to the recording's frame (float32, re-centred on ``origin``)."""
+    return (np.asarray(xy, dtype=np.float64)[..., :2] - origin).astype(np.float32)
+
+
+def scene_root(scenario_id: str) -> str:
+    return f"scenes/{_rr().escape_entity_path_part(str(scenario_id))}"
+
+
+def _colormap(values: np.ndarray, vmax: float | None = None) -> np.ndarray:
+    """[N] values -> [N, 4] uint8 viridis colours (0 .. vmax, default the max)."""
+    from matplotlib import colormaps
+
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(v) == 0:
+        return np.zeros((0, 4), np.uint8)
+    top = float(np.nanmax(v)) if vmax is None else vmax
+    t = np.clip(v / top, 0.0, 1.0) if top > 0 else np.zeros_like(v)
+    return (colormaps["viridis"](np.nan_to_num(t)) * 255).astype(np.uint8)
+
+
+def _with_alpha(rgba: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    out = rgba.copy()
+    out[:, 3] = (np.clip(alpha, 0.0, 1.0) * 255).astype(np.uint8)
+    return out
+
+
+def _closed(poly: np.ndarray) -> np.ndarray:
+    return np.concatenate([poly, poly[:1]]) if len(poly) > 2 else poly
+
+
+def _strips(lines: Iterable[np.ndarray], origin: np.ndarray) -> list[np.ndarray]:
+    return [local_xy(x, origin) for x in lines]
+
+
+def _one_line(msg: object) -> str:
+    return " ".join(str(msg).split())
+
+
+# ------------------------------------------------------------------------------------ scene logging
+
+
+def log_map(rec, root: str, scene: Scene, origin: np.ndarray, *, static: bool) -> None:
+    """``root/map/*``: lanes (centrelines), lane boundaries, drivable areas, crosswalks."""
+    rr = _rr()
+    g = map_geometry(scene)
+    lane_colours = np.where(g.is_intersection[:, None], np.array([[200, 170, 90]]), np.array([[120, 120, 120]]))
+    rec.log(f"{root}/map/lanes", rr.LineStrips2D(
+        _strips(g.centerline_m, origin), radii=0.12, colors=lane_colours.astype(np.uint8),
+        labels=[f"lane {int(i)}" for i in g.lane_id], show_labels=False, draw_order=_Z["lane"]), static=static)
+    rec.log(f"{root}/map/lane_boundaries", rr.LineStrips2D(
+        _strips(g.left_boundaries + g.right_boundaries, origin), radii=0.06, colors=(70, 70, 70),
+        draw_order=_Z["boundary"]), static=static)
+    rec.log(f"{root}/map/drivable_areas", rr.LineStrips2D(
+        _strips([_closed(p) for p in g.drivable_areas], origin), radii=0.08, colors=(60, 90, 60),
+        draw_order=_Z["area"]), static=static)
+    rec.log(f"{root}/map/crosswalks", rr.LineStrips2D(
+        _strips([_closed(p) for p in g.crosswalks], origin), radii=0.1, colors=(200, 200, 255),
+        draw_order=_Z["crosswalk"]), static=static)
+
+
+def log_dropped_lanes(rec, root: str, full: Scene, dropped: Scene, origin: np.ndarray) -> np.ndarray:
+    """``root/map/dropped_lanes``: lanes of ``full`` that ``dropped`` no longer has. Returns their ids."""
+    rr = _rr()
+    gone = ~np.isin(full.lanes.lane_id, dropped.lanes.lane_id)
+    rec.log(f"{root}/map/dropped_lanes", rr.LineStrips2D(
+        _strips(full.lanes.centerline_m[gone], origin), radii=0.5, colors=(230, 30, 30),
+        labels=[f"dropped lane {int(i)}" for i in full.lanes.lane_id[gone]], draw_order=_Z["dropped"]))
+    return full.lanes.lane_id[gone]
+
+
+def _agent_colour(obj_type: str, is_focal: bool) -> tuple[int, int, int]:
+    return _FOCAL if is_focal else _TYPE_COLOURS.get(obj_type, _OTHER)
+
+
+def log_tracks(rec, root: str, scene: Scene, origin: np.ndarray, *, static: bool, future_len: int = 60) -> set[str]:
+    """``root/agents/<id>/history`` (observed) and ``.../future_gt`` (ground truth). Returns the ids logged."""
+    rr = _rr()
+    ag = scene.agents
+    logged: set[str] = set()
+    obs = np.arange(scene.num_observed)
+    fut = scene.future_steps(future_len)
+    for a in range(ag.num_agents):
+        tid = str(ag.track_id[a])
+        focal = a == scene.focal_index
+        colour = _agent_colour(str(ag.object_type[a]), focal)
+        base = f"{root}/agents/{rr.escape_entity_path_part(tid)}"
+        for name, steps, radius in (("history", obs, 0.25 if focal else 0.12), ("future_gt", fut, 0.2 if focal else 0.08)):
+            v = ag.valid[a, steps]
+            if v.sum() < 2:
+                continue
+            rec.log(f"{base}/{name}", rr.LineStrips2D(
+                [local_xy(ag.position_m[a, steps][v], origin)], radii=radius,
+                colors=colour if name == "history" else tuple(int(c * 0.6) for c in colour),
+                labels=[f"{tid} {name}"], show_labels=False,
+                draw_order=_Z["history" if name == "history" else "future"]), static=static)
+            logged.add(tid)
+    return logged
+
+
+def _agent_boxes(scene: Scene, step: int) -> AgentBoxes:
+    """:func:`pih.display.agent_boxes`, which raises when every agent's size is known
+    (``size[unknown] = []`` cannot broadcast to [0, 2]); same result otherwise."""
+    ag = scene.agents
+    rows = np.flatnonzero(ag.valid[:, step])
+    size = ag.size_m[rows].astype(np.float64).copy()
+    unknown = ~np.isfinite(size).all(-1)
+    if unknown.any():
+        size[unknown] = np.array([DEFAULT_SIZE_M.get(str(x), (1.0, 1.0)) for x in ag.object_type[rows][unknown]])
+    return AgentBoxes(track_id=ag.track_id[rows], object_type=ag.object_type[rows], center_m=ag.position_m[rows, step],
+                      yaw_rad=ag.heading_rad[rows, step], size_m=size, is_focal=rows == scene.focal_index)
+
+
+def log_boxes(rec, root: str, scene: Scene, step: int, origin: np.ndarray) -> None:
+    """``root/agents/boxes``: oriented boxes of the agents valid at ``step`` (at the current time)."""
+    rr = _rr()
+    b = _agent_boxes(scene, step)
+    corners = local_xy(b.corners_m(), origin)
+    colours = np.array([_agent_colour(str(t), bool(f)) for t, f in zip(b.object_type, b.is_focal)], np.uint8).reshape(-1, 3)
+    rec.log(f"{root}/agents/boxes", rr.LineStrips2D(
+        [np.concatenate([c, c[:1]]) for c in corners], radii=0.1, colors=colours,
+        labels=[f"{t} {tid}" + (" (focal)" if f else "") for t, tid, f in zip(b.object_type, b.track_id, b.is_focal)],
+        show_labels=False, draw_order=_Z["box"]))
+
+
+# ------------------------------------------------------------------------------- prediction logging
+
+
+def _log_series_style(rec, entity: str, name: str, logged_styles: set[str] | None) -> None:
+    if logged_styles is not None and entity in logged_styles:
+        return
+    rr = _rr()
+    rec.log(entity, rr.SeriesLines(names=name), rr.SeriesPoints(names=name, marker_sizes=3.0), static=True)
+    if logged_styles is not None:
+        logged_styles.add(entity)
+
+
+def _scalar(rec, entity: str, value: float | None, name: str, styles: set[str] | None) -> None:
+    if value is None or not np.isfinite(value):
+        return
+    _log_series_style(rec, entity, name, styles)
+    rec.log(entity, _rr().Scalars(float(value)))
+
+
+def log_metrics(rec, base: str, prediction: Prediction, styles: set[str] | None = None,
+                series_prefix: str = "") -> dict | None:
+    """``base/metrics/...``: this scene's metrics (K6, K1, lateral DE) as scalars at the current time."""
+    m = scene_metrics(prediction)
+    if m is None:
+        return None
+    for block in (k for k in m if k.startswith("K")):
+        for name, value in m[block].items():
+            _scalar(rec, f"{base}/metrics/{block}/{name}", value, f"{series_prefix}{block} {name}", styles)
+    for s, (value, count) in m["lateral_DE"].items():
+        if count:
+            _scalar(rec, f"{base}/metrics/lateral_DE/{s}m", value, f"{series_prefix}lateral DE {s} m", styles)
+    return m
+
+
+def log_prediction_stages(rec, base: str, prediction: Prediction, origin: np.ndarray) -> None:
+    """Every stage of ``prediction`` under ``base/pih/...`` at the stream's current time.
+
+    The one function that draws a prediction: ``pih record``, the drop sweep, the viewer's
+    session recording (and its compare model) and the Record button all call it.
+    """
+    rr = _rr()
+    g = stage_geometry(prediction)
+    p = f"{base}/pih"
+
+    def lanes_label(row: np.ndarray) -> str:
+        return "lanes " + ",".join(str(int(x)) for x in row if x >= 0)
+
+    rec.log(f"{p}/anchors/road_following", rr.LineStrips2D(
+        _strips(g.road_anchors, origin), radii=0.15,
+        colors=_with_alpha(_colormap(g.road_anchor_prob), 0.35 + 0.65 * g.road_anchor_prob / max(float(g.road_anchor_prob.max(initial=0)), 1e-9)),
+        labels=[f"road anchor p={pr:.3f} {lanes_label(ln)}" for pr, ln in zip(g.road_anchor_prob, g.road_anchor_lanes)],
+        show_labels=False, draw_order=_Z["anchor"]))
+    rec.log(f"{p}/anchors/free_move", rr.LineStrips2D(
+        _strips(g.free_anchors, origin), radii=0.06,
+        colors=_with_alpha(_colormap(g.free_anchor_prob), 0.25 + 0.75 * g.free_anchor_prob / max(float(g.free_anchor_prob.max(initial=0)), 1e-9)),
+        labels=[f"free-move anchor {i} p={pr:.3f}" for i, pr in enumerate(g.free_anchor_prob)],
+        show_labels=False, draw_order=_Z["anchor"]))
+    rec.log(f"{p}/lateral/paths", rr.LineStrips2D(
+        _strips(g.paths, origin), radii=0.3, colors=_colormap(g.path_prob, 1.0),
+        labels=[f"P{i} {'road' if r else 'free'} p={pr:.2f}" for i, (pr, r) in enumerate(zip(g.path_prob, g.path_is_road))],
+        draw_order=_Z["path"]))
+    rec.log(f"{p}/lateral/probabilities", rr.BarChart(np.asarray(g.path_prob, dtype=np.float32)))
+    joint = (g.path_prob[:, None] * g.goal_prob).reshape(-1) if len(g.path_prob) else np.zeros(0)
+    rec.log(f"{p}/longitudinal/goals", rr.Points2D(
+        local_xy(g.goal_points.reshape(-1, 2), origin), radii=0.35, colors=_colormap(joint),
+        labels=[f"P{i} goal {j}: p(g|P)={gp:.3f} joint={gp * pp:.4f}"
+                for i, (pp, row) in enumerate(zip(g.path_prob, g.goal_prob)) for j, gp in enumerate(row)],
+        show_labels=False, draw_order=_Z["goal"]))
+    dp = np.asarray(g.decoded_prob, dtype=np.float64)
+    rel = dp / max(float(dp.max(initial=0)), 1e-12)
+    rec.log(f"{p}/decoder/trajectories", rr.LineStrips2D(
+        _strips(g.decoded, origin), radii=0.08, colors=_with_alpha(_colormap(dp), 0.3 + 0.7 * rel),
+        labels=[f"decoded {i} p={x:.4f} cluster {c}" for i, (x, c) in enumerate(zip(dp, g.decoded_cluster))],
+        show_labels=False, draw_order=_Z["decoded"]))
+    rec.log(f"{p}/selector/clusters", rr.LineStrips2D(
+        _strips(g.decoded, origin), radii=0.1, colors=_MODE_COLOURS[np.asarray(g.decoded_cluster) % len(_MODE_COLOURS)],
+        class_ids=np.asarray(g.decoded_cluster, dtype=np.uint16), labels=[f"cluster {c}" for c in g.decoded_cluster],
+        show_labels=False, draw_order=_Z["cluster"]))
+    traj = _strips(g.trajectories, origin)
+    mode_colours = _MODE_COLOURS[np.arange(len(traj)) % len(_MODE_COLOURS)]
+    labels = [f"#{k + 1} score {s:.3f}" for k, s in enumerate(g.scores)]
+    rec.log(f"{p}/prediction", rr.LineStrips2D(traj, radii=0.35, colors=mode_colours, labels=labels, draw_order=_Z["prediction"]))
+    rec.log(f"{p}/prediction/endpoints", rr.Points2D(
+        np.array([t[-1] for t in traj], np.float32).reshape(-1, 2), radii=0.6, colors=mode_colours, labels=labels,
+        show_labels=False, draw_order=_Z["prediction"]))
+
+
+def log_timings(rec, base: str, prediction: Prediction, styles: set[str] | None = None) -> None:
+    for stage, ms in prediction.timings_ms.items():
+        _scalar(rec, f"{base}/timings_ms/{stage}", ms, f"{stage} ms", styles)
+
+
+def log_displacement_over_frames(rec, base: str, prediction: Prediction, styles: set[str] | None = None) -> None:
+    """``base/metrics/displacement_m/{best,top1}`` on the frame timeline: error of the best (min FDE)
+    and of the top-scored trajectory at every future frame (frame = current step + 1 + j)."""
+    f = prediction.features
+    if not f.has_future:
+        return
+    o = prediction.output
+    traj = o.trajectories[0].numpy().astype(np.float64)  # [K, F, 2] agent frame (distances are frame-free)
+    valid = o.trajectory_valid[0].numpy().astype(bool)
+    if not valid.any():
+        return
+    gt, gv = f.future_xy.astype(np.float64), f.future_valid.astype(bool)
+    n = min(traj.shape[1], len(gt))
+    err = np.linalg.norm(traj[:, :n] - gt[None, :n], axis=-1)  # [K, n]
+    last = np.flatnonzero(gv[:n])
+    if len(last) == 0:
+        return
+    fde = np.where(valid, err[:, last[-1]], np.inf)
+    best = int(np.argmin(fde))
+    top = int(np.argmax(np.where(valid, o.scores[0].numpy(), -np.inf)))
+    rr = _rr()
+    cur = prediction.scene.current_step
+    for name, k in (("best", best), ("top1", top)):
+        entity = f"{base}/metrics/displacement_m/{name}"
+        _log_series_style(rec, entity, f"displacement {name} (m)", styles)
+        for j in np.flatnonzero(gv[:n]):
+            rec.set_time(FRAME_TIMELINE, sequence=int(cur + 1 + j))
+            rec.log(entity, rr.Scalars(float(err[k, j])))
+    rec.set_time(FRAME_TIMELINE, sequence=int(cur))
+
+
+# -------------------------------------------------------------------------------------- description
+
+
+def _fmt_metrics(m: dict | None) -> str:
+    if m is None:
+        return "no ground-truth future: no metrics"
+    rows = []
+    for block in (k for k in m if k.startswith("K")):
+        rows.append(f"| {block} | " + " | ".join(f"{m[block][x]:.3f}" for x in ("minADE", "minFDE", "MR", "brier_minFDE")) + " |")
+    lat = ", ".join(f"{s} m: {v:.3f}" for s, (v, c) in m["lateral_DE"].items() if c)
+    return ("| | minADE | minFDE | MR | brier-minFDE |\n|---|---|---|---|---|\n" + "\n".join(rows)
+            + f"\n\nlateral DE: {lat or 'n/a'}")
+
+
+def describe(prediction: Prediction, origin: np.ndarray, *, model: str = "", note: str = "",
+             metrics: dict | None = None, sweep: list[tuple[float, int, dict | None]] | None = None) -> str:
+    """Markdown text of a scene and its prediction for the TextDocumentView."""
+    s = prediction.scene
+    ag = s.agents
+    types, counts = np.unique(ag.object_type, return_counts=True)
+    behaviour = s.extras.get("behaviour", "")
+    lines = [
+        f"# {s.scenario_id}",
+        f"**city** {s.city}" + (f" · **behaviour** {behaviour}" if behaviour else ""),
+        "",
+        s.description or "_(no description)_",
+        "",
+        f"**agents** {ag.num_agents} (" + ", ".join(f"{c} {t}" for t, c in zip(types, counts)) + f"); focal track "
+        f"`{s.focal_track_id}` ({ag.object_type[s.focal_index]})",
+        f"**map** {s.lanes.num_lanes} lanes, {len(s.areas.drivable_area_id)} drivable areas, "
+        f"{len(s.areas.crosswalk_id)} crosswalks",
+        f"**time** {s.num_timesteps} steps at 10 Hz, {s.num_observed} observed (current frame {s.current_step})",
+        f"**model** {model or 'unknown'}",
+        "**timings** " + ", ".join(f"{k} {v:.1f} ms" for k, v in prediction.timings_ms.items()),
+        f"**frame** coordinates are world minus ({origin[0]:.3f}, {origin[1]:.3f}) m (focal agent at the current step)",
+    ]
+    if note:
+        lines += ["", "## Edits", note]
+    lines += ["", "## Metrics", _fmt_metrics(metrics if metrics is not None else scene_metrics(prediction))]
+    if sweep:
+        lines += ["", "## Map-drop sweep (drop_rate timeline, per cent)", "| rate | lanes dropped | K6 minFDE | K6 MR |",
+                  "|---|---|---|---|"]
+        for rate, n, m in sweep:
+            k6 = next((m[k] for k in m if k.startswith("K") and k != "K1"), None) if m else None
+            lines.append(f"| {rate:.0%} | {n} | " + (f"{k6['minFDE']:.3f} | {k6['MR']:.2f}" if k6 else "- | -") + " |")
+    return "\n".join(lines)
+
+
+def _log_text(rec, base: str, text: str, *, static: bool) -> None:
+    rr = _rr()
+    rec.log(f"{base}/description", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=static)
+
+
+# ---------------------------------------------------------------------------------------- blueprint
+
+
+def scene_tab(root: str, name: str, *, compare: bool = False, edits_log: bool = False):
+    """One tab: the 2-D map beside the metric plots, the path probabilities and the text panel."""
+    import rerun.blueprint as rrb
+
+    metric_contents = ["+ $origin/metrics/**"] + (["+ $origin/compare/metrics/**"] if compare else [])
+    side = [
+        rrb.TimeSeriesView(origin=root, contents=metric_contents, name="metrics"),
+        rrb.BarChartView(origin=f"{root}/pih/lateral/probabilities", name="lateral path probabilities"),
+        rrb.TextDocumentView(origin=f"{root}/description", name="scene"),
+    ]
+    if edits_log:
+        side.append(rrb.TextLogView(origin="edits", name="edits"))
+    return rrb.Horizontal(
+        rrb.Spatial2DView(origin=root, name="map", contents=["+ $origin/**", "- $origin/metrics/**",
+                                                              "- $origin/timings_ms/**", "- $origin/compare/metrics/**"]),
+        rrb.Vertical(*side, row_shares=[3, 2, 3] + ([2] if edits_log else [])),
+        column_shares=[3, 2], name=name)
+
+
+def make_blueprint(tabs: list[tuple[str, str]], *, timeline: str = FRAME_TIMELINE, compare: bool = False,
+                   edits_log: bool = False):
+    """Blueprint with one tab per (entity root, tab name); the time panel on ``timeline`` at 10 fps."""
+    import rerun.blueprint as rrb
+
+    views = [scene_tab(root, name, compare=compare, edits_log=edits_log) for root, name in tabs]
+    top = rrb.Tabs(*views) if len(views) != 1 else views[0]
+    return rrb.Blueprint(top, rrb.TimePanel(timeline=timeline, fps=FPS), collapse_panels=False)
+
+
+# ------------------------------------------------------------------------------------ pih record
+
+
+def _open(path: Path, app_id: str, blueprint=None):
+    rr = _rr()
+    rec = rr.RecordingStream(app_id, recording_id=str(uuid.uuid4()))
+    rec.set_log_time_enabled(False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec.save(path, default_blueprint=blueprint)
+    return rec
+
+
+def _record_scene(rec, root: str, prediction: Prediction, *, model: str = "", note: str = "",
+                  sweep: list[tuple[float, Prediction]] | None = None) -> None:
+    """One scene as ``pih record`` writes it: static map and tracks, boxes over the ``frame``
+    timeline, the prediction at the current frame and, given ``sweep`` [(rate, prediction)], the
+    ``drop_rate`` timeline. Rate 0 (the plain prediction) is logged on both timelines."""
+    scene = prediction.scene
+    origin = scene_origin(scene)
+    styles: set[str] = set()
+    rec.reset_time()
+    log_map(rec, root, scene, origin, static=True)
+    log_tracks(rec, root, scene, origin, static=True)
+    cur = scene.current_step
+    for t in range(scene.num_timesteps):
+        rec.reset_time()
+        rec.set_time(FRAME_TIMELINE, sequence=t)
+        if sweep and t == cur:
+            rec.set_time(DROP_TIMELINE, sequence=0)
+        log_boxes(rec, root, scene, t, origin)
+    rec.reset_time()
+    rec.set_time(FRAME_TIMELINE, sequence=cur)
+    if sweep:
+        rec.set_time(DROP_TIMELINE, sequence=0)
+        log_dropped_lanes(rec, root, scene, scene, origin)
+    log_prediction_stages(rec, root, prediction, origin)
+    metrics = log_metrics(rec, root, prediction, styles)
+    log_timings(rec, root, prediction, styles)
+    rec.reset_time()
+    rec.set_time(FRAME_TIMELINE, sequence=cur)
+    log_displacement_over_frames(rec, root, prediction, styles)
+    rows: list[tuple[float, int, dict | None]] = []
+    if sweep:
+        rows.append((0.0, 0, metrics))
+        for rate, p in sweep:
+            if drop_rate_sequence(rate) == 0:
+                continue
+            rec.reset_time()
+            rec.set_time(DROP_TIMELINE, sequence=drop_rate_sequence(rate))
+            gone = log_dropped_lanes(rec, root, scene, p.scene, origin)
+            log_prediction_stages(rec, root, p, origin)
+            rows.append((rate, len(gone), log_metrics(rec, root, p, styles)))
+            log_timings(rec, root, p, styles)
+    rec.reset_time()
+    _log_text(rec, root, describe(prediction, origin, model=model, note=note, metrics=metrics, sweep=rows or None),
+              static=True)
+
+
+def _expand(scene_dirs: Iterable[Path | str], warn: Callable[[str], None]) -> list[Path]:
+    from pih.data.av2 import find_scenario_dirs
+
+    out: list[Path] = []
+    for d in scene_dirs:
+        try:
+            found = find_scenario_dirs(d)
+        except PiHError as e:
+            warn(f"pih: warning: skipped {d}: {_one_line(e)}")
+            continue
+        if not found:
+            # A folder with no scenario inside: let read_scenario say what is missing.
+            found = [Path(d)]
+        out.extend(found)
+    return out
+
+
+def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint: Path | str | None = None,
+                  drop_sweep: bool = False, *, progress: bool = True, seed: int = 0) -> Path:
+    """Write one recording of every readable scene of ``scene_dirs`` to ``out`` (``pih record``).
+
+    Each entry is a scenario folder or a folder holding some. Unreadable scenes are reported on
+    stderr in one line and skipped; if none is readable a :class:`PiHError` is raised and no file
+    is left behind. With ``drop_sweep`` every rate of ROBUSTNESS_RATES is predicted (map-drop
+    protocol with ``seed``). The file is written next to ``out`` and renamed when complete.
+    """
+    from tqdm import tqdm
+
+    from pih.data.av2 import read_scenario
+    from pih.evaluate import ROBUSTNESS_RATES
+    from pih.predictor import Predictor
+    from pih.scene import drop_map
+
+    out = Path(out)
+    if out.suffix != ".rrd":
+        raise DataFormatError(out, "the output of pih record must end in .rrd")
+
+    def warn(msg: str) -> None:
+        tqdm.write(msg, file=sys.stderr)
+
+    dirs = _expand(scene_dirs, warn)
+    predictor = Predictor.from_checkpoint(checkpoint)  # a bad checkpoint is an error, not a bad scene
+    model = f"{predictor.name} ({checkpoint})" if checkpoint else f"{predictor.name} (bundled checkpoint)"
+    rec = None
+    tmp = out.with_name(out.name + ".partial")
+    tabs: list[tuple[str, str]] = []
+    used: set[str] = set()
+    try:
+        for d in tqdm(dirs, desc="record", unit="scene", disable=not progress, file=sys.stderr):
+            try:
+                scene = read_scenario(d)
+                prediction = predictor.predict(scene)
+                sweep = None
+                if drop_sweep:
+                    fl = predictor.feature_config.future_steps
+                    sweep = [(r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
+                             for r in ROBUSTNESS_RATES if drop_rate_sequence(r) != 0]
+            except PiHError as e:
+                warn(f"pih: warning: skipped {d}: {_one_line(e)}")
+                continue
+            key = str(scene.scenario_id)
+            n = 2
+            while key in used:
+                key, n = f"{scene.scenario_id}_{n}", n + 1
+            used.add(key)
+            root = scene_root(key)
+            if rec is None:
+                rec = _open(tmp, "pih")
+            _record_scene(rec, root, prediction, model=model, sweep=sweep)
+            tabs.append((root, key))
+        if rec is None:
+            raise DataFormatError(", ".join(str(d) for d in scene_dirs) or "(no scene folders)",
+                                  "no readable scene to record")
+        rec.send_blueprint(make_blueprint(tabs), make_active=True, make_default=True)
+        rec.disconnect()
+        rec = None
+        tmp.replace(out)
+    finally:
+        if rec is not None:
+            rec.disconnect()
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def record_prediction_file(prediction: Prediction, path: Path | str, edits_description: str, *,
+                           model: str = "") -> Path:
+    """A one-prediction recording of the current scene and its edits (the viewer's Record button).
+
+    Laid out like one scene of ``pih record``: the (edited) map static, boxes on the ``frame``
+    timeline, every stage at the current frame, ``edits_description`` in the text panel.
+    """
+    path = Path(path)
+    root = scene_root(prediction.scene.scenario_id)
+    rec = _open(path, "pih", make_blueprint([(root, str(prediction.scene.scenario_id))]))
+    try:
+        _record_scene(rec, root, prediction, model=model, note=edits_description)
+    finally:
+        rec.disconnect()
+    return path
+
+
+class SceneRecorder:
+    """A session recording of the viewer: each prediction at ``edit = edit_index``.
+
+    At every call the scene (map as it is after the edits, tracks, boxes at the current step),
+    every stage, the metrics and, if given, a second model's prediction under ``compare/`` are
+    logged under ``scenes/<scenario_id>/`` at that edit; ``label`` goes to the ``edits`` text
+    log. Thread-safe: a lock serialises calls, and time is set in the calling thread (rerun's
+    time is per thread). The file is complete after :meth:`close`.
+    """
+
+    def __init__(self, path: Path, app_id: str = "pih") -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._rec = _open(self.path, app_id)
+        self._tabs: list[tuple[str, str]] = []
+        self._agents: dict[str, set[str]] = {}
+        self._had_compare: dict[str, bool] = {}
+        self._styles: set[str] = set()
+        self._closed = False
+
+    def log_prediction(self, prediction: "Prediction", edit_index: int, label: str,
+                       compare: "Prediction | None" = None, *, model: str = "", compare_model: str = "") -> None:
+        rr = _rr()
+        scene = prediction.scene
+        root = scene_root(scene.scenario_id)
+        origin = scene_origin(scene)
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the session recording is closed")
+            rec = self._rec
+            rec.reset_time()
+            rec.set_time(EDIT_TIMELINE, sequence=int(edit_index))
+            if root not in {r for r, _ in self._tabs}:
+                self._tabs.append((root, str(scene.scenario_id)))
+                rec.send_blueprint(make_blueprint(self._tabs, timeline=EDIT_TIMELINE, compare=True, edits_log=True),
+                                   make_active=True, make_default=True)
+            rec.log("edits", rr.TextLog(f"[{edit_index}] {scene.scenario_id}: {label}", level=rr.TextLogLevel.INFO))
+            log_map(rec, root, scene, origin, static=False)
+            agents = log_tracks(rec, root, scene, origin, static=False)
+            for gone in sorted(self._agents.get(root, set()) - agents):
+                rec.log(f"{root}/agents/{rr.escape_entity_path_part(gone)}", rr.Clear(recursive=True))
+            self._agents[root] = agents
+            log_boxes(rec, root, scene, scene.current_step, origin)
+            log_prediction_stages(rec, root, prediction, origin)
+            metrics = log_metrics(rec, root, prediction, self._styles)
+            log_timings(rec, root, prediction, self._styles)
+            if compare is not None:
+                log_prediction_stages(rec, f"{root}/compare", compare, origin)
+                log_metrics(rec, f"{root}/compare", compare, self._styles, series_prefix="compare ")
+            elif self._had_compare.get(root):
+                rec.log(f"{root}/compare", rr.Clear(recursive=True))
+            self._had_compare[root] = compare is not None
+            note = f"edit {edit_index}: {label}"
+            if compare is not None:
+                note += f"\n\ncompare model: {compare_model or 'second model'} (under `compare/`)"
+            _log_text(rec, root, describe(prediction, origin, model=model, note=note, metrics=metrics), static=False)
+
+    def close(self) -> None:
+        """Flush and disconnect: the file is complete afterwards. Safe to call twice."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._rec.flush()
+            self._rec.disconnect()
+
+    def __enter__(self) -> "SceneRecorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

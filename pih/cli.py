@@ -177,8 +177,8 @@ def train_cmd(
 
     cfg = TrainConfig(variant=variant or "full", model=variant_config(variant or "full"), steps=steps,
                       batch_size=batch_size, lr=lr, seed=seed, val_every=val_every)
-    path = train(cfg, cache, out, val_cache, resume=resume, threads=threads)
-    print(f"wrote {path}")
+    result = train(cfg, cache, out, val_cache, resume=resume, threads=threads)
+    print(f"wrote {result.checkpoint}")
 
 
 @app.command("eval")
@@ -225,6 +225,17 @@ def robustness_cmd(
     res = run_robustness(data, model or ["full", "road_only"], out, seed=seed, limit=limit)
     print(sweep_table(res["sweep"]))
     print(f"wrote {out}/robustness.json, robustness.md, robustness.png")
+
+
+@app.command("report")
+def report_cmd(
+    config: Annotated[Path, typer.Option(help="Report config (TOML), e.g. configs/report_synthetic.toml.")],
+    out: Annotated[Path, typer.Option(help="Folder for report.md, figures and results.json.")],
+) -> None:
+    """Reproduce the paper's tables and robustness figure: data, training, scoring, one report."""
+    from pih.report import load_config, run_report
+
+    run_report(load_config(config), out)
 
 
 @app.command("bench")

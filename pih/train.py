@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -65,10 +66,19 @@ def _dist_env() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
 
 
+@dataclass
+class TrainResult:
+    """The weights-only checkpoint (None if the run stopped early), the step reached, the model."""
+
+    checkpoint: Path | None
+    step: int
+    model: PiH
+
+
 def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_path: Path | None = None,
           resume: bool = False, progress: bool = True, threads: int | None = None,
-          stop_at: int | None = None) -> Path:
-    """Train a model; returns the path of the final weights-only checkpoint ``out_dir/model.pt``.
+          stop_at: int | None = None) -> TrainResult:
+    """Train a model; the final weights-only checkpoint is ``out_dir/model.pt``.
 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
     ``stop_at`` ends this run early at that step (after saving last.pt), to be resumed later.
@@ -95,7 +105,10 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
         m = cfg.model.features.anchors.num_waypoints
         anchors = torch.zeros(cfg.model.num_free_move, m, 2)
         if rank == 0:
-            anchors = torch.from_numpy(fit_free_move_anchors(free_move_paths(cache), cfg.model.num_free_move, cfg.seed))
+            try:
+                anchors = torch.from_numpy(fit_free_move_anchors(free_move_paths(cache), cfg.model.num_free_move, cfg.seed))
+            except ValueError as e:
+                raise PiHError(f"{train_cache_path}: cannot fit free-move anchors: {e}") from None
         if distributed:
             anchors = anchors.to(device)
             dist.broadcast(anchors, src=0)
@@ -159,11 +172,12 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
         if step % cfg.checkpoint_every == 0 or step == end:
             save(last_path, with_state=True)
     bar.close()
-    if step == cfg.steps:
+    done = step == cfg.steps
+    if done:
         save(out_dir / "model.pt", with_state=False)
     if distributed:
         dist.barrier()
-    return out_dir / "model.pt"
+    return TrainResult(out_dir / "model.pt" if done else None, step, model)
 
 
 class _LossStep(torch.nn.Module):

@@ -1,0 +1,116 @@
+"""Training: data order, exact resume, distributed data parallel (2 CPU processes), checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pih.cache import build_cache, load_cache
+from pih.checkpoint import TrainConfig, load_model, read_checkpoint, variant_config
+from pih.data.av2 import write_scenario
+from pih.errors import CheckpointError, PiHError
+from pih.train import step_indices, train
+from tests.helpers import straight_scene
+
+# The tiny set has duplicate paths: K-means finds fewer distinct clusters than asked, by design here.
+pytestmark = pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    for i, v in enumerate((0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 4.0, 8.0)):
+        s = straight_scene(speed_mps=v).replace(scenario_id=f"s{i}")
+        write_scenario(s, root / "data")
+    build_cache(root / "data", root / "cache", workers=1, progress=False)
+    return root / "cache"
+
+
+def cfg(steps: int = 6, variant: str = "full") -> TrainConfig:
+    # 4 free-move anchors: the tiny set has only 7 moving paths to cluster.
+    model = dataclasses.replace(variant_config(variant), num_free_move=4)
+    return TrainConfig(variant=variant, model=model, steps=steps, batch_size=2, lr=1e-3, seed=0,
+                       val_every=3, val_scenes=4, checkpoint_every=2)
+
+
+def test_cache_contents(tiny_cache):
+    c = load_cache(tiny_cache)
+    assert c.num_scenes == 8 and c.arrays["x_road"].shape[0] == 8
+    assert c.arrays["standing"].sum() == 1  # the 0 m/s scene
+
+
+def test_step_indices_cover_each_epoch_once_and_split_ranks():
+    seen = np.concatenate([step_indices(10, s, 2, 2, r, seed=0) for s in range(2) for r in range(2)])
+    assert sorted(seen.tolist()) == sorted(set(seen.tolist())) and len(seen) == 8  # drop-last: 8 of 10
+    a = step_indices(10, 0, 2, 2, 0, seed=0)
+    b = step_indices(10, 0, 2, 2, 1, seed=0)
+    assert not set(a) & set(b)
+    assert not np.array_equal(step_indices(10, 2, 2, 2, 0, seed=0), step_indices(10, 2, 2, 2, 0, seed=1))
+
+
+def test_resume_continues_exactly(tiny_cache, tmp_path):
+    full = train(cfg(), tiny_cache, tmp_path / "a", val_cache_path=tiny_cache, progress=False, threads=1)
+    part = train(cfg(), tiny_cache, tmp_path / "b", val_cache_path=tiny_cache, progress=False, threads=1, stop_at=3)
+    assert part.checkpoint is None and part.step == 3
+    assert read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 3
+    resumed = train(cfg(), tiny_cache, tmp_path / "b", val_cache_path=tiny_cache, resume=True, progress=False, threads=1)
+    assert resumed.step == 6
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    ha = read_checkpoint(full.checkpoint)["history"]
+    hb = read_checkpoint(resumed.checkpoint)["history"]
+    assert [h["step"] for h in ha] == [3, 6] == [h["step"] for h in hb]
+    assert ha[-1]["val"] == hb[-1]["val"]
+
+
+def test_resume_refuses_another_config(tiny_cache, tmp_path):
+    train(cfg(), tiny_cache, tmp_path, progress=False, threads=1, stop_at=2)
+    with pytest.raises(PiHError, match="another config"):
+        train(cfg(steps=8), tiny_cache, tmp_path, resume=True, progress=False, threads=1)
+
+
+def test_checkpoint_holds_config_and_anchors(tiny_cache, tmp_path):
+    r = train(cfg(steps=2), tiny_cache, tmp_path, progress=False, threads=1)
+    model, tc, payload = load_model(r.checkpoint)
+    assert tc == cfg(steps=2) and "optimizer" not in payload
+    assert model.free_move_anchors.shape == (4, 30, 2) and torch.isfinite(model.free_move_anchors).all()
+    # Anchors are K-means centres of the moving GT paths: all lie on the straight line y = 0.
+    assert model.free_move_anchors[..., 1].abs().max() < 1e-3
+    assert "optimizer" in read_checkpoint(tmp_path / "last.pt")
+
+
+def test_bad_checkpoints(tmp_path):
+    with pytest.raises(CheckpointError, match="missing"):
+        load_model(tmp_path / "nope.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
+        load_model(tmp_path / "junk.pt")
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a PiH checkpoint"):
+        load_model(tmp_path / "other.pt")
+
+
+@pytest.mark.slow
+def test_distributed_two_processes_end_with_identical_weights(tiny_cache, tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun) if torchrun.exists() else sys.executable] + ([] if torchrun.exists() else ["-m", "torch.distributed.run"])
+    cmd += ["--nproc-per-node", "2", "--master-port", "29533", str(Path(__file__).with_name("ddp_worker.py")),
+            str(tiny_cache), str(tmp_path)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    a = torch.load(tmp_path / "rank0.pt")
+    b = torch.load(tmp_path / "rank1.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    init = load_model(tmp_path / "model.pt")[0].state_dict()
+    assert all(torch.equal(init[k], a[k]) for k in a)  # rank 0 saved what both ranks hold

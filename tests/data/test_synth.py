@@ -441,6 +441,8 @@ def _draw(scene: Scene, title: str, path: Path) -> None:
 
 def test_sample_scenes_draw_and_lane_followers_sit_on_lanes() -> None:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    for stale in ARTIFACTS.glob("*.png"):  # this test's own drawings from earlier runs
+        stale.unlink()
     index = json.loads((SAMPLES / "index.json").read_text())
     for entry in index:
         scene = read_scenario(SAMPLES / entry["scenario_id"])

@@ -133,6 +133,12 @@ def _one_line(msg: object) -> str:
     return " ".join(str(msg).split())
 
 
+def _skipped(path: Path | str, err: Exception) -> str:
+    """One stderr line for a scene that cannot be recorded (the path once, then the reason)."""
+    msg = _one_line(err)
+    return f"pih: warning: skipped {msg}" if msg.startswith(str(path)) else f"pih: warning: skipped {path}: {msg}"
+
+
 # ------------------------------------------------------------------------------------ scene logging
 
 
@@ -493,7 +499,7 @@ def _expand(scene_dirs: Iterable[Path | str], warn: Callable[[str], None]) -> li
         try:
             found = find_scenario_dirs(d)
         except PiHError as e:
-            warn(f"pih: warning: skipped {d}: {_one_line(e)}")
+            warn(_skipped(d, e))
             continue
         if not found:
             # A folder with no scenario inside: let read_scenario say what is missing.
@@ -543,7 +549,7 @@ def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint:
                     sweep = [(r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
                              for r in ROBUSTNESS_RATES if drop_rate_sequence(r) != 0]
             except PiHError as e:
-                warn(f"pih: warning: skipped {d}: {_one_line(e)}")
+                warn(_skipped(d, e))
                 continue
             key = str(scene.scenario_id)
             n = 2

@@ -381,8 +381,8 @@ def write_scenario(scene: Scene, out_root: Path | str) -> Path:
         meta[DESCRIPTION_KEY] = scene.description.encode()
     table = table.replace_schema_metadata(meta)
     pq.write_table(table, folder / f"scenario_{scene.scenario_id}.parquet")
-    with open(folder / f"log_map_archive_{scene.scenario_id}.json", "w") as f:
-        json.dump(map_to_json(scene.lanes, scene.areas), f)
+    # json.dumps (C encoder) then one write: json.dump streams through the slow Python encoder.
+    (folder / f"log_map_archive_{scene.scenario_id}.json").write_text(json.dumps(map_to_json(scene.lanes, scene.areas)))
     return folder
 
 

@@ -371,18 +371,18 @@ def describe(prediction: Prediction, origin: np.ndarray, *, model: str = "", not
     behaviour = s.extras.get("behaviour", "")
     lines = [
         f"# {s.scenario_id}",
-        f"**city** {s.city}" + (f" · **behaviour** {behaviour}" if behaviour else ""),
         "",
         s.description or "_(no description)_",
         "",
-        f"**agents** {ag.num_agents} (" + ", ".join(f"{c} {t}" for t, c in zip(types, counts)) + f"); focal track "
+        f"- **city** {s.city}" + (f" · **behaviour** {behaviour}" if behaviour else ""),
+        f"- **agents** {ag.num_agents} (" + ", ".join(f"{c} {t}" for t, c in zip(types, counts)) + f"); focal track "
         f"`{s.focal_track_id}` ({ag.object_type[s.focal_index]})",
-        f"**map** {s.lanes.num_lanes} lanes, {len(s.areas.drivable_area_id)} drivable areas, "
+        f"- **map** {s.lanes.num_lanes} lanes, {len(s.areas.drivable_area_id)} drivable areas, "
         f"{len(s.areas.crosswalk_id)} crosswalks",
-        f"**time** {s.num_timesteps} steps at 10 Hz, {s.num_observed} observed (current frame {s.current_step})",
-        f"**model** {model or 'unknown'}",
-        "**timings** " + ", ".join(f"{k} {v:.1f} ms" for k, v in prediction.timings_ms.items()),
-        f"**frame** coordinates are world minus ({origin[0]:.3f}, {origin[1]:.3f}) m (focal agent at the current step)",
+        f"- **time** {s.num_timesteps} steps at 10 Hz, {s.num_observed} observed (current frame {s.current_step})",
+        f"- **model** {model or 'unknown'}",
+        "- **timings** " + ", ".join(f"{k} {v:.1f} ms" for k, v in prediction.timings_ms.items()),
+        f"- **frame** coordinates are world minus ({origin[0]:.3f}, {origin[1]:.3f}) m (focal agent at the current step)",
     ]
     if note:
         lines += ["", "## Edits", note]

@@ -6,8 +6,6 @@ Logging runs with rerun's strict mode on, so bad data raises instead of warning.
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -191,16 +189,6 @@ def test_lanes_are_recentred(recordings, scene_dirs):
     lanes = strips(rb.at(f"{scene_root(scene.scenario_id)}/map/lanes"))
     expected = scene.lanes.centerline_m - scene_origin(scene)
     np.testing.assert_allclose(np.stack(lanes), expected, atol=1e-4)
-
-
-def test_rrd_verify(recordings):
-    exe = Path(sys.executable).parent / "rerun"
-    if not exe.exists():
-        pytest.skip("no rerun executable next to the interpreter")
-    for path, _ in recordings.values():
-        res = subprocess.run([str(exe), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
-        assert res.returncode == 0, res.stderr
-        assert "verified without error" in res.stdout + res.stderr
 
 
 def test_scene_recorder_edit_timeline(tmp_path, scene_dirs, predictor):

@@ -77,9 +77,10 @@ def agent_boxes(scene: Scene, step: int | None = None) -> AgentBoxes:
     t = scene.current_step if step is None else step
     ag = scene.agents
     rows = np.flatnonzero(ag.valid[:, t])
-    size = ag.size_m[rows].copy()
+    size = ag.size_m[rows].astype(np.float64).copy()
     unknown = ~np.isfinite(size).all(-1)
-    size[unknown] = [DEFAULT_SIZE_M[x] for x in ag.object_type[rows][unknown]]
+    if unknown.any():
+        size[unknown] = np.array([DEFAULT_SIZE_M[str(x)] for x in ag.object_type[rows][unknown]])
     return AgentBoxes(track_id=ag.track_id[rows], object_type=ag.object_type[rows], center_m=ag.position_m[rows, t],
                       yaw_rad=ag.heading_rad[rows, t], size_m=size, is_focal=rows == scene.focal_index)
 

@@ -51,7 +51,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from pih.display import DEFAULT_SIZE_M, AgentBoxes, map_geometry, scene_metrics, stage_geometry
+from pih.display import agent_boxes, map_geometry, scene_metrics, stage_geometry
 from pih.errors import DataFormatError, PiHError
 from pih.predictor import Prediction
 from pih.scene import Scene
@@ -200,23 +200,10 @@ def log_tracks(rec, root: str, scene: Scene, origin: np.ndarray, *, static: bool
     return logged
 
 
-def _agent_boxes(scene: Scene, step: int) -> AgentBoxes:
-    """:func:`pih.display.agent_boxes`, which raises when every agent's size is known
-    (``size[unknown] = []`` cannot broadcast to [0, 2]); same result otherwise."""
-    ag = scene.agents
-    rows = np.flatnonzero(ag.valid[:, step])
-    size = ag.size_m[rows].astype(np.float64).copy()
-    unknown = ~np.isfinite(size).all(-1)
-    if unknown.any():
-        size[unknown] = np.array([DEFAULT_SIZE_M.get(str(x), (1.0, 1.0)) for x in ag.object_type[rows][unknown]])
-    return AgentBoxes(track_id=ag.track_id[rows], object_type=ag.object_type[rows], center_m=ag.position_m[rows, step],
-                      yaw_rad=ag.heading_rad[rows, step], size_m=size, is_focal=rows == scene.focal_index)
-
-
 def log_boxes(rec, root: str, scene: Scene, step: int, origin: np.ndarray) -> None:
     """``root/agents/boxes``: oriented boxes of the agents valid at ``step`` (at the current time)."""
     rr = _rr()
-    b = _agent_boxes(scene, step)
+    b = agent_boxes(scene, step)
     corners = local_xy(b.corners_m(), origin)
     colours = np.array([_agent_colour(str(t), bool(f)) for t, f in zip(b.object_type, b.is_focal)], np.uint8).reshape(-1, 3)
     rec.log(f"{root}/agents/boxes", rr.LineStrips2D(

@@ -7,8 +7,8 @@ import pytest
 
 from pih.anchors import AnchorConfig, fit_free_move_anchors, road_following_candidates
 from pih.geometry import Frame2D
-from pih.scene import LaneGraph, without_lanes
-from tests.helpers import straight_lanes, straight_scene
+from pih.scene import LaneGraph
+from tests.helpers import straight_scene
 
 
 def fork_lanes() -> LaneGraph:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from pih.features import (AGENT_INDEX, ROAD_INDEX, FeatureConfig, collate, gt_path, lane_turn_direction,
                           scene_features)

@@ -1,0 +1,1136 @@
+"""`pih view`: the interactive PiH debugger (viser).
+
+The full model runs per scene on the server; each browser tab gets its own
+:class:`ClientSession` (scene, layers, map edits, selector sizes) built in
+``on_client_connect`` on ``client.gui`` / ``client.scene``. Shared things (the models, the
+prediction cache, the session recorder) are guarded by locks, because viser runs callbacks
+concurrently in a thread pool.
+
+Hot path of an edit (click on a lane, slider): featurise + network + selector of the edited
+scene (cached by inputs), then redraw only the layers whose inputs changed, inside
+``client.atomic()``, then flush; the time from the event to the flush is shown in the UI.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import queue
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from pih.errors import CheckpointError, PiHError
+from pih.predictor import Prediction, Predictor, SelectorSettings
+from pih.scene import Scene, map_drop_lane_ids, without_lanes
+from viewer import draw
+from viewer.catalog import SceneCatalog, one_line
+
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+#: (key, checkbox label, default on). Node names per layer are in ClientSession._layer_nodes.
+LAYERS: tuple[tuple[str, str, bool], ...] = (
+    ("lanes", "Lanes (dropped: dashed red)", True),
+    ("lane_ids", "Lane ids", True),
+    ("drivable", "Drivable area", True),
+    ("crosswalks", "Crosswalks", True),
+    ("agents", "Agents (focal: blue)", True),
+    ("history", "Observed history", True),
+    ("future_gt", "Ground-truth future (pink)", True),
+    ("road_anchors", "Road-following candidates", True),
+    ("free_anchors", "Free-move anchors", False),
+    ("paths", "Top-L̄ lateral paths (p)", True),
+    ("goals", "Goal heatmap p(g|P)·p(P)", True),
+    ("decoded", "All L̄·M̄ decoded (by cluster)", False),
+    ("final", "Final K trajectories + scores", True),
+)
+MAP_LAYERS = {"lanes", "lane_ids", "drivable", "crosswalks", "agents", "history", "future_gt"}
+STAGE_LAYERS = {"road_anchors", "free_anchors", "paths", "goals", "decoded", "final"}
+
+PREDICTION_CACHE = 128
+CAMERA_FOV_RAD = np.deg2rad(24.0)
+
+
+def _quiet(fn: Callable[[], Any]) -> Any:
+    """Run ``fn`` with viser's banner prints swallowed."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        return fn()
+
+
+def _record_module():
+    try:
+        from pih import record  # another engineer's module: SceneRecorder, record_prediction_file
+    except ImportError:
+        return None
+    return record
+
+
+# ------------------------------------------------------------------------------ session recording
+
+
+class SessionRecorder:
+    """Logs every prediction to ``record_dir/session_<ts>.rrd`` on an ``edit`` timeline.
+
+    One worker thread owns the pih.record.SceneRecorder (Rerun's time is per thread), so
+    logging never delays the UI; ``log`` only enqueues and takes the counter lock.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.error: str | None = None
+        self.count = 0
+        self.logged = 0
+        self._lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="pih-session-recorder", daemon=True)
+        self._thread.start()
+        self._ready.wait(30)
+
+    def _run(self) -> None:
+        rec = None
+        try:
+            mod = _record_module()
+            if mod is None:
+                raise PiHError("pih.record is not available")
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            rec = mod.SceneRecorder(self.path, app_id="pih")
+        except Exception as e:  # noqa: BLE001 - recording must never take the viewer down
+            self.error = one_line(e)
+        self._ready.set()
+        while True:
+            item = self._queue.get()
+            if item is None:
+                break
+            if rec is None:
+                continue
+            pred, index, label, compare = item
+            try:
+                rec.log_prediction(pred, index, label, compare)
+                self.logged += 1
+            except Exception as e:  # noqa: BLE001
+                self.error = one_line(e)
+        if rec is not None:
+            try:
+                rec.close()
+            except Exception as e:  # noqa: BLE001
+                self.error = one_line(e)
+
+    def log(self, pred: Prediction, label: str, compare: Prediction | None) -> int:
+        with self._lock:
+            index = self.count
+            self.count += 1
+        self._queue.put((pred, index, label, compare))
+        return index
+
+    def flush(self, timeout: float = 30.0) -> None:
+        """Wait until everything queued so far has been logged (tests)."""
+        t_end = time.monotonic() + timeout
+        while not self._queue.empty() and time.monotonic() < t_end:
+            time.sleep(0.02)
+
+    def close(self, timeout: float = 60.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout)
+
+
+# ------------------------------------------------------------------------------ the app
+
+
+class ViewerApp:
+    """The viewer server: scenes, models, and one ClientSession per browser tab.
+
+    ``start()`` binds the server (``port=0`` picks a free one; see ``port``), ``stop()`` shuts
+    it down. ``sessions`` maps client ids to sessions; ``wait_for_session`` helps tests.
+    """
+
+    def __init__(self, scenes_dir: Path | str, checkpoint: Path | str | None = None,
+                 compare_checkpoint: Path | str | None = None, host: str = "127.0.0.1", port: int = 8080,
+                 record_dir: Path | str = "recordings", session_recording: bool = True) -> None:
+        self.catalog = SceneCatalog(scenes_dir)
+        # Wrong-kind or corrupt checkpoints raise CheckpointError (one line) here, at start-up.
+        self.predictor = Predictor.from_checkpoint(checkpoint)
+        self.model_desc = f"{self.predictor.name} ({Path(checkpoint).name if checkpoint else 'bundled'})"
+        self.compare_predictor: Predictor | None = None
+        self.compare_note = ""
+        if compare_checkpoint is not None:
+            self.compare_predictor = Predictor.from_checkpoint(compare_checkpoint)
+        else:
+            try:
+                self.compare_predictor = Predictor.from_checkpoint(None, variant="road_only")
+            except CheckpointError as e:
+                if "missing" not in str(e):
+                    raise
+                self.compare_note = f"compare mode off: {e}"
+        self.host, self.port = host, port
+        self.record_dir = Path(record_dir)
+        self.session_recording = session_recording
+        self.future_steps = self.predictor.feature_config.future_steps
+        self.obs_steps = self.predictor.feature_config.obs_steps
+        self.model_lock = threading.Lock()
+        self._cache_lock = threading.Lock()
+        self._pred_cache: OrderedDict[tuple, Prediction] = OrderedDict()
+        self._drawings: OrderedDict[int, draw.SceneDrawing] = OrderedDict()
+        self.sessions: dict[int, ClientSession] = {}
+        self._sessions_lock = threading.Lock()
+        self._session_event = threading.Condition(self._sessions_lock)
+        self.server = None
+        self.recorder: SessionRecorder | None = None
+        self.recorder_note = ""
+        self.share_requests_refused = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> "ViewerApp":
+        import viser
+        from viser import _messages
+
+        if self.session_recording:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            self.recorder = SessionRecorder(self.record_dir / f"session_{stamp}.rrd")
+            if self.recorder.error:
+                self.recorder_note = f"session recording off: {self.recorder.error}"
+        server = _quiet(lambda: viser.ViserServer(host=self.host, port=self.port, label="PiH viewer", verbose=False))
+        self.server = server
+        self.port = server.get_port()
+        self._disable_sharing(server, _messages)
+        server.gui.configure_theme(show_share_button=False, control_width="large", show_logo=False,
+                                   brand_color=(22, 120, 72))
+        server.scene.set_up_direction("+z")
+        server.initial_camera.up = (0.0, 1.0, 0.0)
+        server.initial_camera.position = (0.0, 0.0, 200.0)
+        server.initial_camera.look_at = (0.0, 0.0, 0.0)
+        server.initial_camera.fov = float(CAMERA_FOV_RAD)
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        return self
+
+    def _disable_sharing(self, server, _messages) -> None:
+        """No public share tunnel: hide the button (theme) and refuse the request server-side."""
+        ws = server._websock_server
+
+        def refuse(client_id, msg) -> None:
+            self.share_requests_refused += 1
+
+        for cls in (_messages.ShareUrlRequest, _messages.ShareUrlDisconnect):
+            if cls in ws._incoming_handlers:
+                ws.unregister_handler(cls)
+            ws.register_handler(cls, refuse)
+
+        def no_share(*args, **kwargs):
+            self.share_requests_refused += 1
+            return None
+
+        server.request_share_url = no_share  # also covers direct calls from Python
+
+    def stop(self) -> None:
+        for s in list(self.sessions.values()):
+            s.closed = True
+        if self.server is not None:
+            _quiet(self.server.stop)
+            self.server = None
+        if self.recorder is not None:
+            self.recorder.close()
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}"
+
+    def banner(self) -> str:
+        cmp = f", compare {self.compare_predictor.name}" if self.compare_predictor else ""
+        broken = sum(1 for e in self.catalog.entries if e.error)
+        bad = f", {broken} unreadable" if broken else ""
+        rec = f", session recording {self.recorder.path}" if self.recorder and not self.recorder.error else ""
+        return (f"PiH viewer on {self.url} ({len(self.catalog)} scenes{bad}, model {self.model_desc}{cmp}{rec})")
+
+    def _on_connect(self, client) -> None:
+        try:
+            session = ClientSession(self, client)
+        except Exception as e:  # noqa: BLE001 - one broken tab must not break the server
+            client.gui.add_markdown(f"⚠ **viewer error:** {one_line(e)}")
+            raise
+        with self._session_event:
+            self.sessions[client.client_id] = session
+            self._session_event.notify_all()
+
+    def _on_disconnect(self, client) -> None:
+        with self._session_event:
+            s = self.sessions.pop(client.client_id, None)
+        if s is not None:
+            s.closed = True
+
+    def wait_for_session(self, timeout: float = 30.0, client_id: int | None = None) -> "ClientSession":
+        t_end = time.monotonic() + timeout
+        with self._session_event:
+            while True:
+                ready = [s for cid, s in self.sessions.items() if (client_id is None or cid == client_id) and s.ready]
+                if ready:
+                    return ready[-1]
+                left = t_end - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError("no viewer session connected")
+                self._session_event.wait(min(left, 0.1))
+
+    # ------------------------------------------------------------------ shared, locked
+
+    def drawing(self, index: int, scene: Scene) -> draw.SceneDrawing:
+        with self._cache_lock:
+            d = self._drawings.get(index)
+            if d is not None and d.scene is scene:
+                self._drawings.move_to_end(index)
+                return d
+        d = draw.SceneDrawing(scene, self.obs_steps, self.future_steps)
+        with self._cache_lock:
+            self._drawings[index] = d
+            while len(self._drawings) > 64:
+                self._drawings.popitem(last=False)
+        return d
+
+    def predict(self, predictor: Predictor, key: tuple, scene: Scene, sel: SelectorSettings) -> tuple[Prediction, bool]:
+        """(prediction, cache hit) of ``scene`` — cached on (model, scene, dropped set, sizes)."""
+        full_key = (id(predictor),) + key + (sel,)
+        with self._cache_lock:
+            p = self._pred_cache.get(full_key)
+            if p is not None:
+                self._pred_cache.move_to_end(full_key)
+                return p, True
+        with self.model_lock:
+            p = predictor.predict(scene, sel)
+        with self._cache_lock:
+            self._pred_cache[full_key] = p
+            while len(self._pred_cache) > PREDICTION_CACHE:
+                self._pred_cache.popitem(last=False)
+        return p, False
+
+
+# ------------------------------------------------------------------------------ one browser tab
+
+
+@dataclass
+class UpdateTiming:
+    """Server-side milliseconds of one update, from the UI event to the flush of the redraw."""
+
+    reason: str
+    total_ms: float
+    features_ms: float = 0.0
+    network_ms: float = 0.0
+    selector_ms: float = 0.0
+    metrics_ms: float = 0.0
+    drawing_ms: float = 0.0
+    cached: bool = False
+
+
+def multi_mode_key(metrics: dict) -> str:
+    """The "K<k>" block of a scene_metrics summary for the K the selector produced (K6 by default)."""
+    keys = [k for k in metrics if k.startswith("K") and k[1:].isdigit()]
+    multi = [k for k in keys if k != "K1"]
+    return multi[0] if multi else "K1"
+
+
+def _fmt(v: float | None, nd: int = 2) -> str:
+    return "–" if v is None else f"{v:.{nd}f}"
+
+
+class ClientSession:
+    """Everything one browser tab sees and edits. Methods are safe to call from any thread."""
+
+    def __init__(self, app: ViewerApp, client) -> None:
+        self.app = app
+        self.client = client
+        self.closed = False
+        self.ready = False
+        self.lock = threading.RLock()
+        self._gen = 0
+        self._drawn_gen = -1
+        self._tls = threading.local()
+        self._draw_lock = threading.Lock()
+        self._view: dict = {}
+        self.index: int | None = None
+        self.base: Scene | None = None
+        self.drawing: draw.SceneDrawing | None = None
+        self.manual_dropped: set[int] = set()
+        self.manual_restored: set[int] = set()
+        self.protocol_dropped: set[int] = set()
+        self.drop_rate_pct = 0
+        self.seed = 0
+        self.layers = {k: v for k, _, v in LAYERS}
+        self.sel = SelectorSettings(6, 8, 6)
+        self.compare = False
+        self.prediction: Prediction | None = None
+        self.compare_prediction: Prediction | None = None
+        self.metrics: dict | None = None
+        self.compare_metrics: dict | None = None
+        self.error: str | None = None
+        self.message = ""
+        self.nodes: dict[str, Any] = {}
+        self._layer_nodes: dict[str, list[str]] = {}
+        self._layer_keys: dict[str, Any] = {}
+        self.timings: list[UpdateTiming] = []
+        self.last_click: dict | None = None
+        self.robustness: dict | None = None
+        self.last_record: Path | None = None
+        self.updates = 0
+        self._build_gui()
+        self._bind_clicks()
+        first = app.catalog.first_readable()
+        self.ready = True
+        if first is None:
+            self._set_status("No readable scene in the folder: see the list above.")
+        else:
+            with self._suspended():
+                self.g_scene.value = app.catalog.entries[first].label
+            self.select(first, t0=time.perf_counter(), reason="open")
+
+    # ------------------------------------------------------------------ GUI
+
+    def _build_gui(self) -> None:
+        gui = self.client.gui
+        cat = self.app.catalog
+        self.g_status = gui.add_markdown("**PiH viewer** — loading…", order=0)
+        with gui.add_folder("Scene", order=1):
+            self.g_scene = gui.add_dropdown("Scene", cat.labels, initial_value=cat.labels[0])
+            self.g_prevnext = gui.add_button_group("Browse", ["◀ Previous", "Next ▶"])
+            self.g_desc = gui.add_markdown("")
+            self.g_open_path = gui.add_text("Open folder", "", hint="A scenario folder under the scenes folder "
+                                            "(relative or absolute); anything outside it is refused.")
+            self.g_open = gui.add_button("Open")
+        with gui.add_folder("Layers", order=2):
+            self.g_layers = {}
+            for key, label, default in LAYERS:
+                self.g_layers[key] = gui.add_checkbox(label, default)
+        with gui.add_folder("Model", order=3):
+            self.g_paths = gui.add_slider("L̄ paths", 1, 16, 1, self.sel.num_paths)
+            self.g_goals = gui.add_slider("M̄ goals / path", 1, 30, 1, self.sel.num_goals)
+            self.g_modes = gui.add_slider("K modes", 1, 12, 1, self.sel.num_modes)
+            cmp_name = self.app.compare_predictor.name if self.app.compare_predictor else "—"
+            self.g_compare = gui.add_checkbox(f"Compare with {cmp_name} (orange)", False,
+                                              disabled=self.app.compare_predictor is None,
+                                              hint=self.app.compare_note or "Full PiH is green, the compared model orange.")
+            self.g_model = gui.add_markdown(self._model_md())
+        with gui.add_folder("Map edits", order=4):
+            gui.add_markdown("Click a lane to drop it; click a dashed red lane to restore it.")
+            self.g_rate = gui.add_slider("Drop rate %", 0, 10, 1, 0, hint="Map-drop protocol: lanes within 5 m of "
+                                         "the ground-truth future, round(rate · lanes) of them.")
+            self.g_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
+            self.g_reset = gui.add_button("Reset map")
+            self.g_edits = gui.add_markdown("No lane dropped.")
+        with gui.add_folder("Metrics", order=5):
+            self.g_metrics = gui.add_markdown("")
+        with gui.add_folder("Timing", order=6):
+            self.g_timing = gui.add_markdown("")
+        with gui.add_folder("Robustness", order=7, expand_by_default=False):
+            self.g_robust_btn = gui.add_button("Compute minADE/minFDE vs drop rate")
+            self.g_robust_md = gui.add_markdown("This scene, both models, drop rates 0–10 % (current seed).")
+            self.g_robust_folder = gui.add_folder("Plot")
+            self.g_robust_plot = None
+        with gui.add_folder("Record", order=8, expand_by_default=False):
+            self.g_record = gui.add_button("Record scene + edits (.rrd)")
+            rec = self.app.recorder
+            note = (f"Session recording: `{rec.path}`" if rec and not rec.error else
+                    (self.app.recorder_note or "Session recording: off"))
+            self.g_record_md = gui.add_markdown(note)
+
+        self.g_scene.on_update(lambda e: self._on_scene_dropdown())
+        self.g_prevnext.on_click(lambda e: self._on_prevnext())
+        self.g_open.on_click(lambda e: self._on_open())
+        for key, h in self.g_layers.items():
+            h.on_update(lambda e, k=key: self.set_layer(k, bool(self.g_layers[k].value)))
+        for h in (self.g_paths, self.g_goals, self.g_modes):
+            h.on_update(lambda e: self._on_selector())
+        self.g_compare.on_update(lambda e: self.set_compare(bool(self.g_compare.value)))
+        self.g_rate.on_update(lambda e: self._on_rate())
+        self.g_seed.on_update(lambda e: self._on_rate())
+        self.g_reset.on_click(lambda e: self.reset())
+        self.g_robust_btn.on_click(lambda e: self.compute_robustness())
+        self.g_record.on_click(lambda e: self.record())
+
+    def _bind_clicks(self) -> None:
+        @self.client.scene.on_click()
+        def _(event) -> None:
+            self.on_scene_click(event.ray_origin, event.ray_direction)
+
+    def _model_md(self) -> str:
+        lines = [f"Model: **{self.app.model_desc}**"]
+        if self.app.compare_predictor:
+            lines.append(f"Compare: **{self.app.compare_predictor.name}**")
+        elif self.app.compare_note:
+            lines.append(self.app.compare_note)
+        return "  \n".join(lines)
+
+    @property
+    def _suspend(self) -> bool:
+        """True while this thread sets GUI values itself (their on_update echoes are ignored)."""
+        return getattr(self._tls, "suspend", 0) > 0
+
+    @contextlib.contextmanager
+    def _suspended(self):
+        self._tls.suspend = getattr(self._tls, "suspend", 0) + 1
+        try:
+            yield
+        finally:
+            self._tls.suspend -= 1
+
+    def _set_status(self, text: str) -> None:
+        self.g_status.content = text
+
+    # ------------------------------------------------------------------ UI callbacks
+
+    def _on_scene_dropdown(self) -> None:
+        if self._suspend:
+            return
+        t0 = time.perf_counter()
+        i = self.app.catalog.index_of_label(str(self.g_scene.value))
+        if i is None:
+            self._refuse(f"{self.g_scene.value!r} is not a listed scene")
+            return
+        self.select(i, t0=t0, reason="select scene")
+
+    def _on_prevnext(self) -> None:
+        t0 = time.perf_counter()
+        direction = -1 if str(self.g_prevnext.value).startswith("◀") else 1
+        self.step(direction, t0=t0)
+
+    def _on_open(self) -> None:
+        t0 = time.perf_counter()
+        self.open_path(str(self.g_open_path.value), t0=t0)
+
+    def _on_selector(self) -> None:
+        if self._suspend:
+            return
+        t0 = time.perf_counter()
+        self.set_selector(int(self.g_paths.value), int(self.g_goals.value), int(self.g_modes.value), t0=t0)
+
+    def _on_rate(self) -> None:
+        if self._suspend:
+            return
+        t0 = time.perf_counter()
+        try:
+            seed = int(self.g_seed.value)
+        except (TypeError, ValueError):
+            seed = 0
+        self.set_drop_rate(int(self.g_rate.value), seed, t0=t0)
+
+    def _refuse(self, msg: str) -> None:
+        self.message = f"⚠ {msg}"
+        self._set_status(self._status_md())
+
+    # ------------------------------------------------------------------ actions (public API, tests drive these too)
+    #
+    # Locking: ``self.lock`` guards the session state and is held only briefly (never while
+    # predicting); ``self._draw_lock`` serialises predict + redraw. An action mutates the
+    # state under ``self.lock``, releases it, then calls ``update`` (never with the lock held).
+
+    def select(self, index: int, t0: float | None = None, reason: str = "select scene") -> bool:
+        """Show scene ``index``; an unreadable one shows its error and the current scene stays."""
+        t0 = time.perf_counter() if t0 is None else t0
+        cat = self.app.catalog
+        try:
+            scene = cat.scene(index)
+        except PiHError as e:
+            with self.lock:
+                self._refresh_labels()
+                self._refuse(f"skipped unreadable scene: {e}")
+                self._show_index(self.index)
+            return False
+        drawing = self.app.drawing(index, scene)
+        with self.lock:
+            self.index = index
+            self.base = scene
+            self.drawing = drawing
+            self.manual_dropped.clear()
+            self.manual_restored.clear()
+            self.protocol_dropped = self._protocol_ids()
+            self.robustness = None
+            self.message = ""
+            self._show_index(index)
+            e = cat.entries[index]
+            desc = [f"**{e.title}**" if e.title else f"**{scene.scenario_id}**"]
+            if e.description or scene.description:
+                desc.append(e.description or scene.description)
+            desc.append(f"`{e.name}` · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
+                        f"city {scene.city or '–'}")
+            self.g_desc.content = "  \n".join(desc)
+            self.g_robust_md.content = "This scene, both models, drop rates 0–10 % (current seed)."
+            self._aim_camera()
+        self.update(t0, reason)
+        return True
+
+    def _show_index(self, index: int | None) -> None:
+        if index is None:
+            return
+        label = self.app.catalog.entries[index].label
+        if self.g_scene.value != label:
+            with self._suspended():
+                self.g_scene.value = label
+
+    def _refresh_labels(self) -> None:
+        labels = tuple(self.app.catalog.labels)
+        if tuple(self.g_scene.options) != labels:
+            with self._suspended():
+                self.g_scene.options = labels
+
+    def step(self, direction: int, t0: float | None = None) -> None:
+        """Previous (-1) / next (+1) readable scene; unreadable ones are skipped."""
+        cat = self.app.catalog
+        j = cat.step(self.index, direction) if self.index is not None else cat.first_readable()
+        with self.lock:
+            self._refresh_labels()
+        if j is not None:
+            self.select(j, t0=t0, reason="next scene" if direction > 0 else "previous scene")
+
+    def open_path(self, path: str, t0: float | None = None) -> bool:
+        """Open a scene folder named by a path from the UI (only folders under the scenes folder)."""
+        try:
+            i = self.app.catalog.resolve(path)
+        except PiHError as e:
+            with self.lock:
+                self._refuse(str(e))
+            return False
+        return self.select(i, t0=t0, reason=f"open {path}")
+
+    def set_layer(self, key: str, on: bool) -> None:
+        with self.lock:
+            if key not in self.layers or self.layers[key] == on:
+                return
+            self.layers[key] = on
+            if self.g_layers[key].value != on:
+                with self._suspended():
+                    self.g_layers[key].value = on
+        self.redraw()
+
+    def set_selector(self, num_paths: int, num_goals: int, num_modes: int, t0: float | None = None) -> None:
+        with self.lock:
+            sel = SelectorSettings(int(np.clip(num_paths, 1, 16)), int(np.clip(num_goals, 1, 30)),
+                                   int(np.clip(num_modes, 1, 12)))
+            if sel == self.sel:
+                return
+            self.sel = sel
+            with self._suspended():
+                self.g_paths.value, self.g_goals.value, self.g_modes.value = sel.num_paths, sel.num_goals, sel.num_modes
+        self.update(t0, f"L̄={sel.num_paths} M̄={sel.num_goals} K={sel.num_modes}")
+
+    def set_compare(self, on: bool, t0: float | None = None) -> None:
+        with self.lock:
+            on = bool(on) and self.app.compare_predictor is not None
+            if on == self.compare:
+                return
+            self.compare = on
+            if self.g_compare.value != on:
+                with self._suspended():
+                    self.g_compare.value = on
+        self.update(t0, "compare on" if on else "compare off")
+
+    @property
+    def dropped(self) -> frozenset[int]:
+        """The lanes removed from the predictor's scene: protocol drops (minus restored ones)
+        plus lanes dropped by clicking."""
+        with self.lock:
+            return frozenset((self.protocol_dropped - self.manual_restored) | self.manual_dropped)
+
+    def toggle_lane(self, lane_id: int, t0: float | None = None) -> bool:
+        """Drop ``lane_id`` (or restore it if dropped); returns True if it is dropped now."""
+        with self.lock:
+            if self.base is None:
+                return False
+            lane_id = int(lane_id)
+            if lane_id not in self.base.lanes.index_by_id:
+                self._refuse(f"lane {lane_id} is not in this scene")
+                return False
+            if lane_id in self.dropped:
+                if lane_id in self.manual_dropped:
+                    self.manual_dropped.discard(lane_id)
+                else:
+                    self.manual_restored.add(lane_id)
+                now = False
+            else:
+                if lane_id in self.manual_restored:
+                    self.manual_restored.discard(lane_id)
+                else:
+                    self.manual_dropped.add(lane_id)
+                now = True
+            self.message = f"Lane {lane_id} {'dropped' if now else 'restored'}."
+        self.update(t0, f"{'drop' if now else 'restore'} lane {lane_id}")
+        return now
+
+    def on_scene_click(self, ray_origin, ray_direction, t0: float | None = None) -> int | None:
+        """A click in the 3-D view: intersect the ray with the ground (z = 0), toggle the nearest lane."""
+        t0 = time.perf_counter() if t0 is None else t0
+        with self.lock:
+            if self.drawing is None or ray_origin is None or ray_direction is None:
+                return None
+            o = np.asarray(ray_origin, dtype=np.float64)
+            d = np.asarray(ray_direction, dtype=np.float64)
+            if abs(d[2]) < 1e-9 or -o[2] / d[2] <= 0:
+                return None
+            p = o + (-o[2] / d[2]) * d
+            lane = self.drawing.nearest_lane(p[:2])
+            self.last_click = {"xy": p[:2].tolist(), "lane": lane}
+            if lane is None:
+                self.message = f"No lane within 4 m of the click at ({p[0]:.1f}, {p[1]:.1f})."
+                self._set_status(self._status_md())
+                return None
+        self.toggle_lane(lane, t0=t0)
+        return lane
+
+    def set_drop_rate(self, rate_pct: int, seed: int, t0: float | None = None) -> None:
+        with self.lock:
+            rate_pct = int(np.clip(rate_pct, 0, 10))
+            seed = int(max(seed, 0))
+            if (rate_pct, seed) == (self.drop_rate_pct, self.seed):
+                return
+            self.drop_rate_pct, self.seed = rate_pct, seed
+            with self._suspended():
+                if self.g_rate.value != rate_pct:
+                    self.g_rate.value = rate_pct
+                if self.g_seed.value != seed:
+                    self.g_seed.value = seed
+            self.protocol_dropped = self._protocol_ids()
+            self.manual_restored &= self.protocol_dropped
+        self.update(t0, f"drop rate {rate_pct} % seed {seed}")
+
+    def _protocol_ids(self) -> set[int]:
+        if self.base is None or self.drop_rate_pct == 0:
+            return set()
+        ids = map_drop_lane_ids(self.base, self.drop_rate_pct / 100.0, self.seed, future_len=self.app.future_steps)
+        return {int(i) for i in ids}
+
+    def reset(self, t0: float | None = None) -> None:
+        with self.lock:
+            self.manual_dropped.clear()
+            self.manual_restored.clear()
+            self.drop_rate_pct = 0
+            with self._suspended():
+                self.g_rate.value = 0
+            self.protocol_dropped = set()
+            self.message = "Map reset."
+        self.update(t0, "reset map")
+
+    # ------------------------------------------------------------------ the update (predict + redraw)
+
+    def edited_scene(self) -> Scene | None:
+        with self.lock:
+            base, dropped = self.base, self.dropped
+        if base is None:
+            return None
+        return without_lanes(base, sorted(dropped)) if dropped else base
+
+    def _snapshot(self) -> dict:
+        return dict(index=self.index, base=self.base, drawing=self.drawing, dropped=self.dropped, sel=self.sel,
+                    compare=self.compare, layers=dict(self.layers))
+
+    def update(self, t0: float | None = None, reason: str = "") -> UpdateTiming | None:
+        """Re-predict (if inputs changed) and redraw. Bursts coalesce (slider drags): an update
+        that a newer one already covered returns None at once."""
+        t0 = time.perf_counter() if t0 is None else t0
+        with self.lock:
+            self._gen += 1
+            gen = self._gen
+        with self._draw_lock:
+            with self.lock:
+                if self._drawn_gen >= gen or self.closed:
+                    return None
+                self._drawn_gen = self._gen
+                view = self._snapshot()
+            return self._update_locked(view, t0, reason)
+
+    def redraw(self) -> None:
+        """Redraw with the current layer switches, without re-predicting."""
+        with self._draw_lock:
+            with self.lock:
+                if not self._view:
+                    return
+                self._view["layers"] = dict(self.layers)
+            with self.client.atomic():
+                self._draw_layers()
+            self.client.flush()
+
+    def _update_locked(self, view: dict, t0: float, reason: str) -> UpdateTiming | None:
+        from pih.display import scene_metrics, stage_geometry
+
+        app = self.app
+        tm = UpdateTiming(reason=reason, total_ms=0.0)
+        error = None
+        pred = cmp = None
+        base, dropped, sel = view["base"], view["dropped"], view["sel"]
+        if base is not None:
+            scene = without_lanes(base, sorted(dropped)) if dropped else base
+            key = (view["index"], dropped)
+            try:
+                pred, hit = app.predict(app.predictor, key, scene, sel)
+                tm.cached = hit
+                parts = [] if hit else [pred]
+                if view["compare"] and app.compare_predictor is not None:
+                    cmp, hit2 = app.predict(app.compare_predictor, key, scene, sel)
+                    tm.cached = tm.cached and hit2
+                    parts += [] if hit2 else [cmp]
+                for p in parts:
+                    tm.features_ms += p.timings_ms.get("features", 0.0)
+                    tm.network_ms += p.timings_ms.get("network", 0.0)
+                    tm.selector_ms += p.timings_ms.get("selector", 0.0)
+            except Exception as e:  # noqa: BLE001 - a bad scene must not take the app down
+                error = f"prediction failed: {one_line(e)}"
+                pred = cmp = None
+        t_m = time.perf_counter()
+        metrics = cmp_metrics = stages = cmp_stages = None
+        try:
+            metrics = scene_metrics(pred) if pred is not None else None
+            cmp_metrics = scene_metrics(cmp) if cmp is not None else None
+            stages = stage_geometry(pred) if pred is not None else None
+            cmp_stages = stage_geometry(cmp) if cmp is not None else None
+        except Exception as e:  # noqa: BLE001
+            error = f"drawing the prediction failed: {one_line(e)}"
+            metrics = cmp_metrics = stages = cmp_stages = None
+        tm.metrics_ms = (time.perf_counter() - t_m) * 1e3
+        view.update(prediction=pred, compare_prediction=cmp, stages=stages, cmp_stages=cmp_stages)
+        with self.lock:
+            self.prediction, self.compare_prediction = pred, cmp
+            self.metrics, self.compare_metrics = metrics, cmp_metrics
+            self.error = error
+            view["layers"] = dict(self.layers)
+            self._view = view
+            status, edits = self._status_md(), self._edits_md()
+        t_d = time.perf_counter()
+        with self.client.atomic():
+            try:
+                self._draw_layers()
+            except Exception as e:  # noqa: BLE001 - show it, keep the app alive
+                self.error = f"drawing failed: {one_line(e)}"
+                status = self._status_md()
+            self.g_metrics.content = self._metrics_md(pred, metrics, cmp_metrics)
+            self.g_edits.content = edits
+            self._set_status(status)
+        self.client.flush()
+        t_end = time.perf_counter()
+        tm.drawing_ms = (t_end - t_d) * 1e3
+        tm.total_ms = (t_end - t0) * 1e3
+        with self.lock:
+            self.timings.append(tm)
+            del self.timings[:-500]
+            self.updates += 1
+        self.g_timing.content = self._timing_md(tm)
+        if app.recorder is not None and pred is not None and not app.recorder.error:
+            app.recorder.log(pred, f"tab {self.client.client_id} · {base.scenario_id} · {reason}", cmp)
+        return tm
+
+    # ------------------------------------------------------------------ drawing
+
+    def _layer_key(self, layer: str, v: dict) -> Any:
+        if layer in ("lanes", "lane_ids"):
+            return (v["index"], v["dropped"])
+        if layer in MAP_LAYERS:
+            return (v["index"],)
+        if layer == "final":
+            return (id(v.get("prediction")), id(v.get("compare_prediction")))
+        return (id(v.get("prediction")),)
+
+    def _layer_specs(self, layer: str, v: dict) -> list[draw.NodeSpec]:
+        d: draw.SceneDrawing | None = v.get("drawing")
+        if d is None:
+            return []
+        if layer == "lanes":
+            return d.lanes(v["dropped"])
+        if layer == "lane_ids":
+            return d.lane_ids(v["dropped"], d.view_box()[0])
+        if layer == "drivable":
+            return d.drivable_nodes()
+        if layer == "crosswalks":
+            return d.crosswalk_nodes()
+        if layer == "agents":
+            return d.agent_nodes()
+        if layer == "history":
+            return d.history_nodes()
+        if layer == "future_gt":
+            return d.future_nodes()
+        g, gc, o = v.get("stages"), v.get("cmp_stages"), d.origin
+        if g is None:
+            return []
+        if layer == "road_anchors":
+            return draw.road_anchor_nodes(g, o)
+        if layer == "free_anchors":
+            return draw.free_anchor_nodes(g, o)
+        if layer == "paths":
+            return draw.path_nodes(g, o)
+        if layer == "goals":
+            return draw.goal_nodes(g, o)
+        if layer == "decoded":
+            return draw.decoded_nodes(g, o)
+        if layer == "final":
+            out = draw.final_nodes(g, o, tag="PiH " if gc is not None else "")
+            if gc is not None:
+                out += draw.final_nodes(gc, o, root="/compare/prediction", color=draw.COMPARE, tag="road ",
+                                        z=draw.Z["compare"])
+            return out
+        return []
+
+    def _draw_layers(self) -> None:
+        """Redraw each layer whose inputs changed; remove the nodes of layers switched off.
+        Called with ``_draw_lock`` held, inside ``client.atomic()``."""
+        v = self._view
+        for layer, _, _ in LAYERS:
+            if not v["layers"][layer]:
+                self._remove_layer(layer)
+                continue
+            key = self._layer_key(layer, v)
+            if self._layer_keys.get(layer) == key and layer in self._layer_nodes:
+                continue
+            specs = self._layer_specs(layer, v)
+            names = [sp.name for sp in specs]
+            for old in self._layer_nodes.get(layer, []):
+                if old not in names:
+                    self._remove_node(old)
+            for sp in specs:
+                self._add_node(sp)
+            self._layer_nodes[layer] = names
+            self._layer_keys[layer] = key
+
+    def _remove_layer(self, layer: str) -> None:
+        for name in self._layer_nodes.pop(layer, []):
+            self._remove_node(name)
+        self._layer_keys.pop(layer, None)
+
+    def _remove_node(self, name: str) -> None:
+        h = self.nodes.pop(name, None)
+        if h is not None:
+            try:
+                h.remove()
+            except Exception:  # noqa: BLE001 - already gone with its parent
+                pass
+
+    def _add_node(self, s: draw.NodeSpec) -> None:
+        sc = self.client.scene
+        a = dict(s.args)
+        if s.kind == "segments":
+            h = sc.add_line_segments(s.name, a.pop("points"), a.pop("colors"), **a)
+        elif s.kind == "points":
+            h = sc.add_point_cloud(s.name, a.pop("points"), a.pop("colors"), **a)
+        elif s.kind == "mesh":
+            h = sc.add_mesh_simple(s.name, a.pop("vertices"), a.pop("faces"), **a)
+        elif s.kind == "label":
+            h = sc.add_label(s.name, a.pop("text"), **a)
+        else:
+            raise ValueError(f"unknown node kind {s.kind}")
+        self.nodes[s.name] = h
+
+    def _aim_camera(self) -> None:
+        """Look straight down on the focal agent (narrow fov, +y up) framing its history and future."""
+        d = self.drawing
+        if d is None:
+            return
+        centre, half = d.view_box()
+        cam = self.client.camera
+        try:
+            aspect = float(cam.aspect) if cam.aspect and np.isfinite(cam.aspect) else 16 / 9
+        except Exception:  # noqa: BLE001 - no camera message yet
+            aspect = 16 / 9
+        tan = np.tan(CAMERA_FOV_RAD / 2)
+        # The control panel covers the right ~third of a wide window: frame into the rest.
+        height = max(half[1] / tan, half[0] / (tan * max(aspect * 0.7, 0.5)))
+        height = float(np.clip(height, 60.0, 900.0))
+        cx, cy = float(centre[0]), float(centre[1])
+        try:
+            cam.fov = float(CAMERA_FOV_RAD)
+            cam.far = 5000.0
+            cam.up_direction = (0.0, 1.0, 0.0)
+            cam.position = (cx, cy, height)
+            cam.look_at = (cx, cy, 0.0)
+        except Exception:  # noqa: BLE001 - the camera of a tab that has not reported yet
+            pass
+
+    # ------------------------------------------------------------------ panels
+
+    def _status_md(self) -> str:
+        parts = []
+        if self.error:
+            parts.append(f"⚠ **{self.error}**")
+        if self.message:
+            parts.append(self.message)
+        if self.base is not None:
+            n = len(self.dropped)
+            pred = "PiH (green)" + (" vs road-following only (orange)" if self.compare_prediction is not None else "")
+            parts.append(f"`{self.base.scenario_id}` · {pred} · {n} lane{'s' if n != 1 else ''} dropped")
+        return "  \n".join(parts) if parts else "**PiH viewer**"
+
+    def _edits_md(self) -> str:
+        if not self.dropped:
+            return "No lane dropped."
+        manual = sorted(self.manual_dropped)
+        proto = sorted(self.protocol_dropped - self.manual_restored)
+        rows = []
+        if proto:
+            rows.append(f"Protocol ({self.drop_rate_pct} %, seed {self.seed}): " + ", ".join(map(str, proto)))
+        if manual:
+            rows.append("Clicked: " + ", ".join(map(str, manual)))
+        if self.manual_restored:
+            rows.append("Restored: " + ", ".join(map(str, sorted(self.manual_restored))))
+        return "  \n".join(rows)
+
+    def _metrics_md(self, pred: Prediction | None, metrics: dict | None, cmp_metrics: dict | None) -> str:
+        if pred is None:
+            return "No prediction."
+        if metrics is None:
+            return "This scene has no ground-truth future: no metrics."
+        cols = [("PiH", metrics)]
+        if cmp_metrics is not None and self.app.compare_predictor is not None:
+            cols.append((self.app.compare_predictor.name, cmp_metrics))
+        head = "| metric | " + " | ".join(c for c, _ in cols) + " |\n|---|" + "---:|" * len(cols) + "\n"
+        rows = []
+        for k in dict.fromkeys([multi_mode_key(metrics), "K1"]):
+            for m in ("minADE", "minFDE", "MR"):
+                rows.append(f"| {m} (K={k[1:]}) | " + " | ".join(_fmt(c.get(k, {}).get(m)) for _, c in cols) + " |")
+        for s in ("10", "20", "30", "40", "50"):
+            vals = []
+            for _, c in cols:
+                v, n = c["lateral_DE"].get(s, [None, 0])
+                vals.append(_fmt(v) if n else "–")
+            rows.append(f"| lateral DE {s} m | " + " | ".join(vals) + " |")
+        return head + "\n".join(rows) + "\n\nK = the K slider (6 is the benchmark setting)."
+
+    def _timing_md(self, tm: UpdateTiming) -> str:
+        recent = [t.total_ms for t in self.timings[-20:] if not t.cached]
+        med = f" · median of last {len(recent)} re-predictions {np.median(recent):.0f} ms" if recent else ""
+        cached = " (cached prediction)" if tm.cached else ""
+        return (f"**{tm.total_ms:.0f} ms** event → prediction sent{cached}{med}  \n"
+                f"features {tm.features_ms:.1f} · network {tm.network_ms:.1f} · selector {tm.selector_ms:.1f} · "
+                f"metrics {tm.metrics_ms:.1f} · drawing {tm.drawing_ms:.1f} ms  \n_{tm.reason}_")
+
+    # ------------------------------------------------------------------ robustness and recording
+
+    def compute_robustness(self) -> dict | None:
+        """minADE/minFDE (K=6) of this scene against drop rate, both models (button)."""
+        from pih.display import scene_metrics
+        from pih.evaluate import ROBUSTNESS_RATES
+        from pih.scene import drop_map
+
+        with self.lock:
+            base, seed, sel, index = self.base, self.seed, self.sel, self.index
+        if base is None:
+            return None
+        self.g_robust_btn.disabled = True
+        self.g_robust_md.content = "Computing…"
+        try:
+            models = [("PiH", self.app.predictor, "#16a048")]
+            if self.app.compare_predictor is not None:
+                models.append((self.app.compare_predictor.name, self.app.compare_predictor, "#ff820e"))
+            res: dict = {"rates": list(ROBUSTNESS_RATES), "models": {}}
+            for name, predictor, _ in models:
+                ade, fde = [], []
+                for r in ROBUSTNESS_RATES:
+                    sc = drop_map(base, r, seed, future_len=self.app.future_steps)
+                    dropped = frozenset(int(x) for x in set(base.lanes.lane_id.tolist()) - set(sc.lanes.lane_id.tolist()))
+                    p, _ = self.app.predict(predictor, (index, dropped), sc, sel)
+                    m = scene_metrics(p)
+                    if m is None:
+                        self.g_robust_md.content = "This scene has no ground-truth future: no robustness curve."
+                        return None
+                    ade.append(m[multi_mode_key(m)]["minADE"])
+                    fde.append(m[multi_mode_key(m)]["minFDE"])
+                res["models"][name] = {"minADE": ade, "minFDE": fde}
+            x = np.asarray(ROBUSTNESS_RATES, dtype=np.float64) * 100
+            data = [x]
+            series: list[dict] = [{"label": "drop rate %"}]
+            for name, _, color in models:
+                r = res["models"][name]
+                data += [np.asarray(r["minADE"], np.float64), np.asarray(r["minFDE"], np.float64)]
+                series += [{"label": f"{name} minADE", "stroke": color, "width": 2},
+                           {"label": f"{name} minFDE", "stroke": color, "width": 2, "dash": [6, 4]}]
+            with self.lock:
+                if self.g_robust_plot is not None:
+                    self.g_robust_plot.remove()
+                with self.g_robust_folder:
+                    self.g_robust_plot = self.client.gui.add_uplot(
+                        tuple(data), tuple(series), title=f"minADE / minFDE (K={sel.num_modes}) vs drop rate", aspect=1.4,
+                        scales={"x": {"time": False}},
+                        axes=({"label": "drop rate %"}, {"label": "m"}))
+                lines = ["| model | minADE 0→10 % | minFDE 0→10 % |", "|---|---:|---:|"]
+                for name, r in res["models"].items():
+                    a, f = r["minADE"], r["minFDE"]
+                    rel = (lambda v: f" ({(v[-1] / v[0] - 1) * 100:+.0f} %)" if v[0] > 0 else "")
+                    lines.append(f"| {name} | {a[0]:.2f} → {a[-1]:.2f}{rel(a)} | {f[0]:.2f} → {f[-1]:.2f}{rel(f)} |")
+                self.g_robust_md.content = "\n".join(lines) + f"\n\nSeed {seed}, L̄={sel.num_paths} M̄={sel.num_goals} K={sel.num_modes}."
+                self.robustness = res
+            return res
+        except Exception as e:  # noqa: BLE001
+            self.g_robust_md.content = f"⚠ robustness failed: {one_line(e)}"
+            return None
+        finally:
+            self.g_robust_btn.disabled = False
+
+    def record(self) -> Path | None:
+        """Write the current scene and edits as a Rerun recording; shows the path in the UI."""
+        mod = _record_module()
+        with self.lock:
+            pred, base = self.prediction, self.base
+            desc = self._edits_description()
+        if pred is None or base is None:
+            self.g_record_md.content = "⚠ nothing to record: no prediction."
+            return None
+        if mod is None:
+            self.g_record_md.content = "⚠ recording unavailable: pih.record is not installed."
+            return None
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")[:-3]
+        path = self.app.record_dir / f"{base.scenario_id}_{stamp}.rrd"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                out = Path(mod.record_prediction_file(pred, path, desc, model=self.app.model_desc))
+            except TypeError:  # an older pih.record without the model keyword
+                out = Path(mod.record_prediction_file(pred, path, desc))
+        except Exception as e:  # noqa: BLE001
+            self.g_record_md.content = f"⚠ recording failed: {one_line(e)}"
+            return None
+        self.last_record = out
+        self.g_record_md.content = f"Wrote `{out.resolve()}`"
+        try:
+            self.client.add_notification("Recording written", str(out.resolve()), auto_close_seconds=8.0)
+        except Exception:  # noqa: BLE001
+            pass
+        return out
+
+    def _edits_description(self) -> str:
+        s = self.sel
+        parts = [f"scene {self.base.scenario_id if self.base else '?'}",
+                 f"L̄={s.num_paths} M̄={s.num_goals} K={s.num_modes}"]
+        if self.drop_rate_pct:
+            parts.append(f"map-drop {self.drop_rate_pct} % seed {self.seed}")
+        if self.manual_dropped:
+            parts.append("dropped lanes " + ",".join(map(str, sorted(self.manual_dropped))))
+        if self.manual_restored:
+            parts.append("restored lanes " + ",".join(map(str, sorted(self.manual_restored))))
+        if not self.dropped:
+            parts.append("map unedited")
+        return "; ".join(parts)
+
+
+# ------------------------------------------------------------------------------ entry point
+
+
+def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_checkpoint: Path | str | None = None,
+          host: str = "127.0.0.1", port: int = 8080, record_dir: Path | str = "recordings",
+          session_recording: bool = True) -> None:
+    """Run the viewer until Ctrl-C. Bad checkpoints / scene folders raise PiHError (one line)."""
+    import sys
+
+    app = ViewerApp(scenes_dir, checkpoint=checkpoint, compare_checkpoint=compare_checkpoint, host=host, port=port,
+                    record_dir=record_dir, session_recording=session_recording)
+    app.start()
+    try:
+        print(app.banner(), flush=True)
+        if host not in LOCAL_HOSTS:
+            print(f"pih: warning: bound to {host}: anyone who can reach this port can use the viewer "
+                  "(no authentication)", file=sys.stderr, flush=True)
+        for note in (app.compare_note, app.recorder_note, app.catalog.index_note):
+            if note:
+                print(f"pih: warning: {note}", file=sys.stderr, flush=True)
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()

@@ -1,0 +1,194 @@
+"""The scenes a viewer serves: every scenario folder under one root, read once and cached.
+
+Unreadable folders stay in the list with their one-line error and are skipped by prev/next;
+a path coming from the UI can only name a folder under the root.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+from pih.data.av2 import find_scenario_dirs, read_scenario
+from pih.errors import DataFormatError, PiHError
+from pih.scene import Scene
+
+#: Folders read eagerly at start-up (so that broken ones are listed as broken at once).
+EAGER_LIMIT = 300
+CACHE_SIZE = 256
+
+
+def one_line(err: BaseException) -> str:
+    """A one-line message for any error (PiHErrors already are one line)."""
+    msg = str(err).strip().splitlines()[0] if str(err).strip() else ""
+    if isinstance(err, PiHError):
+        return msg or err.__class__.__name__
+    return f"{err.__class__.__name__}: {msg}" if msg else err.__class__.__name__
+
+
+@dataclass
+class SceneEntry:
+    path: Path  # resolved
+    name: str  # relative to the root (posix)
+    title: str = ""
+    description: str = ""
+    behaviour: str = ""
+    error: str | None = None
+
+    @property
+    def label(self) -> str:
+        if self.error:
+            return f"⚠ {self.name} — {self.error}"
+        return f"{self.title} — {self.name}" if self.title else self.name
+
+
+class SceneCatalog:
+    """Scenario folders under ``root`` with their index.json metadata; ``scene(i)`` is cached."""
+
+    def __init__(self, root: Path | str, eager: bool = True) -> None:
+        self.root = Path(root).expanduser().resolve()
+        if not self.root.exists():
+            raise DataFormatError(root, "no such file or directory")
+        if not self.root.is_dir():
+            raise DataFormatError(root, "not a directory")
+        dirs = [d.resolve() for d in find_scenario_dirs(self.root)]
+        broken = self._broken_looking_dirs(set(dirs))
+        dirs = sorted(set(dirs) | set(broken))
+        if not dirs:
+            raise DataFormatError(root, "no scenario folders found")
+        self.index_note = ""
+        meta = self._read_index()
+        self.entries: list[SceneEntry] = []
+        for d in dirs:
+            name = d.relative_to(self.root).as_posix() if d != self.root else d.name
+            m = meta.get(d.name, {})
+            self.entries.append(SceneEntry(d, name, str(m.get("title", "") or ""), str(m.get("description", "") or ""),
+                                           str(m.get("behaviour", "") or "")))
+        self._cache: OrderedDict[int, Scene] = OrderedDict()
+        self._lock = threading.Lock()
+        if eager:
+            for i in range(min(len(self.entries), EAGER_LIMIT)):
+                try:
+                    self.scene(i)
+                except PiHError:
+                    pass
+
+    def _broken_looking_dirs(self, known: set[Path]) -> list[Path]:
+        """Children of the root that hold AV2 scenario files but no readable layout (e.g. only
+        a map, or a misnamed parquet): listed so that the user sees why they are skipped."""
+        out = []
+        if self.root in known:
+            return out
+        for child in sorted(self.root.iterdir()):
+            if not child.is_dir() or child.name.startswith("."):
+                continue
+            c = child.resolve()
+            if c in known or any(k.is_relative_to(c) for k in known):
+                continue
+            if not c.is_relative_to(self.root):
+                continue  # a symlink pointing out of the root
+            if any(child.glob("log_map_archive_*.json")) or any(child.glob("*.parquet")):
+                out.append(c)
+        return out
+
+    def _read_index(self) -> dict[str, dict]:
+        path = self.root / "index.json"
+        if not path.is_file():
+            return {}
+        try:
+            rows = json.loads(path.read_text())
+            return {str(r["scenario_id"]): r for r in rows if isinstance(r, dict) and "scenario_id" in r}
+        except (OSError, ValueError, TypeError) as e:
+            self.index_note = f"{path.name} ignored: {one_line(e)}"
+            return {}
+
+    # ------------------------------------------------------------------ access
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    @property
+    def labels(self) -> list[str]:
+        return [e.label for e in self.entries]
+
+    def index_of_label(self, label: str) -> int | None:
+        for i, e in enumerate(self.entries):
+            if e.label == label:
+                return i
+        return None
+
+    def scene(self, i: int) -> Scene:
+        """The Scene of entry ``i`` (read once, cached); raises PiHError and marks the entry."""
+        if not 0 <= i < len(self.entries):
+            raise PiHError(f"scene index {i} outside 0..{len(self.entries) - 1}")
+        with self._lock:
+            if i in self._cache:
+                self._cache.move_to_end(i)
+                return self._cache[i]
+        entry = self.entries[i]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                s = read_scenario(entry.path)
+        except PiHError as e:
+            entry.error = self._short(one_line(e))
+            raise PiHError(f"{entry.name}: {entry.error}") from None
+        except Exception as e:  # a reader bug must not take the app down
+            entry.error = self._short(one_line(e))
+            raise PiHError(f"{entry.name}: {entry.error}") from None
+        with self._lock:
+            self._cache[i] = s
+            while len(self._cache) > CACHE_SIZE:
+                self._cache.popitem(last=False)
+        if not entry.title and s.description:
+            entry.description = entry.description or s.description
+        return s
+
+    def _short(self, msg: str) -> str:
+        """Strip the root folder from a message (paths in errors are relative to it)."""
+        return msg.replace(str(self.root) + "/", "")
+
+    def readable(self, i: int) -> bool:
+        if self.entries[i].error:
+            return False
+        try:
+            self.scene(i)
+            return True
+        except PiHError:
+            return False
+
+    def step(self, i: int, direction: int) -> int:
+        """The next readable entry after ``i`` in ``direction`` (+1/-1), wrapping; ``i`` if none."""
+        n = len(self.entries)
+        for k in range(1, n + 1):
+            j = (i + direction * k) % n
+            if self.readable(j):
+                return j
+        return i
+
+    def first_readable(self) -> int | None:
+        for i in range(len(self.entries)):
+            if self.readable(i):
+                return i
+        return None
+
+    def resolve(self, path: str | Path) -> int:
+        """The entry that ``path`` (absolute, or relative to the root) names; refuses anything
+        outside the root or not listed."""
+        p = Path(path).expanduser()
+        if not p.is_absolute():
+            p = self.root / p
+        try:
+            r = p.resolve()
+        except (OSError, RuntimeError) as e:
+            raise PiHError(f"{path}: cannot resolve the path ({one_line(e)})") from None
+        if not r.is_relative_to(self.root):
+            raise PiHError(f"{path}: refused, the viewer only opens folders under {self.root}")
+        for i, e in enumerate(self.entries):
+            if e.path == r:
+                return i
+        raise PiHError(f"{path}: not a scenario folder under {self.root}")

@@ -1,0 +1,436 @@
+"""Scene and prediction geometry -> viser node specifications (pure numpy, no viser calls).
+
+Everything is re-centred on the focal agent's current position (``origin``) and cast to
+float32 (city coordinates are in the thousands). Colours are uint8. A layer becomes few nodes:
+all lanes are ONE line-segments node, all goals ONE point cloud, and so on. The app turns each
+:class:`NodeSpec` into one ``client.scene.add_*`` call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from pih.display import MapGeometry, StageGeometry, agent_boxes, agent_histories, focal_future, map_geometry
+from pih.scene import Scene
+
+# ------------------------------------------------------------------------------ colours (uint8 RGB)
+
+BACKGROUND = (250, 250, 250)
+DRIVABLE = (226, 228, 233)
+CROSSWALK = (196, 200, 216)
+LANE_BOUNDARY = (168, 172, 182)
+LANE_CENTRE = (120, 126, 140)
+LANE_CENTRE_INTERSECTION = (150, 138, 118)
+LANE_DROPPED = (226, 74, 74)
+AGENT = (92, 96, 110)
+FOCAL = (24, 96, 226)
+HISTORY = (150, 154, 166)
+FUTURE_GT = (210, 36, 150)
+ROAD_ANCHOR = (126, 82, 196)
+FREE_ANCHOR = (150, 176, 208)
+FULL = (22, 160, 72)  # full PiH final trajectories: green
+COMPARE = (255, 130, 14)  # road-following-only model: orange
+#: Categorical palette (tab10 without green/orange, which belong to the two models).
+CLUSTER_PALETTE = np.array([
+    (31, 119, 180), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194),
+    (127, 127, 127), (188, 189, 34), (23, 190, 207), (57, 59, 121), (132, 60, 57),
+    (99, 121, 57), (123, 65, 115),
+], dtype=np.uint8)
+#: Sequential map for probabilities on a light background (YlOrRd-like: pale -> dark red).
+_PROB_STOPS = np.array([(254, 217, 118), (253, 141, 60), (240, 59, 32), (189, 0, 38), (110, 0, 50)], dtype=np.float64)
+
+#: z of each layer: a few cm apart so that overlapping flat layers never z-fight.
+Z = {
+    "drivable": -0.06, "crosswalks": -0.04, "lanes": 0.0, "lanes_dropped": 0.02, "history": 0.05,
+    "agents": 0.08, "free_anchors": 0.10, "road_anchors": 0.12, "paths": 0.16, "decoded": 0.20,
+    "goals": 0.24, "future_gt": 0.28, "compare": 0.30, "final": 0.32, "labels": 0.5,
+}
+
+
+def prob_colors(p: np.ndarray, vmax: float | None = None) -> np.ndarray:
+    """[N] probabilities -> [N, 3] uint8, scaled by ``vmax`` (default: the largest value)."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    if len(p) == 0:
+        return np.zeros((0, 3), np.uint8)
+    top = float(vmax if vmax is not None else p.max())
+    t = np.clip(p / top, 0.0, 1.0) if top > 0 else np.zeros_like(p)
+    x = t * (len(_PROB_STOPS) - 1)
+    lo = np.clip(np.floor(x).astype(int), 0, len(_PROB_STOPS) - 2)
+    f = (x - lo)[:, None]
+    return np.round(_PROB_STOPS[lo] * (1 - f) + _PROB_STOPS[lo + 1] * f).astype(np.uint8)
+
+
+def cluster_colors(cluster: np.ndarray) -> np.ndarray:
+    c = np.asarray(cluster, dtype=np.int64).reshape(-1)
+    return CLUSTER_PALETTE[np.mod(np.maximum(c, 0), len(CLUSTER_PALETTE))]
+
+
+# ------------------------------------------------------------------------------ node specs
+
+
+@dataclass
+class NodeSpec:
+    """One scene node: ``kind`` is segments | points | mesh | label; ``args`` go to add_<kind>."""
+
+    name: str
+    kind: str
+    args: dict = field(default_factory=dict)
+
+
+def segments_node(name: str, points: np.ndarray, colors: np.ndarray | Sequence[int], thickness: float) -> NodeSpec | None:
+    """A line-segments node ([N, 2, 3] float32 points, uint8 colours, screen-space thickness)."""
+    if len(points) == 0:
+        return None
+    colors = np.asarray(colors, dtype=np.uint8)
+    if colors.ndim == 2:  # per segment -> per segment end
+        colors = np.repeat(colors[:, None, :], 2, axis=1)
+    return NodeSpec(name, "segments", dict(points=np.ascontiguousarray(points, dtype=np.float32), colors=colors,
+                                           thickness=float(thickness), thickness_units="screen"))
+
+
+def points_node(name: str, xy: np.ndarray, z: float, colors: np.ndarray | Sequence[int], size_m: float,
+                shape: str = "circle") -> NodeSpec | None:
+    if len(xy) == 0:
+        return None
+    pts = np.empty((len(xy), 3), np.float32)
+    pts[:, :2] = xy
+    pts[:, 2] = z
+    return NodeSpec(name, "points", dict(points=pts, colors=np.asarray(colors, dtype=np.uint8), point_size=float(size_m),
+                                         point_shape=shape, precision="float32", point_shading="flat"))
+
+
+def mesh_node(name: str, vertices_xy: np.ndarray, faces: np.ndarray, z: float, color: Sequence[int]) -> NodeSpec | None:
+    if len(faces) == 0:
+        return None
+    v = np.empty((len(vertices_xy), 3), np.float32)
+    v[:, :2] = vertices_xy
+    v[:, 2] = z
+    return NodeSpec(name, "mesh", dict(vertices=v, faces=np.asarray(faces, np.uint32), color=tuple(int(c) for c in color),
+                                       side="double", flat_shading=True, cast_shadow=False, receive_shadow=False))
+
+
+def label_node(name: str, text: str, xy: np.ndarray, z: float = Z["labels"], scale: float = 0.8,
+               anchor: str = "bottom-left") -> NodeSpec:
+    return NodeSpec(name, "label", dict(text=text, position=(float(xy[0]), float(xy[1]), float(z)),
+                                        font_screen_scale=scale, anchor=anchor))
+
+
+def polyline_segments(lines: Sequence[np.ndarray], z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Polylines (each [P_i, 2]) -> (segments [N, 2, 3] float32, owner line index [N])."""
+    parts, owner = [], []
+    for i, line in enumerate(lines):
+        line = np.asarray(line)
+        if len(line) >= 2:
+            parts.append(np.stack([line[:-1], line[1:]], 1))
+            owner.append(np.full(len(line) - 1, i))
+    if not parts:
+        return np.zeros((0, 2, 3), np.float32), np.zeros(0, np.int64)
+    s = np.concatenate(parts)
+    out = np.empty((len(s), 2, 3), np.float32)
+    out[..., :2] = s
+    out[..., 2] = z
+    return out, np.concatenate(owner)
+
+
+def array_segments(lines: np.ndarray, z: float) -> np.ndarray:
+    """[L, P, 2] polylines of equal length -> [L * (P - 1), 2, 3] float32 (line-major)."""
+    lines = np.asarray(lines)
+    if lines.size == 0 or lines.shape[1] < 2:
+        return np.zeros((0, 2, 3), np.float32)
+    seg = np.stack([lines[:, :-1], lines[:, 1:]], 2).reshape(-1, 2, 2)
+    out = np.empty((len(seg), 2, 3), np.float32)
+    out[..., :2] = seg
+    out[..., 2] = z
+    return out
+
+
+# ------------------------------------------------------------------------------ polygon fill
+
+
+def triangulate_polygon(poly: np.ndarray) -> np.ndarray:
+    """Ear-clipping triangulation of a simple polygon [P, 2] -> faces [P - 2, 3] (indices into ``poly``).
+
+    Falls back to a fan for the remainder if the polygon is not simple (self-touching map data).
+    """
+    pts = np.asarray(poly, dtype=np.float64)
+    n = len(pts)
+    if n >= 2 and np.allclose(pts[0], pts[-1]):
+        n -= 1
+    if n < 3:
+        return np.zeros((0, 3), np.int64)
+    idx = list(range(n))
+    area = 0.5 * np.sum(pts[:n, 0] * np.roll(pts[:n, 1], -1) - np.roll(pts[:n, 0], -1) * pts[:n, 1])
+    if area < 0:
+        idx.reverse()
+    faces: list[tuple[int, int, int]] = []
+    guard = 0
+    i = 0
+    while len(idx) > 3 and guard < 4 * n:
+        m = len(idx)
+        a, b, c = idx[(i - 1) % m], idx[i % m], idx[(i + 1) % m]
+        pa, pb, pc = pts[a], pts[b], pts[c]
+        cross = (pb[0] - pa[0]) * (pc[1] - pa[1]) - (pb[1] - pa[1]) * (pc[0] - pa[0])
+        is_ear = cross > 1e-12
+        if is_ear:
+            others = np.array([j for j in idx if j not in (a, b, c)], dtype=np.int64)
+            if len(others):
+                q = pts[others]
+
+                def side(p1, p2):
+                    return (p2[0] - p1[0]) * (q[:, 1] - p1[1]) - (p2[1] - p1[1]) * (q[:, 0] - p1[0])
+
+                inside = (side(pa, pb) >= -1e-12) & (side(pb, pc) >= -1e-12) & (side(pc, pa) >= -1e-12)
+                is_ear = not bool(inside.any())
+        if is_ear:
+            faces.append((a, b, c))
+            idx.pop(i % m)
+            guard = 0
+        else:
+            i += 1
+            guard += 1
+    if len(idx) == 3:
+        faces.append((idx[0], idx[1], idx[2]))
+    elif len(idx) > 3:  # not simple: fan the rest
+        faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
+    return np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def fill_polygons(polys: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Many polygons -> (vertices [V, 2], faces [F, 3]) of one mesh."""
+    verts, faces, off = [], [], 0
+    for p in polys:
+        p = np.asarray(p, dtype=np.float64)
+        f = triangulate_polygon(p)
+        if len(f):
+            verts.append(p)
+            faces.append(f + off)
+            off += len(p)
+    if not faces:
+        return np.zeros((0, 2)), np.zeros((0, 3), np.int64)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+# ------------------------------------------------------------------------------ the scene (map + agents)
+
+
+class SceneDrawing:
+    """Per-scene drawing data, computed once: re-centred map pieces and agent geometry.
+
+    ``origin`` [2] (world) is the focal agent's current position; every coordinate this class
+    returns is world minus origin, float32-ready.
+    """
+
+    def __init__(self, scene: Scene, obs_steps: int = 20, future_steps: int = 30) -> None:
+        self.scene = scene
+        foc = scene.agents
+        self.origin = foc.position_m[scene.focal_index, scene.current_step].astype(np.float64).copy()
+        self.heading_rad = float(foc.heading_rad[scene.focal_index, scene.current_step])
+        g: MapGeometry = map_geometry(scene)
+        o = self.origin
+        self.lane_id = np.asarray(g.lane_id, dtype=np.int64)
+        self.centerline = (np.asarray(g.centerline_m, dtype=np.float64) - o) if len(self.lane_id) else np.zeros((0, 2, 2))
+        self.is_intersection = np.asarray(g.is_intersection, dtype=bool)
+        # Boundaries of every lane as segments, with their owner lane row, so a drop is a mask.
+        bsegs, bown = polyline_segments([b - o for b in g.left_boundaries] + [b - o for b in g.right_boundaries], Z["lanes"])
+        n = len(self.lane_id)
+        self.boundary_segments = bsegs
+        self.boundary_owner = np.where(bown >= n, bown - n, bown)
+        self.centre_segments = array_segments(self.centerline, Z["lanes"] + 0.01)
+        per = max(self.centerline.shape[1] - 1, 0) if n else 0
+        self.centre_owner = np.repeat(np.arange(n), per)
+        self.drivable = fill_polygons([p - o for p in g.drivable_areas])
+        self.crosswalks = fill_polygons([p - o for p in g.crosswalks])
+        boxes = agent_boxes(scene)
+        self.box_corners = boxes.corners_m() - o  # [A', 4, 2]
+        self.box_center = boxes.center_m - o
+        self.box_yaw = boxes.yaw_rad
+        self.box_is_focal = boxes.is_focal
+        self.box_track = boxes.track_id
+        self.histories = [(tid, xy - o, focal) for tid, xy, focal in agent_histories(scene, obs_steps)]
+        self.future = focal_future(scene, future_steps) - o
+        self.lane_mid = self.centerline[:, self.centerline.shape[1] // 2] if n else np.zeros((0, 2))
+
+    # -------------------------------------------------------------- picking
+
+    def nearest_lane(self, xy: np.ndarray, max_dist_m: float = 4.0) -> int | None:
+        """Id of the lane whose centreline passes nearest the re-centred point ``xy`` (None if > max)."""
+        if len(self.lane_id) == 0:
+            return None
+        a = self.centerline[:, :-1]
+        ab = self.centerline[:, 1:] - a
+        p = np.asarray(xy, dtype=np.float64)[:2]
+        t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+        d = np.linalg.norm(a + t[..., None] * ab - p, axis=-1).min(-1)  # [N]
+        k = int(np.argmin(d))
+        return int(self.lane_id[k]) if d[k] <= max_dist_m else None
+
+    def lane_midpoint(self, lane_id: int) -> np.ndarray:
+        k = int(np.flatnonzero(self.lane_id == lane_id)[0])
+        return self.lane_mid[k]
+
+    def view_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centre [2], half extent [2]) of what the camera should show: focal history,
+        ground-truth future and 60 m ahead of the agent, with a margin."""
+        ahead = np.array([np.cos(self.heading_rad), np.sin(self.heading_rad)])
+        pts = [np.zeros((1, 2)), ahead[None] * 60.0, ahead[None] * -15.0]
+        if len(self.future):
+            pts.append(self.future)
+        for _, xy, focal in self.histories:
+            if focal:
+                pts.append(xy)
+        pts = np.concatenate(pts)
+        lo, hi = pts.min(0), pts.max(0)
+        centre = (lo + hi) / 2
+        half = np.maximum((hi - lo) / 2 + 12.0, 25.0)
+        return centre, half
+
+    # -------------------------------------------------------------- layers
+
+    def lanes(self, dropped: set[int] | frozenset[int]) -> list[NodeSpec]:
+        drop_rows = np.isin(self.lane_id, np.fromiter(dropped, np.int64, len(dropped))) if dropped else np.zeros(len(self.lane_id), bool)
+        keep_b = ~drop_rows[self.boundary_owner] if len(self.boundary_owner) else np.zeros(0, bool)
+        keep_c = ~drop_rows[self.centre_owner] if len(self.centre_owner) else np.zeros(0, bool)
+        pts = np.concatenate([self.boundary_segments[keep_b], self.centre_segments[keep_c]])
+        cc = np.where(self.is_intersection[self.centre_owner[keep_c]][:, None], LANE_CENTRE_INTERSECTION, LANE_CENTRE)
+        cols = np.concatenate([np.tile(np.asarray(LANE_BOUNDARY, np.uint8), (int(keep_b.sum()), 1)), cc.astype(np.uint8)])
+        out = [segments_node("/map/lanes", pts, cols, 1.6)]
+        if drop_rows.any():
+            rows = np.flatnonzero(drop_rows)
+            dash = array_segments(self.centerline[rows], Z["lanes_dropped"])
+            per = self.centerline.shape[1] - 1
+            dash = dash[np.tile(np.arange(per) % 2 == 0, len(rows))]
+            out.append(segments_node("/map/lanes_dropped", dash, LANE_DROPPED, 2.5))
+        return [n for n in out if n is not None]
+
+    def lane_ids(self, dropped: set[int] | frozenset[int], centre: np.ndarray, radius_m: float = 45.0,
+                 limit: int = 60) -> list[NodeSpec]:
+        """Lane-id labels of the lanes whose midpoint lies within ``radius_m`` of ``centre``."""
+        if len(self.lane_id) == 0:
+            return []
+        d = np.linalg.norm(self.lane_mid - centre, axis=-1)
+        rows = np.argsort(d)[: limit]
+        rows = rows[d[rows] <= radius_m]
+        return [label_node(f"/map/lane_ids/{int(self.lane_id[r])}",
+                           f"{int(self.lane_id[r])}{' ✕' if int(self.lane_id[r]) in dropped else ''}",
+                           self.lane_mid[r], z=Z["labels"] - 0.1, scale=0.55, anchor="center-center") for r in rows]
+
+    def drivable_nodes(self) -> list[NodeSpec]:
+        v, f = self.drivable
+        n = mesh_node("/map/drivable", v, f, Z["drivable"], DRIVABLE)
+        return [n] if n else []
+
+    def crosswalk_nodes(self) -> list[NodeSpec]:
+        v, f = self.crosswalks
+        n = mesh_node("/map/crosswalks", v, f, Z["crosswalks"], CROSSWALK)
+        return [n] if n else []
+
+    def agent_nodes(self) -> list[NodeSpec]:
+        c = self.box_corners
+        if len(c) == 0:
+            return []
+        edges = np.stack([c, np.roll(c, -1, axis=1)], 2).reshape(-1, 2, 2)  # [A*4, 2, 2]
+        front_mid = (c[:, 0] + c[:, 1]) / 2
+        ticks = np.stack([self.box_center, front_mid], 1)  # heading: centre -> front
+        segs = np.concatenate([edges, ticks])
+        pts = np.empty((len(segs), 2, 3), np.float32)
+        pts[..., :2] = segs
+        pts[..., 2] = Z["agents"]
+        focal = np.concatenate([np.repeat(self.box_is_focal, 4), self.box_is_focal])
+        cols = np.where(focal[:, None], FOCAL, AGENT).astype(np.uint8)
+        out = [segments_node("/agents/boxes", pts, cols, 2.2)]
+        fc = c[self.box_is_focal]
+        if len(fc):
+            faces = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * k for k in range(len(fc))])
+            out.append(mesh_node("/agents/focal", fc.reshape(-1, 2), faces, Z["agents"] - 0.01, FOCAL))
+        return [n for n in out if n is not None]
+
+    def history_nodes(self) -> list[NodeSpec]:
+        lines = [xy for _, xy, _ in self.histories]
+        segs, own = polyline_segments(lines, Z["history"])
+        if len(segs) == 0:
+            return []
+        focal = np.array([f for _, _, f in self.histories])[own]
+        cols = np.where(focal[:, None], FOCAL, HISTORY).astype(np.uint8)
+        n = segments_node("/agents/history", segs, cols, 2.0)
+        return [n] if n else []
+
+    def future_nodes(self) -> list[NodeSpec]:
+        segs, _ = polyline_segments([self.future], Z["future_gt"])
+        if len(segs) == 0:
+            return []
+        out = [segments_node("/agents/future_gt", segs[::1], FUTURE_GT, 3.0),
+               points_node("/agents/future_gt/end", self.future[-1:], Z["future_gt"], FUTURE_GT, 1.4)]
+        return [n for n in out if n is not None]
+
+
+# ------------------------------------------------------------------------------ the prediction (each stage)
+
+
+def _xy(stage: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    return np.asarray(stage, dtype=np.float64) - origin
+
+
+def road_anchor_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
+    segs = array_segments(_xy(g.road_anchors, origin), Z["road_anchors"])
+    n = segments_node("/pih/anchors/road_following", segs, ROAD_ANCHOR, 2.0)
+    return [n] if n else []
+
+
+def free_anchor_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
+    segs = array_segments(_xy(g.free_anchors, origin), Z["free_anchors"])
+    n = segments_node("/pih/anchors/free_move", segs, FREE_ANCHOR, 1.0)
+    return [n] if n else []
+
+
+def path_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
+    """Top-L̄ lateral paths coloured by p(P) (relative to the most likely shown path); drawn
+    least likely first so that the likely ones lie on top."""
+    if len(g.paths) == 0:
+        return []
+    order = np.argsort(g.path_prob)
+    segs = array_segments(_xy(g.paths[order], origin), Z["paths"])
+    per = g.paths.shape[1] - 1
+    cols = np.repeat(prob_colors(g.path_prob[order]), per, axis=0)
+    n = segments_node("/pih/lateral/paths", segs, cols, 3.0)
+    return [n] if n else []
+
+
+def goal_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
+    """Goal candidates of the shown paths, coloured by p(g|P)·p(P) (joint, relative to the max)."""
+    if len(g.goal_points) == 0:
+        return []
+    joint = g.goal_prob * g.path_prob[:, None]  # [Lb', G]
+    xy = _xy(g.goal_points, origin).reshape(-1, 2)
+    p = joint.reshape(-1)
+    order = np.argsort(p)
+    n = points_node("/pih/longitudinal/goals", xy[order], Z["goals"], prob_colors(p[order]), 1.1)
+    return [n] if n else []
+
+
+def decoded_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
+    if len(g.decoded) == 0:
+        return []
+    segs = array_segments(_xy(g.decoded, origin), Z["decoded"])
+    per = g.decoded.shape[1] - 1
+    cols = np.repeat(cluster_colors(g.decoded_cluster), per, axis=0)
+    n = segments_node("/pih/decoder/trajectories", segs, cols, 1.3)
+    return [n] if n else []
+
+
+def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = "/pih/prediction", color=FULL,
+                tag: str = "", z: float = Z["final"]) -> list[NodeSpec]:
+    """The K final trajectories (thick), their end points, and one score label each."""
+    if len(g.trajectories) == 0:
+        return []
+    xy = _xy(g.trajectories, origin)
+    segs = array_segments(xy, z)
+    out = [segments_node(f"{root}/trajectories", segs, color, 4.0),
+           points_node(f"{root}/endpoints", xy[:, -1], z, color, 1.5)]
+    order = np.argsort(-g.scores)
+    for rank, k in enumerate(order):
+        out.append(label_node(f"{root}/labels/{rank}", f"{tag}{g.scores[k]:.2f}", xy[k, -1], scale=0.75,
+                              anchor="bottom-left" if not tag.startswith("road") else "top-left"))
+    return [n for n in out if n is not None]

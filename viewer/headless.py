@@ -1,0 +1,57 @@
+"""A minimal browser stand-in: a websocket client that viser accepts as a real tab.
+
+viser registers a client once it reports its camera; this sends one ViewerCameraMessage, then
+drains (and counts) what the server sends. ``click(ray_origin, ray_direction)`` sends a scene
+click exactly as the browser does. Used by the tests and by ``python -m viewer.latency``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgspec
+
+
+class HeadlessClient:
+    def __init__(self, port: int, host: str = "127.0.0.1", width: int = 1280, height: int = 800,
+                 fov_rad: float = 0.42) -> None:
+        import viser
+        from websockets.sync.client import connect
+
+        self.ws = connect(f"ws://{host}:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                          open_timeout=20)
+        self.received_bytes = 0
+        self.received_frames = 0
+        self.last_frame_time = 0.0
+        self._closed = False
+        self._thread = threading.Thread(target=self._drain, name="headless-viser-client", daemon=True)
+        self._thread.start()
+        self._send({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 200.0],
+                    "fov": fov_rad, "near": 0.1, "far": 5000.0, "image_height": height, "image_width": width,
+                    "look_at": [0.0, 0.0, 0.0], "up_direction": [0.0, 1.0, 0.0]})
+
+    def _send(self, msg: dict) -> None:
+        self.ws.send(msgspec.msgpack.encode(msg))
+
+    def _drain(self) -> None:
+        try:
+            while True:
+                data = self.ws.recv()
+                self.received_bytes += len(data)
+                self.received_frames += 1
+                self.last_frame_time = time.perf_counter()
+        except Exception:  # noqa: BLE001 - closed
+            self._closed = True
+
+    def click(self, ray_origin, ray_direction, screen_pos=(0.5, 0.5)) -> None:
+        self._send({"type": "ScenePointerMessage", "event_type": "click", "ray_origin": list(map(float, ray_origin)),
+                    "ray_direction": list(map(float, ray_direction)), "screen_pos": [list(screen_pos)],
+                    "modifier": None})
+
+    def close(self) -> None:
+        try:
+            self.ws.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self._thread.join(2.0)

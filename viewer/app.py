@@ -266,11 +266,14 @@ class ViewerApp:
         if s is not None:
             s.closed = True
 
-    def wait_for_session(self, timeout: float = 30.0, client_id: int | None = None) -> "ClientSession":
+    def wait_for_session(self, timeout: float = 30.0, client_id: int | None = None,
+                         exclude: set[int] | frozenset[int] = frozenset()) -> "ClientSession":
+        """The newest ready session (of ``client_id``, or not in ``exclude``), waiting for it."""
         t_end = time.monotonic() + timeout
         with self._session_event:
             while True:
-                ready = [s for cid, s in self.sessions.items() if (client_id is None or cid == client_id) and s.ready]
+                ready = [s for cid, s in self.sessions.items()
+                         if (client_id is None or cid == client_id) and cid not in exclude and s.ready]
                 if ready:
                     return ready[-1]
                 left = t_end - time.monotonic()
@@ -292,6 +295,10 @@ class ViewerApp:
             while len(self._drawings) > 64:
                 self._drawings.popitem(last=False)
         return d
+
+    def clear_prediction_cache(self) -> None:
+        with self._cache_lock:
+            self._pred_cache.clear()
 
     def predict(self, predictor: Predictor, key: tuple, scene: Scene, sel: SelectorSettings) -> tuple[Prediction, bool]:
         """(prediction, cache hit) of ``scene`` — cached on (model, scene, dropped set, sizes)."""
@@ -334,6 +341,20 @@ def multi_mode_key(metrics: dict) -> str:
     return multi[0] if multi else "K1"
 
 
+def _same_spec(a: draw.NodeSpec | None, b: draw.NodeSpec) -> bool:
+    if a is None or a.kind != b.kind or a.args.keys() != b.args.keys():
+        return False
+    for k, v in a.args.items():
+        w = b.args[k]
+        if isinstance(v, np.ndarray) or isinstance(w, np.ndarray):
+            if not (isinstance(v, np.ndarray) and isinstance(w, np.ndarray) and v.shape == w.shape
+                    and v.dtype == w.dtype and np.array_equal(v, w)):
+                return False
+        elif v != w:
+            return False
+    return True
+
+
 def _fmt(v: float | None, nd: int = 2) -> str:
     return "–" if v is None else f"{v:.{nd}f}"
 
@@ -370,6 +391,7 @@ class ClientSession:
         self.error: str | None = None
         self.message = ""
         self.nodes: dict[str, Any] = {}
+        self._specs: dict[str, draw.NodeSpec] = {}
         self._layer_nodes: dict[str, list[str]] = {}
         self._layer_keys: dict[str, Any] = {}
         self.timings: list[UpdateTiming] = []
@@ -896,6 +918,7 @@ class ClientSession:
         self._layer_keys.pop(layer, None)
 
     def _remove_node(self, name: str) -> None:
+        self._specs.pop(name, None)
         h = self.nodes.pop(name, None)
         if h is not None:
             try:
@@ -904,6 +927,21 @@ class ClientSession:
                 pass
 
     def _add_node(self, s: draw.NodeSpec) -> None:
+        """Add (or replace) one node; a node whose spec is unchanged is left alone."""
+        old = self._specs.get(s.name)
+        if s.name in self.nodes and _same_spec(old, s):
+            return
+        if s.kind == "label" and old is not None and old.kind == "label" and s.name in self.nodes:
+            # Cheaper than a new node: only text / position change (score labels on every edit).
+            h = self.nodes[s.name]
+            if old.args["text"] != s.args["text"]:
+                h.text = s.args["text"]
+            if old.args["position"] != s.args["position"]:
+                h.position = s.args["position"]
+            if all(old.args[k] == s.args[k] for k in s.args if k not in ("text", "position")):
+                self._specs[s.name] = s
+                return
+        self._specs[s.name] = s
         sc = self.client.scene
         a = dict(s.args)
         if s.kind == "segments":
@@ -930,10 +968,12 @@ class ClientSession:
         except Exception:  # noqa: BLE001 - no camera message yet
             aspect = 16 / 9
         tan = np.tan(CAMERA_FOV_RAD / 2)
-        # The control panel covers the right ~third of a wide window: frame into the rest.
+        # The control panel covers the right ~quarter of a wide window: frame into the rest
+        # (fit the box into 70 % of the width and shift the camera so the box sits left of centre).
         height = max(half[1] / tan, half[0] / (tan * max(aspect * 0.7, 0.5)))
         height = float(np.clip(height, 60.0, 900.0))
-        cx, cy = float(centre[0]), float(centre[1])
+        shift = 0.15 * 2 * height * tan * aspect if aspect > 1.2 else 0.0
+        cx, cy = float(centre[0] + shift), float(centre[1])
         try:
             cam.fov = float(CAMERA_FOV_RAD)
             cam.far = 5000.0

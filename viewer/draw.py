@@ -46,7 +46,7 @@ _PROB_STOPS = np.array([(254, 217, 118), (253, 141, 60), (240, 59, 32), (189, 0,
 Z = {
     "drivable": -0.06, "crosswalks": -0.04, "lanes": 0.0, "lanes_dropped": 0.02, "history": 0.05,
     "agents": 0.08, "free_anchors": 0.10, "road_anchors": 0.12, "paths": 0.16, "decoded": 0.20,
-    "goals": 0.24, "future_gt": 0.28, "compare": 0.30, "final": 0.32, "labels": 0.5,
+    "goals": 0.24, "compare": 0.30, "final": 0.32, "future_gt": 0.36, "labels": 0.5,
 }
 
 
@@ -306,16 +306,25 @@ class SceneDrawing:
         return [n for n in out if n is not None]
 
     def lane_ids(self, dropped: set[int] | frozenset[int], centre: np.ndarray, radius_m: float = 45.0,
-                 limit: int = 60) -> list[NodeSpec]:
-        """Lane-id labels of the lanes whose midpoint lies within ``radius_m`` of ``centre``."""
+                 limit: int = 50, min_gap_m: float = 7.0) -> list[NodeSpec]:
+        """Lane-id labels at lane midpoints within ``radius_m`` of ``centre``, nearest first,
+        skipping any label closer than ``min_gap_m`` to one already placed (no clutter)."""
         if len(self.lane_id) == 0:
             return []
         d = np.linalg.norm(self.lane_mid - centre, axis=-1)
-        rows = np.argsort(d)[: limit]
-        rows = rows[d[rows] <= radius_m]
-        return [label_node(f"/map/lane_ids/{int(self.lane_id[r])}",
-                           f"{int(self.lane_id[r])}{' ✕' if int(self.lane_id[r]) in dropped else ''}",
-                           self.lane_mid[r], z=Z["labels"] - 0.1, scale=0.55, anchor="center-center") for r in rows]
+        placed: list[np.ndarray] = []
+        out = []
+        for r in np.argsort(d):
+            if d[r] > radius_m or len(out) >= limit:
+                break
+            p = self.lane_mid[r]
+            if placed and np.min(np.linalg.norm(np.asarray(placed) - p, axis=-1)) < min_gap_m:
+                continue
+            placed.append(p)
+            lid = int(self.lane_id[r])
+            out.append(label_node(f"/map/lane_ids/{lid}", f"{lid}{' ✕' if lid in dropped else ''}", p,
+                                  z=Z["labels"] - 0.1, scale=0.55, anchor="center-center"))
+        return out
 
     def drivable_nodes(self) -> list[NodeSpec]:
         v, f = self.drivable
@@ -358,11 +367,13 @@ class SceneDrawing:
         return [n] if n else []
 
     def future_nodes(self) -> list[NodeSpec]:
+        """Ground-truth future of the focal agent: dashed (so predictions below stay visible),
+        drawn on top, with its end point."""
         segs, _ = polyline_segments([self.future], Z["future_gt"])
         if len(segs) == 0:
             return []
-        out = [segments_node("/agents/future_gt", segs[::1], FUTURE_GT, 3.0),
-               points_node("/agents/future_gt/end", self.future[-1:], Z["future_gt"], FUTURE_GT, 1.4)]
+        out = [segments_node("/agents/future_gt", segs[::2], FUTURE_GT, 3.0),
+               points_node("/agents/future_gt_end", self.future[-1:], Z["future_gt"], FUTURE_GT, 1.2)]
         return [n for n in out if n is not None]
 
 
@@ -406,7 +417,7 @@ def goal_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     xy = _xy(g.goal_points, origin).reshape(-1, 2)
     p = joint.reshape(-1)
     order = np.argsort(p)
-    n = points_node("/pih/longitudinal/goals", xy[order], Z["goals"], prob_colors(p[order]), 1.1)
+    n = points_node("/pih/longitudinal/goals", xy[order], Z["goals"], prob_colors(p[order]), 0.7)
     return [n] if n else []
 
 
@@ -428,7 +439,7 @@ def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = "/pih/predicti
     xy = _xy(g.trajectories, origin)
     segs = array_segments(xy, z)
     out = [segments_node(f"{root}/trajectories", segs, color, 4.0),
-           points_node(f"{root}/endpoints", xy[:, -1], z, color, 1.5)]
+           points_node(f"{root}/endpoints", xy[:, -1], z, color, 1.2)]
     order = np.argsort(-g.scores)
     for rank, k in enumerate(order):
         out.append(label_node(f"{root}/labels/{rank}", f"{tag}{g.scores[k]:.2f}", xy[k, -1], scale=0.75,

@@ -1,0 +1,115 @@
+"""Measure the viewer's click -> prediction-sent time, server side, over real websocket clicks.
+
+    python -m viewer.latency [--scene synth_102_000000] [--edits 20] [--checkpoint PATH] [--compare]
+
+A headless client (viewer.headless) clicks on lanes near the focal agent exactly as the browser
+does (a ScenePointerMessage with a camera ray); each click drops or restores a lane and the
+app re-predicts. Every edit changes the map, so no prediction comes from the cache. Prints
+the median total and the median of each part (features / network / selector / metrics /
+drawing) as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def click_lanes(session, n_lanes: int = 6) -> list[int]:
+    """Lanes near the focal agent whose midpoint picks the lane itself (unambiguous clicks)."""
+    d = session.drawing
+    dist = np.linalg.norm(d.lane_mid, axis=-1)
+    out = []
+    for r in np.argsort(dist):
+        lid = int(d.lane_id[r])
+        if d.nearest_lane(d.lane_mid[r]) == lid:
+            out.append(lid)
+        if len(out) == n_lanes:
+            break
+    return out
+
+
+def measure(app, client, session, edits: int = 20, timeout_s: float = 30.0) -> dict:
+    """Click ``edits`` times on distinct lanes (drop, then restore in order)."""
+    lanes = click_lanes(session, n_lanes=edits)
+    if not lanes:
+        raise RuntimeError("no clickable lane in this scene")
+    timings = []
+    # Drop lanes one by one (each map is new, so every edit predicts afresh); if the scene has
+    # fewer clickable lanes than edits, restore them in the same order (again new maps).
+    seq = []
+    while len(seq) < edits:
+        seq += lanes + lanes[:-1]
+    for lid in seq[:edits]:
+        n0 = len(session.timings)
+        mid = session.drawing.lane_midpoint(lid)
+        client.click((float(mid[0]), float(mid[1]), 150.0), (0.0, 0.0, -1.0))
+        t_end = time.monotonic() + timeout_s
+        while len(session.timings) == n0 and time.monotonic() < t_end:
+            time.sleep(0.002)
+        if len(session.timings) == n0:
+            raise TimeoutError("the click produced no update")
+        timings.append(session.timings[-1])
+    fresh = [t for t in timings if not t.cached]
+    med = (lambda xs: float(np.median(xs)) if xs else None)
+    return {
+        "edits": len(timings), "fresh_predictions": len(fresh),
+        "median_total_ms": med([t.total_ms for t in timings]),
+        "p90_total_ms": float(np.percentile([t.total_ms for t in timings], 90)),
+        "max_total_ms": float(max(t.total_ms for t in timings)),
+        "median_features_ms": med([t.features_ms for t in fresh]),
+        "median_network_ms": med([t.network_ms for t in fresh]),
+        "median_selector_ms": med([t.selector_ms for t in fresh]),
+        "median_metrics_ms": med([t.metrics_ms for t in timings]),
+        "median_drawing_ms": med([t.drawing_ms for t in timings]),
+        "totals_ms": [round(t.total_ms, 1) for t in timings],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=Path, default=None)
+    ap.add_argument("--scene", default="synth_102_000000")
+    ap.add_argument("--edits", type=int, default=20)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--compare-checkpoint", type=Path, default=None)
+    ap.add_argument("--compare", action="store_true", help="also run the compared model on every edit")
+    ap.add_argument("--warmup", type=int, default=3)
+    args = ap.parse_args(argv)
+
+    from pih.cli import sample_scenes_dir
+    from viewer.app import ViewerApp
+    from viewer.headless import HeadlessClient
+
+    app = ViewerApp(args.scenes or sample_scenes_dir(), checkpoint=args.checkpoint,
+                    compare_checkpoint=args.compare_checkpoint, port=0, session_recording=False,
+                    record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-"))).start()
+    client = HeadlessClient(app.port)
+    try:
+        s = app.wait_for_session(timeout=60)
+        i = next((k for k, e in enumerate(app.catalog.entries) if e.path.name == args.scene), None)
+        if i is not None:
+            s.select(i)
+        if args.compare:
+            s.set_compare(True)
+        if args.warmup:
+            measure(app, client, s, edits=2 * args.warmup)  # warm-up: allocator, torch
+            s.reset()
+            app.clear_prediction_cache()  # every measured edit predicts afresh
+        res = measure(app, client, s, edits=args.edits)
+        res["scene"] = s.base.scenario_id
+        res["compare"] = bool(args.compare)
+        print(json.dumps(res, indent=1))
+    finally:
+        client.close()
+        app.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -825,7 +825,7 @@ class ClientSession:
             except Exception as e:  # noqa: BLE001 - show it, keep the app alive
                 self.error = f"drawing failed: {one_line(e)}"
                 status = self._status_md()
-            self.g_metrics.content = self._metrics_md(pred, metrics, cmp_metrics)
+            self.g_metrics.content = self._metrics_md(pred, metrics, cmp_metrics, cmp)
             self.g_edits.content = edits
             self._set_status(status)
         self.client.flush()
@@ -1011,11 +1011,18 @@ class ClientSession:
             rows.append("Restored: " + ", ".join(map(str, sorted(self.manual_restored))))
         return "  \n".join(rows)
 
-    def _metrics_md(self, pred: Prediction | None, metrics: dict | None, cmp_metrics: dict | None) -> str:
+    def _metrics_md(self, pred: Prediction | None, metrics: dict | None, cmp_metrics: dict | None,
+                    cmp: Prediction | None = None) -> str:
         if pred is None:
             return "No prediction."
+        scores = []
+        for name, p in (("PiH", pred), (self.app.compare_predictor.name if self.app.compare_predictor else "", cmp)):
+            if p is not None:
+                sc = p.output.scores[0][p.output.trajectory_valid[0]].numpy()
+                scores.append(f"{name} scores: " + ", ".join(f"{v:.2f}" for v in np.sort(sc)[::-1]))
+        tail = "\n\n" + "  \n".join(scores)
         if metrics is None:
-            return "This scene has no ground-truth future: no metrics."
+            return "This scene has no ground-truth future: no metrics." + tail
         cols = [("PiH", metrics)]
         if cmp_metrics is not None and self.app.compare_predictor is not None:
             cols.append((self.app.compare_predictor.name, cmp_metrics))
@@ -1030,7 +1037,7 @@ class ClientSession:
                 v, n = c["lateral_DE"].get(s, [None, 0])
                 vals.append(_fmt(v) if n else "–")
             rows.append(f"| lateral DE {s} m | " + " | ".join(vals) + " |")
-        return head + "\n".join(rows) + "\n\nK = the K slider (6 is the benchmark setting)."
+        return head + "\n".join(rows) + "\n\nK = the K slider (6 is the benchmark setting)." + tail
 
     def _timing_md(self, tm: UpdateTiming) -> str:
         recent = [t.total_ms for t in self.timings[-20:] if not t.cached]

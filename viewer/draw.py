@@ -373,7 +373,7 @@ class SceneDrawing:
         if len(segs) == 0:
             return []
         out = [segments_node("/agents/future_gt", segs[::2], FUTURE_GT, 3.0),
-               points_node("/agents/future_gt_end", self.future[-1:], Z["future_gt"], FUTURE_GT, 1.2)]
+               points_node("/agents/future_gt_end", self.future[-1:], Z["future_gt"], FUTURE_GT, 0.6)]
         return [n for n in out if n is not None]
 
 
@@ -417,7 +417,7 @@ def goal_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     xy = _xy(g.goal_points, origin).reshape(-1, 2)
     p = joint.reshape(-1)
     order = np.argsort(p)
-    n = points_node("/pih/longitudinal/goals", xy[order], Z["goals"], prob_colors(p[order]), 0.7)
+    n = points_node("/pih/longitudinal/goals", xy[order], Z["goals"], prob_colors(p[order]), 0.45)
     return [n] if n else []
 
 
@@ -432,16 +432,27 @@ def decoded_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
 
 
 def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = "/pih/prediction", color=FULL,
-                tag: str = "", z: float = Z["final"]) -> list[NodeSpec]:
-    """The K final trajectories (thick), their end points, and one score label each."""
+                tag: str = "", z: float = Z["final"], merge_m: float = 2.5) -> list[NodeSpec]:
+    """The K final trajectories (thick), their end points, and their score labels."""
     if len(g.trajectories) == 0:
         return []
     xy = _xy(g.trajectories, origin)
     segs = array_segments(xy, z)
     out = [segments_node(f"{root}/trajectories", segs, color, 4.0),
-           points_node(f"{root}/endpoints", xy[:, -1], z, color, 1.2)]
-    order = np.argsort(-g.scores)
-    for rank, k in enumerate(order):
-        out.append(label_node(f"{root}/labels/{rank}", f"{tag}{g.scores[k]:.2f}", xy[k, -1], scale=0.75,
-                              anchor="bottom-left" if not tag.startswith("road") else "top-left"))
+           points_node(f"{root}/endpoints", xy[:, -1], z, color, 0.6)]
+    # One label per group of end points closer than ``merge_m`` (scores joined, best first), so
+    # that clustered modes do not stack unreadable labels on top of each other.
+    groups: list[tuple[np.ndarray, list[float]]] = []
+    for k in np.argsort(-g.scores):
+        end = xy[k, -1]
+        for gxy, scores in groups:
+            if np.linalg.norm(gxy - end) < merge_m:
+                scores.append(float(g.scores[k]))
+                break
+        else:
+            groups.append((end, [float(g.scores[k])]))
+    for rank, (end, scores) in enumerate(groups):
+        # The compared model's labels sit left of its end points, the full model's right of them.
+        out.append(label_node(f"{root}/labels/{rank}", tag + " / ".join(f"{v:.2f}" for v in scores), end, scale=0.7,
+                              anchor="center-right" if tag.startswith("road") else "center-left"))
     return [n for n in out if n is not None]

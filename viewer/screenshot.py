@@ -1,6 +1,6 @@
 """Screenshots of the viewer in headless Chromium (the README image and the browser test).
 
-    python -m viewer.screenshot --out docs/screenshot.png [--scene synth_102_000000] [--checkpoint PATH]
+    python -m viewer.screenshot --out docs/screenshot.png [--scene synth_113_000000] [--checkpoint PATH]
 
 Starts the app in-process on a free port, opens it in Debian's Chromium through Playwright
 (software WebGL), waits until the canvas has settled and saves a PNG.
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
     ap.add_argument("--scenes", type=Path, default=None)
-    ap.add_argument("--scene", default="synth_102_000000", help="scenario folder name to show")
+    ap.add_argument("--scene", default="synth_113_000000", help="scenario folder name to show")
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--compare-checkpoint", type=Path, default=None)
     ap.add_argument("--compare", action="store_true", help="overlay the road-following-only model")

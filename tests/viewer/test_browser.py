@@ -1,0 +1,151 @@
+"""`pih view` in a real browser: headless Chromium (software WebGL) loads the page, the canvas
+shows the map, a layer toggle in the page changes the picture, and a mouse click on a lane
+drops it on the server. Screenshots go to test-artifacts/viewer/."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from tests.conftest import ARTIFACTS, SAMPLE_SCENES
+from tests.viewer.test_app import checkpoints  # noqa: F401 - shared fixture
+from viewer.screenshot import canvas_box, chromium_path, save_png, wait_settled, world_to_screen
+
+pytestmark = pytest.mark.browser
+OUT = ARTIFACTS / "viewer"
+SCENE = "synth_102_000000"
+
+
+@pytest.fixture(scope="module")
+def page_and_session(checkpoints, tmp_path_factory):  # noqa: F811
+    if chromium_path() is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    pytest.importorskip("playwright.sync_api")
+    from viewer.app import ViewerApp
+    from viewer.screenshot import browser_page
+
+    app = ViewerApp(SAMPLE_SCENES, checkpoint=checkpoints["full"], compare_checkpoint=checkpoints["road_only"],
+                    port=0, record_dir=tmp_path_factory.mktemp("rec"), session_recording=False).start()
+    try:
+        with browser_page(app.url, 1600, 900) as page:
+            s = app.wait_for_session(timeout=90)
+            i = next(k for k, e in enumerate(app.catalog.entries) if e.path.name == SCENE)
+            s.select(i)
+            yield app, page, s
+    finally:
+        app.stop()
+
+
+def _diff(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean())
+
+
+def _clip(page) -> dict:
+    b = canvas_box(page)
+    # Leave out the control panel (right) so that only the 3-D view is compared.
+    return {"x": b["x"], "y": b["y"], "width": b["width"] * 0.68, "height": b["height"]}
+
+
+def test_canvas_renders_the_scene(page_and_session):
+    app, page, s = page_and_session
+    OUT.mkdir(parents=True, exist_ok=True)
+    full = wait_settled(page)
+    save_png(full, OUT / "01_page.png")
+    img = wait_settled(page, _clip(page))
+    assert img.std() > 10, "the canvas looks blank"
+    # The map is drawn: many distinct colours (lanes, drivable area, paths, goals, trajectories).
+    colours = np.unique((img // 16).reshape(-1, 3), axis=0)
+    assert len(colours) > 20
+    # Green final trajectories are on screen.
+    green = (img[..., 1] > 130) & (img[..., 0] < 80) & (img[..., 2] < 120)
+    assert green.sum() > 200
+    assert page.get_by_text("Layers").count() > 0 and page.get_by_text(SCENE).count() > 0
+
+
+def test_layer_toggle_changes_the_image(page_and_session):
+    app, page, s = page_and_session
+    clip = _clip(page)
+    before = wait_settled(page, clip)
+    # Click the checkbox in the page, as a user does.
+    page.get_by_text("Drivable area", exact=True).click()
+    t_end = time.monotonic() + 20
+    while s.layers["drivable"] and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert s.layers["drivable"] is False and "/map/drivable" not in s.nodes
+    after = wait_settled(page, clip)
+    save_png(after, OUT / "02_no_drivable.png")
+    assert _diff(before, after) > 0.5, "hiding the drivable area did not change the picture"
+    page.get_by_text("Drivable area", exact=True).click()
+    t_end = time.monotonic() + 20
+    while not s.layers["drivable"] and time.monotonic() < t_end:
+        time.sleep(0.05)
+    again = wait_settled(page, clip)
+    assert s.layers["drivable"] and _diff(before, again) < _diff(before, after)
+
+
+def _clickable_lane(s, page) -> tuple[int, tuple[float, float]]:
+    """A lane of the predicted road-following paths, with a page pixel on its centreline that
+    picks it, inside the 3-D view and away from every label (labels sit above the canvas)."""
+    box = canvas_box(page)
+    d = s.drawing
+    f = s.prediction.features
+    on_path = [int(x) for row in f.road_path_lane_ids[f.road_paths_valid] for x in row if x >= 0]
+    others = [int(x) for x in d.lane_id if int(x) not in on_path]
+    label_px = [world_to_screen(np.asarray(h.position[:2]), s.client.camera, box)
+                for n, h in s.nodes.items() if "/labels/" in n or n.startswith("/map/lane_ids/")]
+    for lid in on_path + others:
+        k = int(np.flatnonzero(d.lane_id == lid)[0])
+        for j in (5, 8, 12, 15):
+            p = d.centerline[k, j]
+            if d.nearest_lane(p, max_dist_m=4.0) != lid:
+                continue
+            # No other lane within 1.5 m: a pixel or two of error still picks this one.
+            others_d = [np.linalg.norm(d.centerline[m] - p, axis=-1).min() for m in range(len(d.lane_id)) if m != k]
+            if others_d and min(others_d) < 1.5:
+                continue
+            x, y = world_to_screen(p, s.client.camera, box)
+            inside = box["x"] + 30 < x < box["x"] + 0.65 * box["width"] and box["y"] + 30 < y < box["y"] + box["height"] - 30
+            if inside and all(np.hypot(x - lx, y - ly) > 45 for lx, ly in label_px):
+                return lid, (x, y)
+    pytest.skip("no lane to click on screen")
+
+
+def test_click_on_a_lane_drops_it(page_and_session):
+    app, page, s = page_and_session
+    clip = _clip(page)
+    before = wait_settled(page, clip)
+    lid, (x, y) = _clickable_lane(s, page)
+    n = len(s.timings)
+    page.mouse.click(x, y)
+    t_end = time.monotonic() + 30
+    while lid not in s.dropped and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert lid in s.dropped, f"clicking at ({x:.0f}, {y:.0f}) did not drop lane {lid} (last click {s.last_click})"
+    assert len(s.timings) > n and lid not in set(s.prediction.scene.lanes.lane_id.tolist())
+    assert "/map/lanes_dropped" in s.nodes
+    after = wait_settled(page, clip)
+    save_png(after, OUT / "03_lane_dropped.png")
+    assert _diff(before, after) > 0.05
+    # The dropped lane is drawn dashed red where it was.
+    red = (after[..., 0] > 190) & (after[..., 1] < 120) & (after[..., 2] < 120)
+    assert red.sum() > 20
+    # Click it again to restore it.
+    page.mouse.click(x, y)
+    t_end = time.monotonic() + 30
+    while lid in s.dropped and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert lid not in s.dropped
+
+
+def test_compare_mode_screenshot(page_and_session):
+    app, page, s = page_and_session
+    s.set_drop_rate(10, 0)
+    s.set_compare(True)
+    img = wait_settled(page)
+    save_png(img, OUT / "04_compare_drop10.png")
+    orange = (img[..., 0] > 220) & (img[..., 1] > 100) & (img[..., 1] < 170) & (img[..., 2] < 60)
+    assert orange.sum() > 100, "the road-only model's trajectories (orange) are not visible"
+    s.set_compare(False)
+    s.reset()

@@ -260,7 +260,9 @@ class ViewerApp:
             self.sessions[client.client_id] = session
             self._session_event.notify_all()
 
-    def _on_disconnect(self, client) -> None:
+    async def _on_disconnect(self, client) -> None:
+        # Async: runs on viser's event loop, so a tab closing while the server shuts down
+        # never needs the (already shut) thread pool. It only pops a dict entry.
         with self._session_event:
             s = self.sessions.pop(client.client_id, None)
         if s is not None:
@@ -416,6 +418,8 @@ class ClientSession:
         gui = self.client.gui
         cat = self.app.catalog
         self.g_status = gui.add_markdown("**PiH viewer** — loading…", order=0)
+        with gui.add_folder("Timing", order=0.5):
+            self.g_timing = gui.add_markdown("")
         with gui.add_folder("Scene", order=1):
             self.g_scene = gui.add_dropdown("Scene", cat.labels, initial_value=cat.labels[0])
             self.g_prevnext = gui.add_button_group("Browse", ["◀ Previous", "Next ▶"])
@@ -423,10 +427,13 @@ class ClientSession:
             self.g_open_path = gui.add_text("Open folder", "", hint="A scenario folder under the scenes folder "
                                             "(relative or absolute); anything outside it is refused.")
             self.g_open = gui.add_button("Open")
-        with gui.add_folder("Layers", order=2):
-            self.g_layers = {}
-            for key, label, default in LAYERS:
-                self.g_layers[key] = gui.add_checkbox(label, default)
+        with gui.add_folder("Map edits", order=2):
+            gui.add_markdown("Click a lane to drop it; click a dashed red lane to restore it.")
+            self.g_rate = gui.add_slider("Drop rate %", 0, 10, 1, 0, hint="Map-drop protocol: lanes within 5 m of "
+                                         "the ground-truth future, round(rate · lanes) of them.")
+            self.g_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
+            self.g_reset = gui.add_button("Reset map")
+            self.g_edits = gui.add_markdown("No lane dropped.")
         with gui.add_folder("Model", order=3):
             self.g_paths = gui.add_slider("L̄ paths", 1, 16, 1, self.sel.num_paths)
             self.g_goals = gui.add_slider("M̄ goals / path", 1, 30, 1, self.sel.num_goals)
@@ -436,23 +443,18 @@ class ClientSession:
                                               disabled=self.app.compare_predictor is None,
                                               hint=self.app.compare_note or "Full PiH is green, the compared model orange.")
             self.g_model = gui.add_markdown(self._model_md())
-        with gui.add_folder("Map edits", order=4):
-            gui.add_markdown("Click a lane to drop it; click a dashed red lane to restore it.")
-            self.g_rate = gui.add_slider("Drop rate %", 0, 10, 1, 0, hint="Map-drop protocol: lanes within 5 m of "
-                                         "the ground-truth future, round(rate · lanes) of them.")
-            self.g_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
-            self.g_reset = gui.add_button("Reset map")
-            self.g_edits = gui.add_markdown("No lane dropped.")
-        with gui.add_folder("Metrics", order=5):
+        with gui.add_folder("Metrics", order=4):
             self.g_metrics = gui.add_markdown("")
-        with gui.add_folder("Timing", order=6):
-            self.g_timing = gui.add_markdown("")
-        with gui.add_folder("Robustness", order=7, expand_by_default=False):
+        with gui.add_folder("Layers", order=5):
+            self.g_layers = {}
+            for key, label, default in LAYERS:
+                self.g_layers[key] = gui.add_checkbox(label, default)
+        with gui.add_folder("Robustness", order=6, expand_by_default=False):
             self.g_robust_btn = gui.add_button("Compute minADE/minFDE vs drop rate")
             self.g_robust_md = gui.add_markdown("This scene, both models, drop rates 0–10 % (current seed).")
             self.g_robust_folder = gui.add_folder("Plot")
             self.g_robust_plot = None
-        with gui.add_folder("Record", order=8, expand_by_default=False):
+        with gui.add_folder("Record", order=7, expand_by_default=False):
             self.g_record = gui.add_button("Record scene + edits (.rrd)")
             rec = self.app.recorder
             note = (f"Session recording: `{rec.path}`" if rec and not rec.error else

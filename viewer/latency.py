@@ -80,7 +80,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare-checkpoint", type=Path, default=None)
     ap.add_argument("--compare", action="store_true", help="also run the compared model on every edit")
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     args = ap.parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     from pih.cli import sample_scenes_dir
     from viewer.app import ViewerApp

@@ -152,8 +152,13 @@ class ViewerApp:
 
     def __init__(self, scenes_dir: Path | str, checkpoint: Path | str | None = None,
                  compare_checkpoint: Path | str | None = None, host: str = "127.0.0.1", port: int = 8080,
-                 record_dir: Path | str = "recordings", session_recording: bool = True) -> None:
+                 record_dir: Path | str = "recordings", session_recording: bool = True,
+                 torch_threads: int | None = 1) -> None:
         self.catalog = SceneCatalog(scenes_dir)
+        # Batch-1 inference is a few ms of small matmuls: one intra-op thread is as fast and,
+        # on a busy 2-core machine, avoids OpenMP spin-waits that turned 15 ms into 500 ms.
+        self.torch_threads = torch_threads
+        self._saved_threads: int | None = None
         # Wrong-kind or corrupt checkpoints raise CheckpointError (one line) here, at start-up.
         self.predictor = Predictor.from_checkpoint(checkpoint)
         self.model_desc = f"{self.predictor.name} ({Path(checkpoint).name if checkpoint else 'bundled'})"
@@ -191,6 +196,11 @@ class ViewerApp:
         import viser
         from viser import _messages
 
+        if self.torch_threads:
+            import torch
+
+            self._saved_threads = torch.get_num_threads()
+            torch.set_num_threads(self.torch_threads)
         if self.session_recording:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
             self.recorder = SessionRecorder(self.record_dir / f"session_{stamp}.rrd")
@@ -237,6 +247,11 @@ class ViewerApp:
             self.server = None
         if self.recorder is not None:
             self.recorder.close()
+        if self._saved_threads is not None:
+            import torch
+
+            torch.set_num_threads(self._saved_threads)
+            self._saved_threads = None
 
     @property
     def url(self) -> str:

@@ -80,12 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare-checkpoint", type=Path, default=None)
     ap.add_argument("--compare", action="store_true", help="also run the compared model on every edit")
     ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the viewer's default: 1)")
     args = ap.parse_args(argv)
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
 
     from pih.cli import sample_scenes_dir
     from viewer.app import ViewerApp
@@ -93,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
 
     app = ViewerApp(args.scenes or sample_scenes_dir(), checkpoint=args.checkpoint,
                     compare_checkpoint=args.compare_checkpoint, port=0, session_recording=False,
-                    record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-"))).start()
+                    record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-")), torch_threads=args.threads).start()
     client = HeadlessClient(app.port)
     try:
         s = app.wait_for_session(timeout=60)

@@ -578,7 +578,13 @@ class ClientSession:
                 self._refuse(f"skipped unreadable scene: {e}")
                 self._show_index(self.index)
             return False
-        drawing = self.app.drawing(index, scene)
+        try:
+            drawing = self.app.drawing(index, scene)
+        except Exception as e:  # noqa: BLE001 - odd map geometry must not take the tab down
+            with self.lock:
+                self._refuse(f"cannot draw {cat.entries[index].name}: {one_line(e)}")
+                self._show_index(self.index)
+            return False
         with self.lock:
             self.index = index
             self.base = scene

@@ -4,6 +4,7 @@ drops it on the server. Screenshots go to test-artifacts/viewer/."""
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -21,6 +22,8 @@ SCENE = "synth_102_000000"
 @pytest.fixture(scope="module")
 def page_and_session(checkpoints, tmp_path_factory):  # noqa: F811
     if chromium_path() is None:
+        if os.environ.get("PIH_REQUIRE_BROWSER"):  # CI installs chromium: a missing browser is a failure there
+            pytest.fail("PIH_REQUIRE_BROWSER is set but chromium is not installed")
         pytest.skip("chromium is not installed (apt-get install chromium)")
     pytest.importorskip("playwright.sync_api")
     from viewer.app import ViewerApp
@@ -109,7 +112,7 @@ def _clickable_lane(s, page) -> tuple[int, tuple[float, float]]:
             inside = box["x"] + 30 < x < box["x"] + 0.65 * box["width"] and box["y"] + 30 < y < box["y"] + box["height"] - 30
             if inside and all(np.hypot(x - lx, y - ly) > 45 for lx, ly in label_px):
                 return lid, (x, y)
-    pytest.skip("no lane to click on screen")
+    pytest.fail("no lane of the scene could be clicked on screen")
 
 
 def test_click_on_a_lane_drops_it(page_and_session):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -85,11 +87,14 @@ def test_standing_agent_has_no_lateral_loss():
 
 
 def test_a_few_steps_fit_a_tiny_set():
-    m = make_model().train()
+    # A narrower, shallower PiH keeps this test quick; the learning mechanics are the same.
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(variant_config("full"), hidden=32, mcg_blocks=2)
+    m = PiH(cfg, make_model().free_move_anchors).train()
     b = collate([scene_features(straight_scene(speed_mps=v)) for v in (4.0, 8.0, 12.0, 16.0)])
-    opt = torch.optim.Adam(m.parameters(), lr=3e-4)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
     first = None
-    for _ in range(600):
+    for _ in range(300):
         loss = m.loss(b).total
         first = first if first is not None else loss.item()
         opt.zero_grad()

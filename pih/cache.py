@@ -20,21 +20,25 @@ from tqdm import tqdm
 from pih.config import from_dict, to_dict
 from pih.errors import DataFormatError, PiHError
 from pih.features import BATCH_FIELDS, FeatureConfig, scene_features
+from pih.scene import drop_map
 
 META_FILE = "meta.json"
 
 
-def _features_of(args: tuple[str, FeatureConfig]):
-    """Worker: (path, cfg) -> (path, {field: array}, scenario id, behaviour) or (path, error)."""
+def _features_of(args: tuple[str, FeatureConfig, float, int]):
+    """Worker: (path, cfg, drop rate, drop seed) -> (path, {field: array}, scenario id, behaviour)
+    or (path, error, None, None). A positive drop rate applies the map-drop protocol first."""
     import warnings
 
     from pih.data.av2 import read_scenario
 
-    path, cfg = args
+    path, cfg, drop_rate, drop_seed = args
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             scene = read_scenario(path)
+        if drop_rate > 0:
+            scene = drop_map(scene, drop_rate, drop_seed, future_len=cfg.future_steps)
         f = scene_features(scene, cfg)
         if not f.has_future:
             raise DataFormatError(path, f"scene has no {cfg.future_steps}-step future after its current step")
@@ -45,11 +49,16 @@ def _features_of(args: tuple[str, FeatureConfig]):
 
 
 def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(), workers: int = 2,
-                progress: bool = True, limit: int | None = None) -> int:
+                progress: bool = True, limit: int | None = None, max_drop_rate: float = 0.0,
+                drop_seed: int = 0) -> int:
     """Featurise every scenario folder under ``data_dir`` into ``out``; returns the scene count.
 
     Unreadable scenes are skipped and listed in meta.json under "skipped" (never silently).
+    ``max_drop_rate`` > 0 builds a map-drop augmentation cache: scene i gets the map-drop
+    protocol at a rate drawn uniformly from [0.02, max_drop_rate] by rng(drop_seed, i).
     """
+    if not 0.0 <= max_drop_rate <= 1.0:
+        raise PiHError(f"--max-drop-rate {max_drop_rate} is outside 0..1")
     from pih.data.av2 import find_scenario_dirs
 
     dirs = [str(d) for d in find_scenario_dirs(data_dir)]
@@ -61,7 +70,9 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    jobs = [(d, cfg) for d in dirs]
+    rates = [float(np.random.default_rng([drop_seed, i]).uniform(min(0.02, max_drop_rate), max_drop_rate))
+             if max_drop_rate > 0 else 0.0 for i in range(len(dirs))]
+    jobs = [(d, cfg, r, drop_seed) for d, r in zip(dirs, rates)]
     results: dict[str, np.ndarray] = {}
     ids, behaviours, skipped = [], [], []
     n_ok = 0
@@ -97,7 +108,7 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
         del full
         os.replace(tmp / f"{name}.tmp.npy", tmp / f"{name}.npy")
     meta = {"feature_config": to_dict(cfg), "num_scenes": n_ok, "scenario_ids": ids, "behaviours": behaviours,
-            "skipped": skipped, "source": str(data_dir)}
+            "skipped": skipped, "source": str(data_dir), "max_drop_rate": max_drop_rate, "drop_seed": drop_seed}
     (tmp / META_FILE).write_text(json.dumps(meta))
     if out.exists():
         shutil.rmtree(out)

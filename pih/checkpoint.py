@@ -33,6 +33,7 @@ class TrainConfig:
     min_lr: float = 1e-5
     grad_clip: float = 5.0
     seed: int = 0
+    map_drop_augment: float = 0.0  # share of samples read from a map-dropped copy of the cache
     val_every: int = 1000
     val_scenes: int = 500
     checkpoint_every: int = 500

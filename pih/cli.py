@@ -128,11 +128,14 @@ def cache_cmd(
     out: Annotated[Path, typer.Option(help="Cache folder to (re)write.")],
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+    max_drop_rate: Annotated[float, typer.Option(
+        help="Build a map-drop augmentation cache: each scene's map broken at a rate in [0.02, this].")] = 0.0,
+    drop_seed: Annotated[int, typer.Option(help="Seed of the augmentation rates and lanes.")] = 1,
 ) -> None:
     """Featurise scenes into a memory-mapped cache that training reads."""
     from pih.cache import build_cache
 
-    n = build_cache(data, out, workers=workers, limit=limit)
+    n = build_cache(data, out, workers=workers, limit=limit, max_drop_rate=max_drop_rate, drop_seed=drop_seed)
     print(f"cached {n} scenes in {out}")
 
 
@@ -170,14 +173,18 @@ def train_cmd(
     val_every: Annotated[int, typer.Option(help="Validate every N steps.")] = 1000,
     threads: Annotated[Optional[int], typer.Option(help="torch CPU threads per process.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue out/last.pt exactly.")] = False,
+    augment_cache: Annotated[Optional[Path], typer.Option(
+        help="Map-dropped cache of the same scenes (pih cache --max-drop-rate).")] = None,
+    map_drop_augment: Annotated[float, typer.Option(
+        help="Share of training samples read from --augment-cache (0 = the paper's training).")] = 0.0,
 ) -> None:
     """Train PiH (or a variant). Run under `torchrun --nproc-per-node N` for data-parallel training."""
     from pih.checkpoint import TrainConfig, variant_config
     from pih.train import train
 
     cfg = TrainConfig(variant=variant or "full", model=variant_config(variant or "full"), steps=steps,
-                      batch_size=batch_size, lr=lr, seed=seed, val_every=val_every)
-    result = train(cfg, cache, out, val_cache, resume=resume, threads=threads)
+                      batch_size=batch_size, lr=lr, seed=seed, val_every=val_every, map_drop_augment=map_drop_augment)
+    result = train(cfg, cache, out, val_cache, resume=resume, threads=threads, augment_cache_path=augment_cache)
     print(f"wrote {result.checkpoint}")
 
 

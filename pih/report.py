@@ -155,11 +155,11 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
     tc = train_config(cfg, variant)
     if model_path.is_file() and info_path.is_file():
         payload = read_checkpoint(model_path)
-        if payload["train_config"] == to_dict(tc):
+        if from_dict(TrainConfig, payload["train_config"]) == tc:
             info = json.loads(info_path.read_text())
             return {**info, "checkpoint": str(model_path), "history": payload["history"]}
         log(f"{variant}: existing run has another config; retraining")
-    resume = (run / "last.pt").is_file() and read_checkpoint(run / "last.pt")["train_config"] == to_dict(tc)
+    resume = (run / "last.pt").is_file() and from_dict(TrainConfig, read_checkpoint(run / "last.pt")["train_config"]) == tc
     log(f"training {variant}: {cfg.steps} steps x batch {cfg.batch_size} x {cfg.nproc} process(es)"
         + (" (resuming)" if resume else ""))
     t = time.perf_counter()

@@ -23,7 +23,7 @@ from pih.cache import FeatureCache, load_cache
 from pih.checkpoint import TrainConfig, read_checkpoint, save_checkpoint
 from pih.config import from_dict
 from pih.errors import PiHError
-from pih.features import PiHBatch, batch_from_arrays
+from pih.features import BATCH_FIELDS, PiHBatch, batch_from_arrays
 from pih.metrics import MetricAccumulator
 from pih.model import PiH
 
@@ -75,13 +75,31 @@ class TrainResult:
     model: PiH
 
 
+def mixed_batch(cache: FeatureCache, augment: FeatureCache | None, share: float, idx: np.ndarray,
+                step: int, seed: int) -> PiHBatch:
+    """The batch of ``idx``; with an augmentation cache, each sample comes from it with
+    probability ``share`` (drawn from rng(seed, step), so resumed runs see the same batches)."""
+    batch = batch_from_arrays(cache.arrays, idx)
+    if augment is None or share <= 0:
+        return batch
+    take = np.random.default_rng([seed, step, 1]).random(len(idx)) < share
+    if take.any():
+        aug = batch_from_arrays(augment.arrays, idx[take])
+        rows = torch.from_numpy(np.flatnonzero(take))
+        for name in BATCH_FIELDS:
+            getattr(batch, name)[rows] = getattr(aug, name)
+    return batch
+
+
 def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_path: Path | None = None,
           resume: bool = False, progress: bool = True, threads: int | None = None,
-          stop_at: int | None = None) -> TrainResult:
+          stop_at: int | None = None, augment_cache_path: Path | None = None) -> TrainResult:
     """Train a model; the final weights-only checkpoint is ``out_dir/model.pt``.
 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
     ``stop_at`` ends this run early at that step (after saving last.pt), to be resumed later.
+    ``augment_cache_path``: a map-dropped cache of the same scenes (``pih cache --max-drop-rate``),
+    read for a ``cfg.map_drop_augment`` share of the samples.
     """
     rank, world, local_rank = _dist_env()
     distributed = world > 1
@@ -97,6 +115,13 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
     if cache.feature_config != cfg.model.features:
         raise PiHError(f"{train_cache_path}: cache was built with another FeatureConfig than the model's")
     val_cache = load_cache(val_cache_path) if val_cache_path else None
+    augment = None
+    if cfg.map_drop_augment > 0:
+        if augment_cache_path is None:
+            raise PiHError("map_drop_augment > 0 needs an augmentation cache (--augment-cache)")
+        augment = load_cache(augment_cache_path)
+        if augment.scenario_ids != cache.scenario_ids:
+            raise PiHError(f"{augment_cache_path}: augmentation cache does not hold the training cache's scenes")
     out_dir = Path(out_dir)
     last_path = out_dir / "last.pt"
 
@@ -146,7 +171,7 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     while step < end:
         idx = step_indices(cache.num_scenes, step, cfg.batch_size, world, rank, cfg.seed)
-        batch: PiHBatch = batch_from_arrays(cache.arrays, idx).to(device)
+        batch: PiHBatch = mixed_batch(cache, augment, cfg.map_drop_augment, idx, step, cfg.seed).to(device)
         losses = step_module(batch)
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()

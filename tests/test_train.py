@@ -113,3 +113,29 @@ def test_distributed_two_processes_end_with_identical_weights(tiny_cache, tmp_pa
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     init = load_model(tmp_path / "model.pt")[0].state_dict()
     assert all(torch.equal(init[k], a[k]) for k in a)  # rank 0 saved what both ranks hold
+
+
+def test_map_drop_augmentation_cache_and_mixing(tiny_cache, tmp_path):
+    from pih.train import mixed_batch
+
+    data = tiny_cache.parent / "data"
+    build_cache(data, tmp_path / "aug", workers=1, progress=False, max_drop_rate=1.0, drop_seed=1)
+    intact, aug = load_cache(tiny_cache), load_cache(tmp_path / "aug")
+    assert aug.scenario_ids == intact.scenario_ids
+    # Rates drawn up to 100 %: lanes near the future are gone, so fewer road segments (a rate
+    # below 1/16 rounds to no lane at all for these 8-lane maps).
+    n_aug = aug.arrays["x_road_valid"].any(-1).sum(-1)
+    n_intact = intact.arrays["x_road_valid"].any(-1).sum(-1)
+    assert (n_aug <= n_intact).all() and (n_aug < n_intact).sum() >= 6
+    idx = np.arange(8)
+    plain = mixed_batch(intact, aug, 0.0, idx, step=0, seed=0)
+    torch.testing.assert_close(plain.x_road, torch.from_numpy(np.array(intact.arrays["x_road"])))
+    mixed = mixed_batch(intact, aug, 0.5, idx, step=0, seed=0)
+    took = (mixed.x_road != plain.x_road).flatten(1).any(-1)
+    assert 0 < took.sum() < 8
+    torch.testing.assert_close(mixed.x_road[took], torch.from_numpy(np.array(aug.arrays["x_road"]))[took])
+    torch.testing.assert_close(mixed.future_xy, plain.future_xy)  # ground truth is the same scene
+    again = mixed_batch(intact, aug, 0.5, idx, step=0, seed=0)
+    torch.testing.assert_close(again.x_road, mixed.x_road)
+    with pytest.raises(PiHError, match="augmentation cache"):
+        train(dataclasses.replace(cfg(), map_drop_augment=0.5), tiny_cache, tmp_path / "r", progress=False)

@@ -222,7 +222,8 @@ def robustness_cmd(
     data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
     out: Annotated[Path, typer.Option(help="Folder for robustness.json / .md / .png.")] = Path("reports/robustness"),
     model: Annotated[Optional[list[str]], typer.Option(
-        help="Models to compare (repeatable): full, road_only (bundled), cv, cv-k6, or a checkpoint path.")] = None,
+        help="Models to compare (repeatable): full, road_only (bundled), cv, cv-k6, or a checkpoint path; "
+             "LABEL=PATH names a checkpoint in the tables.")] = None,
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
 ) -> None:

@@ -14,7 +14,17 @@ METRICS = (("K6", "minADE"), ("K6", "minFDE"), ("K6", "MR"), ("K1", "minFDE"))
 
 
 def resolve_spec(spec: str) -> Predictor | str:
-    """A model spec: a baseline (cv, cv-k6), a bundled variant (full, road_only) or a checkpoint path."""
+    """A model spec: a baseline (cv, cv-k6), a bundled variant (full, road_only) or a checkpoint path,
+    optionally labelled as ``LABEL=SPEC`` (two checkpoints of one variant need distinct labels)."""
+    label, sep, rest = spec.partition("=")
+    if sep:
+        if not label or not rest:
+            raise PiHError(f"model spec {spec!r}: write LABEL=SPEC with both parts non-empty")
+        model = resolve_spec(rest)
+        if isinstance(model, str):
+            raise PiHError(f"model spec {spec!r}: baselines keep their own names ({rest})")
+        model.name = label
+        return model
     if spec in ("cv", "cv-k6"):
         return spec
     if spec in ("full", "road_only"):
@@ -72,6 +82,10 @@ def run_robustness(data: Path, specs: list[str], out_dir: Path, seed: int = 0, l
                    progress: bool = True) -> dict:
     """Sweep, then write robustness.json, robustness.md and robustness.png into ``out_dir``."""
     models = [resolve_spec(s) for s in specs]
+    names = [model_name(m) for m in models]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise PiHError(f"two models are named {dup[0]!r}; label them as LABEL=PATH, e.g. {dup[0]}_aug=runs/x/model.pt")
     ss = load_scenes(data, limit, progress=progress)
     sweep = robustness_sweep(ss.scenes, models, seed=seed, progress=progress)
     result = {"data": str(data), "num_scenes": len(ss.scenes), "seed": seed, "rates": list(ROBUSTNESS_RATES),

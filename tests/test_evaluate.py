@@ -58,3 +58,17 @@ def test_score_matches_a_manual_metric_computation(sample_scenes, predictor):
     fde = np.linalg.norm(out.trajectories.numpy()[:, :, -1] - gt[:, None, -1], axis=-1)
     fde[~out.trajectory_valid.numpy()] = np.inf
     assert res["K6"]["minFDE"] == pytest.approx(fde.min(-1).mean(), rel=1e-5)
+
+
+def test_model_specs_take_labels_and_refuse_duplicate_names(tmp_path):
+    from pih.errors import PiHError
+    from pih.robustness import resolve_spec, run_robustness
+
+    labelled = resolve_spec("mine=full")
+    assert isinstance(labelled, Predictor) and labelled.name == "mine"
+    for bad in ("=full", "x=", "x=cv"):
+        with pytest.raises(PiHError, match="LABEL=SPEC|baselines"):
+            resolve_spec(bad)
+    with pytest.raises(PiHError, match="two models are named 'full'"):
+        run_robustness(tmp_path, ["full", "full"], tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()

@@ -11,6 +11,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 rr = pytest.importorskip("rerun")
@@ -44,6 +45,12 @@ def strict_rerun():
     rr.set_strict_mode(before)
 
 
+def _pydict(batch: pa.RecordBatch) -> dict:
+    """``batch.to_pydict()`` with timestamp columns as int64 ns (pyarrow needs pandas for ns datetimes)."""
+    cols = [c.cast(pa.int64()) if pa.types.is_timestamp(c.type) else c for c in batch.columns]
+    return pa.RecordBatch.from_arrays(cols, names=batch.schema.names).to_pydict()
+
+
 class Readback:
     """Rows of every entity of a .rrd's recording: [(timelines {name: value}, static, row dict)]."""
 
@@ -55,7 +62,7 @@ class Readback:
         self.timelines: set[str] = set()
         for chunk in reader.stream():
             self.timelines |= set(chunk.timeline_names)
-            data = chunk.to_record_batch().to_pydict()
+            data = _pydict(chunk.to_record_batch())
             names = chunk.timeline_names
             for i in range(chunk.num_rows):
                 times = {t: data[t][i] for t in names if data[t][i] is not None}
@@ -63,7 +70,7 @@ class Readback:
         self.views: list[dict] = []
         for bp in self.blueprints:
             for chunk in reader.stream(store=bp):
-                d = chunk.to_record_batch().to_pydict()
+                d = _pydict(chunk.to_record_batch())
                 if "ViewBlueprint:class_identifier" in d:
                     self.views.append({"class": d["ViewBlueprint:class_identifier"][-1][0],
                                        "origin": d["ViewBlueprint:space_origin"][-1][0]})

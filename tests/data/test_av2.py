@@ -6,9 +6,11 @@ import json
 import shutil
 import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.feather as feather
 import pyarrow.parquet as pq
 import pytest
@@ -96,10 +98,11 @@ def test_sensor_cuboids_are_in_the_city_frame(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sensor = read_sensor_log(log)
-    ann = feather.read_table(log / "annotations.feather").to_pandas()
-    poses = feather.read_table(log / "city_SE3_egovehicle.feather").to_pandas().set_index("timestamp_ns")
-    row = ann.iloc[123]
-    pose = poses.loc[row.timestamp_ns]
+    ann = feather.read_table(log / "annotations.feather")
+    poses = feather.read_table(log / "city_SE3_egovehicle.feather")
+    row = SimpleNamespace(**{k: v[0] for k, v in ann.slice(123, 1).to_pydict().items()})
+    hit = pc.equal(poses.column("timestamp_ns"), pa.scalar(row.timestamp_ns, poses.schema.field("timestamp_ns").type))
+    pose = SimpleNamespace(**{k: v[0] for k, v in poses.filter(hit).to_pydict().items()})
     qw, qx, qy, qz = pose.qw, pose.qx, pose.qy, pose.qz
     rot = np.array([[1 - 2 * (qy**2 + qz**2), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
                     [2 * (qx * qy + qz * qw), 1 - 2 * (qx**2 + qz**2), 2 * (qy * qz - qx * qw)],
@@ -120,9 +123,9 @@ def _copy_scenario(tmp_path: Path) -> tuple[Path, Path, Path]:
 
 
 def _rewrite(parquet: Path, fn) -> None:
-    df = pq.read_table(parquet).to_pandas()
-    df = fn(df)
-    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), parquet)
+    """Rewrite a scenario parquet through ``fn(table) -> table`` (pyarrow only, keeps metadata)."""
+    table = pq.read_table(parquet)
+    pq.write_table(fn(table).replace_schema_metadata(table.schema.metadata), parquet)
 
 
 def test_missing_folder_and_files(tmp_path):
@@ -159,9 +162,11 @@ def test_missing_columns(tmp_path):
 def test_non_finite_positions(tmp_path, value):
     d, parquet, _ = _copy_scenario(tmp_path)
 
-    def poison(df):
-        df.loc[df.index[7], "position_x"] = value
-        return df
+    def poison(t):
+        x = t.column("position_x").to_numpy().copy()
+        x[7] = value
+        i = t.schema.get_field_index("position_x")
+        return t.set_column(i, t.schema.field(i), pa.array(x, t.schema.field(i).type))
 
     _rewrite(parquet, poison)
     with pytest.raises(DataFormatError, match="position_x is not finite"):
@@ -170,16 +175,14 @@ def test_non_finite_positions(tmp_path, value):
 
 def test_absent_focal_track(tmp_path):
     d, parquet, _ = _copy_scenario(tmp_path)
-    _rewrite(parquet, lambda df: df[df.track_id != "138951"])
+    _rewrite(parquet, lambda t: t.filter(pc.not_equal(t.column("track_id"), "138951")))
     with pytest.raises(DataFormatError, match="focal track 138951 has no rows"):
         read_scenario(d)
 
 
 def test_duplicate_track_timestep_rows(tmp_path):
     d, parquet, _ = _copy_scenario(tmp_path)
-    import pandas as pd
-
-    _rewrite(parquet, lambda df: pd.concat([df, df.iloc[[3]]]))
+    _rewrite(parquet, lambda t: pa.concat_tables([t, t.slice(3, 1)]))
     with pytest.raises(DataFormatError, match="duplicate rows for track"):
         read_scenario(d)
 
@@ -213,10 +216,10 @@ def test_sensor_log_pose_missing_for_an_annotation(tmp_path):
     src = SENSOR_LOGS[0]
     d = tmp_path / src.name
     shutil.copytree(src, d)
-    poses = feather.read_table(d / "city_SE3_egovehicle.feather").to_pandas()
-    ann_ts = feather.read_table(d / "annotations.feather").column("timestamp_ns").to_numpy()
-    poses = poses[poses.timestamp_ns != ann_ts[0]]
-    feather.write_feather(pa.Table.from_pandas(poses, preserve_index=False), d / "city_SE3_egovehicle.feather")
+    poses = feather.read_table(d / "city_SE3_egovehicle.feather")
+    first_ann_ts = feather.read_table(d / "annotations.feather").column("timestamp_ns")[0]
+    poses = poses.filter(pc.not_equal(poses.column("timestamp_ns"), first_ann_ts))
+    feather.write_feather(poses, d / "city_SE3_egovehicle.feather")
     with pytest.raises(DataFormatError, match=r"city_SE3_egovehicle.feather: no ego pose at 1 annotation timestamps"):
         read_sensor_log(d)
 

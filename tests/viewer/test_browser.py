@@ -123,7 +123,8 @@ def test_click_on_a_lane_drops_it(page_and_session):
     n = len(s.timings)
     page.mouse.click(x, y)
     t_end = time.monotonic() + 30
-    while lid not in s.dropped and time.monotonic() < t_end:
+    # The click marks the lane dropped first, then re-runs the model; wait for both.
+    while (lid not in s.dropped or len(s.timings) <= n) and time.monotonic() < t_end:
         time.sleep(0.05)
     assert lid in s.dropped, f"clicking at ({x:.0f}, {y:.0f}) did not drop lane {lid} (last click {s.last_click})"
     assert len(s.timings) > n and lid not in set(s.prediction.scene.lanes.lane_id.tolist())

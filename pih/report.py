@@ -36,7 +36,10 @@ LABELS = {
     "road_only": "PiH w/o free-move (road-following only)", "free_only": "PiH free-move only",
     "no_temporal": "PiH w/o temporal MCG", "fm28": "PiH, 28 free-move", "fm38": "PiH, 38 free-move",
     "fm48": "PiH, 48 free-move", "cv": "constant velocity (K=1)", "cv-k6": "constant velocity, 6 variants",
+    "full_aug": "PiH (full), map-drop augmented", "road_only_aug": "PiH w/o free-move, map-drop augmented",
 }
+#: Suffix of the map-drop augmented runs (a departure from the paper's training, reported apart).
+AUG = "_aug"
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,11 @@ class ReportConfig:
     workers: int = 2
     eval_limit: int = 0  # 0: the whole test set
     drop_seed: int = 0
+    # Beyond the paper: variants trained again with map-drop augmentation (empty: none).
+    augment_variants: tuple[str, ...] = ()
+    map_drop_augment: float = 0.5  # share of training samples read from the map-dropped cache
+    augment_max_drop_rate: float = 0.1  # each training scene's map broken at a rate in [0.02, this]
+    augment_drop_seed: int = 1  # differs from drop_seed so that training never sees the test's drops
 
 
 def load_config(path: Path) -> ReportConfig:
@@ -125,34 +133,40 @@ def ensure_data(spec: DataSpec, work: Path, workers: int, log) -> Path:
     return out
 
 
-def ensure_cache(data: Path, work: Path, workers: int, log) -> Path:
+def ensure_cache(data: Path, work: Path, workers: int, log, max_drop_rate: float = 0.0, drop_seed: int = 0) -> Path:
+    """The feature cache of ``data`` (built once); with ``max_drop_rate`` > 0 its map-dropped copy."""
     from pih.cache import build_cache, load_cache
 
-    out = work / "cache" / data.name
+    out = work / "cache" / (data.name + ("_mapdrop" if max_drop_rate > 0 else ""))
     if (out / "meta.json").is_file():
         meta = json.loads((out / "meta.json").read_text())
-        if meta.get("source") == str(data):
+        if (meta.get("source") == str(data) and meta.get("max_drop_rate", 0.0) == max_drop_rate
+                and (max_drop_rate == 0 or meta.get("drop_seed") == drop_seed)):
             return out
     t = time.perf_counter()
-    n = build_cache(data, out, workers=workers)
-    log(f"cached features of {n} scenes in {time.perf_counter() - t:.0f} s -> {out}")
+    n = build_cache(data, out, workers=workers, max_drop_rate=max_drop_rate, drop_seed=drop_seed)
+    log(f"cached features of {n} scenes" + (f" (map drop up to {max_drop_rate:.0%})" if max_drop_rate else "")
+        + f" in {time.perf_counter() - t:.0f} s -> {out}")
     load_cache(out)
     return out
 
 
-def train_config(cfg: ReportConfig, variant: str) -> TrainConfig:
+def train_config(cfg: ReportConfig, variant: str, augment: bool = False) -> TrainConfig:
     return TrainConfig(variant=variant, model=variant_config(variant), steps=cfg.steps, batch_size=cfg.batch_size,
-                       lr=cfg.lr, seed=cfg.seed, val_every=cfg.val_every)
+                       lr=cfg.lr, seed=cfg.seed, val_every=cfg.val_every,
+                       map_drop_augment=cfg.map_drop_augment if augment else 0.0)
 
 
-def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache: Path, work: Path, log) -> dict:
-    """Train ``variant`` unless work/runs/<variant>/model.pt already holds the same config.
+def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache: Path, work: Path, log,
+                   augment_cache: Path | None = None) -> dict:
+    """Train ``variant`` unless work/runs/<variant>/model.pt already holds the same config
+    (work/runs_aug/<variant> when trained with ``augment_cache``).
 
     Returns {"checkpoint", "wall_s", "steps", "history"}; wall time is kept in run.json.
     """
-    run = work / "runs" / variant
+    run = work / ("runs_aug" if augment_cache is not None else "runs") / variant
     model_path, info_path = run / "model.pt", run / "run.json"
-    tc = train_config(cfg, variant)
+    tc = train_config(cfg, variant, augment=augment_cache is not None)
     if model_path.is_file() and info_path.is_file():
         payload = read_checkpoint(model_path)
         if from_dict(TrainConfig, payload["train_config"]) == tc:
@@ -160,7 +174,7 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
             return {**info, "checkpoint": str(model_path), "history": payload["history"]}
         log(f"{variant}: existing run has another config; retraining")
     resume = (run / "last.pt").is_file() and from_dict(TrainConfig, read_checkpoint(run / "last.pt")["train_config"]) == tc
-    log(f"training {variant}: {cfg.steps} steps x batch {cfg.batch_size} x {cfg.nproc} process(es)"
+    log(f"training {variant}{' with map-drop augmentation' if augment_cache else ''}: {cfg.steps} steps x batch {cfg.batch_size} x {cfg.nproc} process(es)"
         + (" (resuming)" if resume else ""))
     t = time.perf_counter()
     args = ["train", "--cache", str(train_cache), "--val-cache", str(val_cache), "--out", str(run),
@@ -168,6 +182,8 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
             "--seed", str(cfg.seed), "--val-every", str(cfg.val_every)]
     if cfg.threads:
         args += ["--threads", str(cfg.threads)]
+    if augment_cache is not None:
+        args += ["--augment-cache", str(augment_cache), "--map-drop-augment", str(cfg.map_drop_augment)]
     if resume:
         args.append("--resume")
     prev_wall = json.loads(info_path.read_text()).get("wall_s_partial", 0.0) if info_path.is_file() else 0.0
@@ -242,25 +258,38 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
     train_cache = ensure_cache(train_dir, work, cfg.workers, log)
     val_cache = ensure_cache(val_dir, work, cfg.workers, log)
     runs = {v: ensure_trained(cfg, v, train_cache, val_cache, work, log) for v in cfg.variants}
+    if cfg.augment_variants:
+        aug_cache = ensure_cache(train_dir, work, cfg.workers, log, cfg.augment_max_drop_rate, cfg.augment_drop_seed)
+        for v in cfg.augment_variants:
+            runs[v + AUG] = ensure_trained(cfg, v, train_cache, val_cache, work, log, augment_cache=aug_cache)
 
     log("scoring on the held-out set")
     ss = load_scenes(test_dir, cfg.eval_limit or None, progress=progress)
-    models = {v: Predictor.from_checkpoint(runs[v]["checkpoint"]) for v in cfg.variants}
+    models = {v: Predictor.from_checkpoint(runs[v]["checkpoint"]) for v in runs}
+    for v, m in models.items():
+        m.name = v
     feats = featurise(ss.scenes, models[cfg.variants[0]].feature_config)
     results = {v: score(m, feats) for v, m in models.items()}
     for b in ("cv", "cv-k6"):
         results[b] = score(b, feats)
-    rob_models = [models[v] for v in ROBUST if v in models] + ["cv-k6"]
+    aug_names = [v + AUG for v in cfg.augment_variants]
+    rob_models = [models[v] for v in ROBUST if v in models] + [models[v] for v in aug_names] + ["cv-k6"]
     log("map-drop sweep")
-    sweep = robustness_sweep(ss.scenes, rob_models, seed=cfg.drop_seed, progress=False)
+    sweep_all = robustness_sweep(ss.scenes, rob_models, seed=cfg.drop_seed, progress=False)
+    sweep = {k: v for k, v in sweep_all.items() if k not in aug_names}
     plot_sweep(sweep, out / "robustness.png", title=f"map-drop robustness, {len(ss.scenes)} held-out scenes")
+    sweep_aug = {}
+    if aug_names:
+        sweep_aug = {k: sweep_all[k] for k in [*cfg.augment_variants, *aug_names] if k in sweep_all}
+        plot_sweep(sweep_aug, out / "robustness_augmented.png",
+                   title=f"map-drop augmented training vs the paper's, {len(ss.scenes)} held-out scenes")
 
     real = {}
     real_dir = real_windows(Path(cfg.real_data), work, log) if cfg.real_data else None
     if real_dir is not None:
         rs = load_scenes(real_dir, progress=False)
         rf = featurise(rs.scenes, models[cfg.variants[0]].feature_config)
-        for v in ("full", "road_only"):
+        for v in ("full", "road_only", "full" + AUG, "road_only" + AUG):
             if v in models:
                 real[v] = score(models[v], rf)
         try:
@@ -273,7 +302,8 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
     plot_training(runs, out / "training.png")
 
     raw = {"config": to_dict(cfg), "machine": machine_description(), "num_test_scenes": len(ss.scenes),
-           "test_data": str(test_dir), "results": results, "robustness": sweep, "real": real,
+           "test_data": str(test_dir), "results": results, "robustness": sweep, "robustness_augmented": sweep_aug,
+           "real": real,
            "runs": {v: {k: r[k] for k in ("wall_s", "steps", "batch_size", "nproc", "checkpoint")} for v, r in runs.items()},
            "histories": {v: r["history"] for v, r in runs.items()}, "wall_s": time.perf_counter() - t_start}
     write_json(raw, out / "results.json")
@@ -371,6 +401,28 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
         L.append(f"| {LABELS.get(name, name)} | " + " | ".join(fmt(by_rate[f'{r:.2f}']['K6']['minFDE']) for r in rates)
                  + f" | {rel_ade[name][top]:+.2f} | {rel_fde[name][top]:+.2f} |")
     L.append("")
+
+    sweep_aug = raw.get("robustness_augmented") or {}
+    if sweep_aug:
+        aug = [v for v in sweep_aug if v.endswith(AUG)]
+        L.append("## Beyond the paper — training with map-drop augmentation\n")
+        L.append(f"The paper trains on intact maps. Here {', '.join(v[:-len(AUG)] for v in aug)} were trained again "
+                 f"with the same budget, reading {cfg.map_drop_augment:.0%} of the training samples from a copy of the "
+                 f"training set whose maps are broken by the same protocol at a rate drawn per scene from "
+                 f"[2%, {cfg.augment_max_drop_rate:.0%}] (drop seed {cfg.augment_drop_seed}; the test drops use seed "
+                 f"{cfg.drop_seed}). Held-out results on the intact map and under the sweep:\n")
+        L.append("![robustness, augmented](robustness_augmented.png)\n")
+        L.append("| method | minADE | minFDE | MR | " + " | ".join(f"minFDE @ {r:.0%}" for r in rates)
+                 + " | minFDE +x @10% | MR +x @10% |")
+        L.append("|---|---|---|---|" + "---|" * (len(rates) + 2))
+        rel_fde_a = relative_increase(sweep_aug, "minFDE")
+        rel_mr_a = relative_increase(sweep_aug, "MR")
+        for name, by_rate in sweep_aug.items():
+            r = res[name]["K6"]
+            L.append(f"| {LABELS.get(name, name)} | {fmt(r['minADE'])} | {fmt(r['minFDE'])} | {fmt(r['MR'])} | "
+                     + " | ".join(fmt(by_rate[f'{q:.2f}']['K6']['minFDE']) for q in rates)
+                     + f" | {rel_fde_a[name][top]:+.2f} | {rel_mr_a[name][top]:+.2f} |")
+        L.append("\n" + train_note(aug) + "\n")
 
     real = raw["real"]
     if real:

@@ -34,15 +34,21 @@ def test_tiny_report_end_to_end(tmp_path):
         name="tiny", work_dir=str(tmp_path / "work"), variants=("full", "road_only", "goal_only"),
         train=DataSpec(name="train", synth_n=90, seed=11), val=DataSpec(name="val", synth_n=8, seed=12),
         test=DataSpec(name="test", synth_n=10, seed=13), real_data=str(SHARED) if SHARED.is_dir() else "",
-        steps=2, batch_size=4, val_every=2, workers=1, threads=1)
+        steps=2, batch_size=4, val_every=2, workers=1, threads=1, augment_variants=("road_only",))
     raw = run_report(cfg, tmp_path / "out", progress=False)
     md = (tmp_path / "out" / "report.md").read_text()
     for heading in ("Table 1", "Table 2", "Table 3", "Table 4", "Figure 4"):
         assert heading in md
     assert (tmp_path / "out" / "robustness.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "out" / "results.json").read_text())
-    assert set(saved["results"]) == {"full", "road_only", "goal_only", "cv", "cv-k6"}
+    assert set(saved["results"]) == {"full", "road_only", "goal_only", "road_only_aug", "cv", "cv-k6"}
     assert saved["num_test_scenes"] == 10 and set(saved["robustness"]) == {"full", "road_only", "goal_only", "cv-k6"}
+    # The augmented run reads the map-dropped cache and is reported beside its paper-trained twin.
+    assert set(saved["robustness_augmented"]) == {"road_only", "road_only_aug"}
+    assert "map-drop augmentation" in md and (tmp_path / "out" / "robustness_augmented.png").is_file()
+    aug_meta = json.loads((tmp_path / "work" / "cache" / "train_seed11_n90_mapdrop" / "meta.json").read_text())
+    assert aug_meta["max_drop_rate"] == 0.1 and aug_meta["drop_seed"] == 1
+    assert saved["runs"]["road_only_aug"]["checkpoint"].endswith("runs_aug/road_only/model.pt")
     if SHARED.is_dir():
         assert "Real data" in md and saved["real"]["_num_scenes"] > 100
     # A second run reuses data, caches and the trained runs.

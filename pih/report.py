@@ -345,8 +345,9 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
                  f"{cfg.train.synth_n or cfg.train.path} scenes (seed {cfg.train.seed}), validated on "
                  f"{cfg.val.synth_n or cfg.val.path} (seed {cfg.val.seed}); training seed {cfg.seed}; machine: {raw['machine']}.")
     L = [f"# PiH report: {cfg.name}\n", cfg.description + "\n" if cfg.description else "",
-         f"Produced by `pih report --config <this config> --out <this folder>` in {raw['wall_s'] / 60:.0f} min "
-         f"(reused runs count with the wall time they took). {data_note}\n"]
+         f"Produced by `pih report --config <this config> --out <this folder>`; this run took "
+         f"{raw['wall_s'] / 60:.0f} min, reusing the runs it found already trained (each table lists the "
+         f"training wall time of its runs). {data_note}\n"]
 
     L.append("## Table 1 — benchmark (K=6 unless noted)\n")
     L.append("| method | minADE | minFDE | MR | brier-minFDE | minADE K=1 | minFDE K=1 | MR K=1 |")

@@ -81,6 +81,21 @@ class ReportConfig:
     augment_max_drop_rate: float = 0.1  # each training scene's map broken at a rate in [0.02, this]
     augment_drop_seed: int = 1  # differs from drop_seed so that training never sees the test's drops
 
+    def __post_init__(self) -> None:
+        """Refuse a bad config at load time, not hours later when its variant comes up."""
+        from pih.model import VARIANTS
+
+        for key in ("variants", "augment_variants"):
+            bad = [v for v in getattr(self, key) if v not in VARIANTS]
+            if bad:
+                raise PiHError(f"{key}: unknown variant {bad[0]!r}; choose from {', '.join(VARIANTS)}")
+        if not self.variants:
+            raise PiHError("variants: name at least one variant")
+        if self.augment_variants and not (0.0 < self.map_drop_augment <= 1.0):
+            raise PiHError(f"map_drop_augment = {self.map_drop_augment} is outside (0, 1]")
+        if self.augment_variants and not (0.0 < self.augment_max_drop_rate <= 1.0):
+            raise PiHError(f"augment_max_drop_rate = {self.augment_max_drop_rate} is outside (0, 1]")
+
 
 def load_config(path: Path) -> ReportConfig:
     if not path.is_file():
@@ -91,7 +106,7 @@ def load_config(path: Path) -> ReportConfig:
         raise PiHError(f"{path}: not valid TOML ({e})") from None
     try:
         return from_dict(ReportConfig, raw)
-    except TypeError as e:
+    except (TypeError, PiHError) as e:
         raise PiHError(f"{path}: {e}") from None
 
 

@@ -116,6 +116,8 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
         raise PiHError(f"{train_cache_path}: cache was built with another FeatureConfig than the model's")
     val_cache = load_cache(val_cache_path) if val_cache_path else None
     augment = None
+    if not 0.0 <= cfg.map_drop_augment <= 1.0:
+        raise PiHError(f"--map-drop-augment {cfg.map_drop_augment} is outside 0..1 (a share of the samples)")
     if cfg.map_drop_augment > 0:
         if augment_cache_path is None:
             raise PiHError("map_drop_augment > 0 needs an augmentation cache (--augment-cache)")

@@ -26,6 +26,12 @@ def test_bad_config(tmp_path):
     (tmp_path / "c.toml").write_text("stepz = 3")
     with pytest.raises(PiHError, match="unknown ReportConfig fields"):
         load_config(tmp_path / "c.toml")
+    (tmp_path / "c.toml").write_text('augment_variants = ["ful"]')
+    with pytest.raises(PiHError, match=r"c.toml: augment_variants: unknown variant 'ful'"):
+        load_config(tmp_path / "c.toml")
+    (tmp_path / "c.toml").write_text('augment_variants = ["full"]\nmap_drop_augment = 0.0')
+    with pytest.raises(PiHError, match=r"map_drop_augment = 0.0 is outside"):
+        load_config(tmp_path / "c.toml")
 
 
 @pytest.mark.slow

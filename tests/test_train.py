@@ -139,3 +139,6 @@ def test_map_drop_augmentation_cache_and_mixing(tiny_cache, tmp_path):
     torch.testing.assert_close(again.x_road, mixed.x_road)
     with pytest.raises(PiHError, match="augmentation cache"):
         train(dataclasses.replace(cfg(), map_drop_augment=0.5), tiny_cache, tmp_path / "r", progress=False)
+    with pytest.raises(PiHError, match="outside 0..1"):
+        train(dataclasses.replace(cfg(), map_drop_augment=1.5), tiny_cache, tmp_path / "r", progress=False,
+              augment_cache_path=tmp_path / "aug")

@@ -55,3 +55,31 @@ class HeadlessClient:
         except Exception:  # noqa: BLE001
             pass
         self._thread.join(2.0)
+
+
+def start_tool_app(scenes, checkpoint, compare_checkpoint, **kwargs):
+    """A ViewerApp for the offline tools (latency, screenshot): free port, no session recording,
+    recordings into a temporary folder. ``scenes`` None: the bundled sample scenes."""
+    import tempfile
+    from pathlib import Path
+
+    from pih.cli import sample_scenes_dir
+    from viewer.app import ViewerApp
+
+    return ViewerApp(scenes or sample_scenes_dir(), checkpoint=checkpoint, compare_checkpoint=compare_checkpoint,
+                     port=0, session_recording=False, record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-")),
+                     **kwargs).start()
+
+
+def open_scene(app, scene_name: str, compare: bool = False, timeout: float = 60.0):
+    """Wait for the first tab, show the scenario folder ``scene_name`` in it (compare mode if asked)
+    and return its session; a name the catalog does not hold raises ValueError naming the choices."""
+    names = [e.path.name for e in app.catalog.entries]
+    if scene_name not in names:
+        raise ValueError(f"no scene {scene_name!r} under {app.catalog.root}; have {', '.join(names[:8])}"
+                         + (", ..." if len(names) > 8 else ""))
+    s = app.wait_for_session(timeout=timeout)
+    s.select(names.index(scene_name))
+    if compare:
+        s.set_compare(True)
+    return s

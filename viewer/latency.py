@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 from pathlib import Path
 
@@ -83,21 +82,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the viewer's default: 1)")
     args = ap.parse_args(argv)
 
-    from pih.cli import sample_scenes_dir
-    from viewer.app import ViewerApp
-    from viewer.headless import HeadlessClient
+    from viewer.headless import HeadlessClient, open_scene, start_tool_app
 
-    app = ViewerApp(args.scenes or sample_scenes_dir(), checkpoint=args.checkpoint,
-                    compare_checkpoint=args.compare_checkpoint, port=0, session_recording=False,
-                    record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-")), torch_threads=args.threads).start()
+    app = start_tool_app(args.scenes, args.checkpoint, args.compare_checkpoint, torch_threads=args.threads)
     client = HeadlessClient(app.port)
     try:
-        s = app.wait_for_session(timeout=60)
-        i = next((k for k, e in enumerate(app.catalog.entries) if e.path.name == args.scene), None)
-        if i is not None:
-            s.select(i)
-        if args.compare:
-            s.set_compare(True)
+        try:
+            s = open_scene(app, args.scene, args.compare)
+        except ValueError as e:
+            ap.error(str(e))
         if args.warmup:
             measure(app, client, s, edits=2 * args.warmup)  # warm-up: allocator, torch
             s.reset()

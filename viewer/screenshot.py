@@ -129,20 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=900)
     args = ap.parse_args(argv)
 
-    from pih.cli import sample_scenes_dir
-    from viewer.app import ViewerApp
+    from viewer.headless import open_scene, start_tool_app
 
-    app = ViewerApp(args.scenes or sample_scenes_dir(), checkpoint=args.checkpoint,
-                    compare_checkpoint=args.compare_checkpoint, port=0, session_recording=False,
-                    record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-"))).start()
+    app = start_tool_app(args.scenes, args.checkpoint, args.compare_checkpoint)
     try:
         with browser_page(app.url, args.width, args.height) as page:
-            s = app.wait_for_session(timeout=60)
-            i = next((k for k, e in enumerate(app.catalog.entries) if e.path.name == args.scene), None)
-            if i is not None:
-                s.select(i)
-            if args.compare:
-                s.set_compare(True)
+            try:
+                open_scene(app, args.scene, args.compare)
+            except ValueError as e:
+                ap.error(str(e))
             wait_settled(page)
             time.sleep(1.0)
             img = wait_settled(page)

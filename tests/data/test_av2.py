@@ -153,7 +153,7 @@ def test_truncated_and_non_parquet_files(tmp_path):
 
 def test_missing_columns(tmp_path):
     d, parquet, _ = _copy_scenario(tmp_path)
-    _rewrite(parquet, lambda df: df.drop(columns=["heading"]))
+    _rewrite(parquet, lambda t: t.drop_columns(["heading"]))
     with pytest.raises(DataFormatError, match=r"missing columns \['heading'\]"):
         read_scenario(d)
 

@@ -19,6 +19,7 @@ import torch
 from pih.anchors import AnchorConfig, RoadFollowingCandidates, road_following_candidates
 from pih.errors import SceneError
 from pih.geometry import Frame2D, batched_interp_polylines, sample_at_arc_lengths, wrap_angle
+from pih.kinematics import window_velocity
 from pih.scene import LANE_TYPES, LaneGraph, Scene
 
 AGENT_TYPE_GROUPS: dict[str, int] = {
@@ -108,8 +109,11 @@ def agent_features(scene: Scene, agent_rows: np.ndarray, frame: Frame2D, steps: 
     ag = scene.agents
     st = np.where(steps_ok, steps, 0)
     valid = ag.valid[agent_rows][:, st] & steps_ok[None]  # [A, T]
-    pos = frame.agent_from_world(ag.position_m[agent_rows][:, st])  # [A, T, 2]
-    vel = frame.vectors_agent_from_world(ag.velocity_mps[agent_rows][:, st])
+    world_pos = ag.position_m[agent_rows][:, st]  # [A, T, 2]
+    pos = frame.agent_from_world(world_pos)
+    # Velocity from the observed positions themselves (never the stored velocity, which a source
+    # may have computed with later samples): backward differences inside the window.
+    vel = frame.vectors_agent_from_world(window_velocity(world_pos, valid, scene.timestamps_ns[st]))  # [A, T, 2]
     yaw = ag.heading_rad[agent_rows][:, st] - frame.yaw_rad
     acc = np.zeros_like(vel)
     both = valid[:, 1:] & valid[:, :-1]

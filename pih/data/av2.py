@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pih.errors import DataFormatError, DataRepairWarning, SceneError
+from pih.kinematics import backward_velocity
 from pih.scene import (
     AGENT_TYPES,
     CATEGORY_FOCAL,
@@ -419,8 +420,8 @@ def _rotmat_from_quat(qw, qx, qy, qz) -> np.ndarray:
 class SensorLog:
     """A sensor log as city-frame tracks over its annotated sweeps (the ego vehicle included).
 
-    timestamps_ns [T]; agents: AgentTracks over those T sweeps (velocities by central
-    differences of positions); map: the log's map.
+    timestamps_ns [T]; agents: AgentTracks over those T sweeps (velocities by backward
+    differences of positions: past samples only); map: the log's map.
     """
 
     log_id: str
@@ -493,7 +494,7 @@ def read_sensor_log(log_dir: Path | str) -> SensorLog:
     cat = np.empty(n_a, dtype=object)
     cat[track_idx] = a["category"].astype(str)
     types = np.array([SENSOR_CATEGORY_TYPES.get(c, "unknown") for c in cat] + ["vehicle"], dtype=str)
-    vel = _central_velocity(pos, valid, timestamps)
+    vel = backward_velocity(pos, valid, timestamps)
     agents = AgentTracks(
         track_id=np.array(list(uuids) + [EGO_TRACK_ID], dtype=str), object_type=types,
         object_category=np.ones(n_a + 1, dtype=np.int64), position_m=pos, heading_rad=head,
@@ -501,26 +502,6 @@ def read_sensor_log(log_dir: Path | str) -> SensorLog:
     )
     return SensorLog(log_id=log_dir.name, city=city, timestamps_ns=timestamps, agents=agents,
                      map=read_map(maps[0]))
-
-
-def _central_velocity(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndarray) -> np.ndarray:
-    """[A, T, 2] velocity by central differences where both neighbours are valid, else one-sided."""
-    t_s = timestamps_ns.astype(np.float64) * 1e-9
-    vel = np.zeros_like(pos)
-    if pos.shape[1] < 2:
-        return vel
-    dt = np.diff(t_s)  # [T-1]
-    fwd = np.diff(pos, axis=1) / dt[None, :, None]  # [A, T-1, 2]
-    fwd_ok = valid[:, 1:] & valid[:, :-1]
-    # Average of the backward and forward difference where both exist.
-    num = np.zeros_like(pos)
-    cnt = np.zeros(pos.shape[:2])
-    num[:, 1:] += np.where(fwd_ok[..., None], fwd, 0.0)
-    cnt[:, 1:] += fwd_ok
-    num[:, :-1] += np.where(fwd_ok[..., None], fwd, 0.0)
-    cnt[:, :-1] += fwd_ok
-    vel = np.where(cnt[..., None] > 0, num / np.maximum(cnt, 1)[..., None], 0.0)
-    return np.where(valid[..., None], vel, 0.0)
 
 
 @dataclass(frozen=True)

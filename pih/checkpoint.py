@@ -3,13 +3,19 @@ training checkpoints, the optimiser and scheduler state. Writes are atomic."""
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import os
+import pickle
+import re
 import tempfile
+import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from pih.config import from_dict, to_dict
@@ -46,29 +52,62 @@ def bundled_checkpoint(variant: str = "full") -> Path:
     return Path(str(resources.files("pih") / "checkpoints" / BUNDLED[variant]))
 
 
+def _plain(x: Any) -> Any:
+    """``x`` with numpy scalars / arrays turned into Python numbers / lists, so that the payload
+    holds only what ``torch.load(weights_only=True)`` accepts (tensors and plain containers)."""
+    if isinstance(x, torch.Tensor):
+        return x
+    if isinstance(x, dict):
+        return {_plain(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x] if isinstance(x, list) else tuple(_plain(v) for v in x)
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
 def save_checkpoint(path: Path | str, model: PiH, train_cfg: TrainConfig, step: int, history: list[dict],
                     optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None,
                     extra: dict | None = None) -> None:
-    """Write atomically: a temporary file in the same folder, then os.replace."""
+    """Write atomically: a temporary ``.<name>.*.tmp`` file in the same folder, then os.replace.
+
+    Everything is stored as tensors and plain containers (see :func:`_plain`), so the file loads
+    with ``weights_only=True``. A failed or interrupted write removes its temporary file; stale
+    ones left by a killed process (older than an hour) are removed by the next save.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT, "version": VERSION, "variant": train_cfg.variant, "train_config": to_dict(train_cfg),
-        "state_dict": model.state_dict(), "step": step, "history": history, "extra": extra or {},
+        "state_dict": model.state_dict(), "step": int(step), "history": history, "extra": extra or {},
     }
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
     if scheduler is not None:
         payload["scheduler"] = scheduler.state_dict()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    payload = _plain(payload)
+    _remove_stale_tmp(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         torch.save(payload, tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
+    except BaseException:  # KeyboardInterrupt / SIGTERM-as-exception too: never leave the temp file
+        with contextlib.suppress(OSError):
             os.remove(tmp)
+        raise
+
+
+def _remove_stale_tmp(path: Path, older_than_s: float = 3600.0) -> None:
+    """Temporary files of ``path`` left by a process killed mid-write (SIGKILL skips cleanup)."""
+    now = time.time()
+    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        with contextlib.suppress(OSError):
+            if now - old.stat().st_mtime > older_than_s:
+                old.unlink()
 
 
 def read_checkpoint(path: Path | str) -> dict:
@@ -77,7 +116,15 @@ def read_checkpoint(path: Path | str) -> dict:
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint file is missing")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        # weights_only: unpickling a checkpoint must never run code from the file (a crafted
+        # __reduce__ would otherwise run at load time).
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        refused = _refused_global(str(e))
+        if refused:  # a pickle that asks for a class or function: refused, never called
+            raise CheckpointError(f"{path}: refusing to load: the checkpoint holds Python objects beyond tensors "
+                                  f"and plain containers ({refused})") from None
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({e.__class__.__name__})") from None
     except Exception as e:  # torch raises many types for corrupt files
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({e.__class__.__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -85,6 +132,13 @@ def read_checkpoint(path: Path | str) -> dict:
     if payload.get("version") != VERSION:
         raise CheckpointError(f"{path}: PiH checkpoint version {payload.get('version')} is not supported (need {VERSION})")
     return payload
+
+
+def _refused_global(msg: str) -> str:
+    """The class or function a weights-only load refused, from torch's (long) message; "" when
+    the message is about something else (a corrupt file)."""
+    m = re.search(r"GLOBAL ([\w.]+)", msg)
+    return f"it asks for {m.group(1)}" if m else ""
 
 
 def load_model(path: Path | str) -> tuple[PiH, TrainConfig, dict]:

@@ -22,6 +22,9 @@ from pih.errors import DataFormatError, PiHError
 from pih.features import BATCH_FIELDS, FeatureConfig, scene_features
 from pih.scene import drop_map
 
+#: Training holes are placed blind to the future (docs/design.md): never the evaluation's rule.
+TRAIN_DROP_MODE = "random"
+
 META_FILE = "meta.json"
 
 
@@ -30,15 +33,15 @@ def _features_of(args: tuple[str, FeatureConfig, float, int]):
     or (path, error, None, None). A positive drop rate applies the map-drop protocol first."""
     import warnings
 
-    from pih.data.av2 import read_scenario
+    from pih.data import read_scene
 
     path, cfg, drop_rate, drop_seed = args
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            scene = read_scenario(path)
+            scene = read_scene(path)
         if drop_rate > 0:
-            scene = drop_map(scene, drop_rate, drop_seed, future_len=cfg.future_steps)
+            scene = drop_map(scene, drop_rate, drop_seed, future_len=cfg.future_steps, mode=TRAIN_DROP_MODE)
         f = scene_features(scene, cfg)
         if not f.has_future:
             raise DataFormatError(path, f"scene has no {cfg.future_steps}-step future after its current step")
@@ -54,14 +57,15 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
     """Featurise every scenario folder under ``data_dir`` into ``out``; returns the scene count.
 
     Unreadable scenes are skipped and listed in meta.json under "skipped" (never silently).
-    ``max_drop_rate`` > 0 builds a map-drop augmentation cache: scene i gets the map-drop
-    protocol at a rate drawn uniformly from [0.02, max_drop_rate] by rng(drop_seed, i).
+    ``max_drop_rate`` > 0 builds a map-drop augmentation cache: scene i loses lanes at a rate drawn
+    uniformly from [0.02, max_drop_rate] by rng(drop_seed, i), chosen blind to the future
+    (TRAIN_DROP_MODE: near the agent or along any of its candidate routes, never by the ground truth).
     """
     if not 0.0 <= max_drop_rate <= 1.0:
         raise PiHError(f"--max-drop-rate {max_drop_rate} is outside 0..1")
-    from pih.data.av2 import find_scenario_dirs
+    from pih.data import find_scenes
 
-    dirs = [str(d) for d in find_scenario_dirs(data_dir)]
+    dirs = [str(d) for d in find_scenes(data_dir)]
     if limit is not None:
         dirs = dirs[:limit]
     if not dirs:
@@ -108,7 +112,8 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
         del full
         os.replace(tmp / f"{name}.tmp.npy", tmp / f"{name}.npy")
     meta = {"feature_config": to_dict(cfg), "num_scenes": n_ok, "scenario_ids": ids, "behaviours": behaviours,
-            "skipped": skipped, "source": str(data_dir), "max_drop_rate": max_drop_rate, "drop_seed": drop_seed}
+            "skipped": skipped, "source": str(data_dir), "max_drop_rate": max_drop_rate, "drop_seed": drop_seed,
+            "drop_mode": TRAIN_DROP_MODE if max_drop_rate > 0 else None}
     (tmp / META_FILE).write_text(json.dumps(meta))
     if out.exists():
         shutil.rmtree(out)

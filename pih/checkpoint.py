@@ -40,6 +40,9 @@ class TrainConfig:
     grad_clip: float = 5.0
     seed: int = 0
     map_drop_augment: float = 0.0  # share of samples read from a map-dropped copy of the cache
+    mix_share: float = 0.0  # share of samples drawn at random from a second (mix) cache
+    mirror_prob: float = 0.0  # share of samples mirrored left-right (driving side flips too)
+    init_checkpoint: str = ""  # fine-tune: start from these weights and free-move anchors
     val_every: int = 1000
     val_scenes: int = 500
     checkpoint_every: int = 500

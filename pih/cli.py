@@ -38,25 +38,25 @@ def _fail(msg: str) -> None:
 
 @scenes_app.command("info")
 def scenes_info(
-    path: Annotated[Path, typer.Argument(help="A scenario folder, or a folder holding many.")],
+    path: Annotated[Path, typer.Argument(help="A scene (AV2 scenario folder, ScenarioNet .pkl), or a folder holding many.")],
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per scenario, one per line.")] = False,
 ) -> None:
-    """Summarise scenario folders: id, agents, lanes, timesteps, focal track, city."""
-    from pih.data.av2 import find_scenario_dirs, read_scenario
+    """Summarise scenes of any format: id, format, agents, lanes, timesteps, focal track, city."""
+    from pih.data import find_scenes, read_scene
 
-    dirs = find_scenario_dirs(path)
+    dirs = find_scenes(path)
     if not dirs:
-        _fail(f"{path}: no scenario folders found")
+        _fail(f"{path}: no scenes found")
     failed = 0
     for d in dirs:
         try:
-            s = read_scenario(d)
+            s = read_scene(d)
         except PiHError as e:
             print(f"pih: error: {e}", file=sys.stderr)
             failed += 1
             continue
         row = {
-            "path": str(d), "scenario_id": s.scenario_id, "num_agents": s.agents.num_agents,
+            "path": str(d), "format": s.extras.get("format", ""), "scenario_id": s.scenario_id, "num_agents": s.agents.num_agents,
             "num_lanes": s.lanes.num_lanes, "num_timesteps": s.num_timesteps,
             "num_observed": s.num_observed, "focal_id": s.focal_track_id, "city": s.city,
         }
@@ -162,7 +162,7 @@ def anchors_fit_cmd(
 
 @app.command("train")
 def train_cmd(
-    cache: Annotated[Path, typer.Option(help="Training feature cache (pih cache).")],
+    cache: Annotated[list[Path], typer.Option(help="Training feature cache (pih cache); repeat to read several as one.")],
     out: Annotated[Path, typer.Option(help="Run folder: last.pt (resumable) and model.pt (weights).")],
     val_cache: Annotated[Optional[Path], typer.Option(help="Validation feature cache.")] = None,
     variant: VariantOpt = "full",
@@ -177,14 +177,22 @@ def train_cmd(
         help="Map-dropped cache of the same scenes (pih cache --max-drop-rate).")] = None,
     map_drop_augment: Annotated[float, typer.Option(
         help="Share of training samples read from --augment-cache (0 = the paper's training).")] = 0.0,
+    mix_cache: Annotated[Optional[list[Path]], typer.Option(
+        help="Second cache(s) drawn at random for --mix-share of the samples (e.g. synthetic beside real).")] = None,
+    mix_share: Annotated[float, typer.Option(help="Share of samples drawn from --mix-cache.")] = 0.0,
+    mirror: Annotated[float, typer.Option(help="Share of samples mirrored left-right (driving side included).")] = 0.0,
+    init: Annotated[Optional[Path], typer.Option(
+        help="Fine-tune: start from this checkpoint's weights and free-move anchors (same variant).")] = None,
 ) -> None:
     """Train PiH (or a variant). Run under `torchrun --nproc-per-node N` for data-parallel training."""
     from pih.checkpoint import TrainConfig, variant_config
     from pih.train import train
 
     cfg = TrainConfig(variant=variant or "full", model=variant_config(variant or "full"), steps=steps,
-                      batch_size=batch_size, lr=lr, seed=seed, val_every=val_every, map_drop_augment=map_drop_augment)
-    result = train(cfg, cache, out, val_cache, resume=resume, threads=threads, augment_cache_path=augment_cache)
+                      batch_size=batch_size, lr=lr, seed=seed, val_every=val_every, map_drop_augment=map_drop_augment,
+                      mix_share=mix_share, mirror_prob=mirror, init_checkpoint=str(init) if init else "")
+    result = train(cfg, list(cache), out, val_cache, resume=resume, threads=threads, augment_cache_path=augment_cache,
+                   mix_cache_path=list(mix_cache) if mix_cache else None)
     print(f"wrote {result.checkpoint}")
 
 
@@ -226,12 +234,18 @@ def robustness_cmd(
              "LABEL=PATH names a checkpoint in the tables.")] = None,
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+    drop_mode: Annotated[str, typer.Option(help="Where holes go: near-future (the protocol: lanes near the ground-truth "
+                                                "future), off-route (lanes along a route the agent does not take; also "
+                                                "reports the pull of mass toward it) or random (future-blind).")] = "near-future",
 ) -> None:
     """Map-drop sweep 0-10 %: table and plot of each metric's relative increase."""
     from pih.robustness import run_robustness, sweep_table
 
-    res = run_robustness(data, model or ["full", "road_only"], out, seed=seed, limit=limit)
+    res = run_robustness(data, model or ["full", "road_only"], out, seed=seed, limit=limit, drop_mode=drop_mode)
     print(sweep_table(res["sweep"]))
+    for name, r in res.get("route_pull", {}).items():
+        print(f"{name}: off-route pull {r['mean_pull']:+.3f} (mass near the dropped route "
+              f"{r['mass_near_route_intact']:.3f} -> {r['mass_near_route_dropped']:.3f}, {r['num_scenes']} scenes)")
     print(f"wrote {out}/robustness.json, robustness.md, robustness.png")
 
 

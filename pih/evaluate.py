@@ -18,9 +18,7 @@ from pih.errors import DataFormatError, PiHError
 from pih.features import FeatureConfig, SceneFeatures, scene_features
 from pih.metrics import MetricAccumulator
 from pih.predictor import Predictor, SelectorSettings
-from pih.scene import Scene, drop_map
-
-ROBUSTNESS_RATES = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)
+from pih.scene import ROBUSTNESS_RATES, Scene, drop_map
 
 
 @dataclass
@@ -32,21 +30,21 @@ class SceneSet:
 
 
 def _read(path: str):
-    from pih.data.av2 import read_scenario
+    from pih.data import read_scene
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            return read_scenario(path)
+            return read_scene(path)
     except PiHError as e:
         return str(e)
 
 
 def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, progress: bool = True) -> SceneSet:
     """Every readable scenario folder under ``root`` (sorted); unreadable ones are listed."""
-    from pih.data.av2 import find_scenario_dirs
+    from pih.data import find_scenes
 
-    dirs = [str(d) for d in find_scenario_dirs(root)][:limit]
+    dirs = [str(d) for d in find_scenes(root)][:limit]
     if not dirs:
         raise DataFormatError(root, "no scenario folders found")
     if workers > 1 and len(dirs) > 32:
@@ -61,12 +59,12 @@ def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, pr
 
 
 def featurise(scenes: list[Scene], cfg: FeatureConfig, drop_rate: float = 0.0, seed: int = 0,
-              progress: bool = False) -> list[SceneFeatures]:
-    """Features of every scene after the map-drop protocol at ``drop_rate`` (0 = intact map)."""
+              progress: bool = False, drop_mode: str = "near-future") -> list[SceneFeatures]:
+    """Features of every scene after a map drop of ``drop_mode`` at ``drop_rate`` (0 = intact map)."""
     out = []
     for s in tqdm(scenes, desc=f"features@{drop_rate:.0%}", unit="scene", disable=not progress):
         if drop_rate > 0:
-            s = drop_map(s, drop_rate, seed, future_len=cfg.future_steps)
+            s = drop_map(s, drop_rate, seed, future_len=cfg.future_steps, mode=drop_mode)
         f = scene_features(s, cfg)
         if not f.has_future:
             raise DataFormatError(s.scenario_id, f"scene has no {cfg.future_steps}-step future to score")
@@ -134,7 +132,7 @@ def robustness_sweep(scenes: list[Scene], models: list[Predictor | str], rates=R
         for m in models:
             cfg = cfgs[id(m)]
             if cfg not in by_cfg:
-                by_cfg[cfg] = featurise(scenes, cfg, rate, seed, progress=progress)
+                by_cfg[cfg] = featurise(scenes, cfg, rate, seed, progress=progress, drop_mode=drop_mode)
             out[model_name(m)][f"{rate:.2f}"] = score(m, by_cfg[cfg], sel)
     return out
 

@@ -465,23 +465,77 @@ def lanes_near_points(lanes: LaneGraph, points_m: np.ndarray, radius_m: float) -
     return (d.min(axis=(0, 2)) <= radius_m)
 
 
-def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int = 30,
-                      radius_m: float = 5.0) -> np.ndarray:
-    """Lane ids the map-drop protocol removes at ``drop_rate`` (DESIGN.md, Evaluation).
+#: Map-drop protocol constants (DESIGN: Evaluation): radius around the ground-truth future and
+#: the rates of the robustness sweep.
+DROP_RADIUS_M = 5.0
+ROBUSTNESS_RATES: tuple[float, ...] = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)
+#: How holes are placed. ``near-future``: the evaluation protocol (lanes near the ground-truth
+#: future). ``off-route``: lanes along a road-following route the agent does NOT take (a probe
+#: for a pull toward holes). ``random``: future-blind, for training augmentation -- lanes near the
+#: agent's current position or along any of its road-following candidates, alike.
+DROP_MODES: tuple[str, ...] = ("near-future", "off-route", "random")
+RANDOM_DROP_RADIUS_M = 20.0
 
-    From the lanes passing within ``radius_m`` of the focal agent's ground-truth future, choose
-    round(drop_rate * number of lanes in the scene) with a generator seeded by ``seed`` and the
-    scenario id (all of them if fewer). Rates are fractions: 0.1 means 10 %.
+
+def _focal_future(scene: Scene, future_len: int) -> np.ndarray:
+    steps = scene.future_steps(future_len)
+    valid = scene.agents.valid[scene.focal_index, steps]
+    return scene.agents.position_m[scene.focal_index, steps][valid]
+
+
+def _candidate_route_lanes(scene: Scene) -> list[np.ndarray]:
+    """Lane ids of each road-following candidate route of the focal agent (observed data only)."""
+    from pih.anchors import AnchorConfig, road_following_candidates
+    from pih.geometry import Frame2D
+
+    ag = scene.agents
+    frame = Frame2D(ag.position_m[scene.focal_index, scene.current_step], ag.heading_rad[scene.focal_index, scene.current_step])
+    rf = road_following_candidates(scene.lanes, frame, AnchorConfig())
+    if rf.fallback:
+        return []
+    return [row[row >= 0] for row, ok in zip(rf.lane_ids, rf.valid) if ok]
+
+
+def drop_pool(scene: Scene, mode: str, future_len: int = 30, radius_m: float = DROP_RADIUS_M) -> np.ndarray:
+    """[N] bool: the lanes a map drop of ``mode`` may remove (see DROP_MODES)."""
+    lanes = scene.lanes
+    if mode == "near-future":
+        return lanes_near_points(lanes, _focal_future(scene, future_len), radius_m)
+    if mode == "random":
+        here = scene.agents.position_m[scene.focal_index, scene.current_step][None]
+        pool = lanes_near_points(lanes, here, RANDOM_DROP_RADIUS_M)
+        for ids in _candidate_route_lanes(scene):
+            pool |= np.isin(lanes.lane_id, ids)
+        return pool
+    if mode == "off-route":
+        on_route = lanes_near_points(lanes, _focal_future(scene, future_len), radius_m)
+        pool = np.zeros(lanes.num_lanes, dtype=bool)
+        for ids in _candidate_route_lanes(scene):
+            route = np.isin(lanes.lane_id, ids)
+            # A route not taken: one that leaves the ground truth (some of its lanes are far from it).
+            if (route & ~on_route).any():
+                pool |= route & ~on_route
+        return pool
+    raise SceneError(f"unknown drop mode {mode!r}; choose one of {', '.join(DROP_MODES)}")
+
+
+def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int = 30,
+                      radius_m: float = DROP_RADIUS_M, mode: str = "near-future") -> np.ndarray:
+    """Lane ids the map-drop protocol removes at ``drop_rate`` (docs/design.md, Evaluation).
+
+    From the pool of ``mode`` (default: the lanes passing within ``radius_m`` of the focal agent's
+    ground-truth future), choose round(drop_rate * number of lanes in the scene) with a generator
+    seeded by ``seed`` and the scenario id (all of them if fewer). Rates are fractions: 0.1 = 10 %.
+    Only ``random`` is blind to the future: use it (and only it) to make training data.
     """
     if not 0.0 <= drop_rate <= 1.0:
         raise SceneError(f"drop rate {drop_rate} is outside 0..1 (it is a fraction, 0.1 = 10 %)")
+    if mode not in DROP_MODES:
+        raise SceneError(f"unknown drop mode {mode!r}; choose one of {', '.join(DROP_MODES)}")
     n_drop = int(round(drop_rate * scene.lanes.num_lanes))
     if n_drop == 0:
         return np.zeros(0, dtype=np.int64)
-    steps = scene.future_steps(future_len)
-    valid = scene.agents.valid[scene.focal_index, steps]
-    future = scene.agents.position_m[scene.focal_index, steps][valid]
-    near = np.flatnonzero(lanes_near_points(scene.lanes, future, radius_m))
+    near = np.flatnonzero(drop_pool(scene, mode, future_len, radius_m))
     if len(near) <= n_drop:
         return scene.lanes.lane_id[near]
     rng = np.random.default_rng([seed, zlib.crc32(scene.scenario_id.encode())])
@@ -489,9 +543,10 @@ def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int
     return np.sort(scene.lanes.lane_id[chosen])
 
 
-def drop_map(scene: Scene, drop_rate: float, seed: int, future_len: int = 30, radius_m: float = 5.0) -> Scene:
+def drop_map(scene: Scene, drop_rate: float, seed: int, future_len: int = 30, radius_m: float = DROP_RADIUS_M,
+             mode: str = "near-future") -> Scene:
     """The scene after the map-drop protocol at ``drop_rate`` (see :func:`map_drop_lane_ids`)."""
-    return without_lanes(scene, map_drop_lane_ids(scene, drop_rate, seed, future_len, radius_m))
+    return without_lanes(scene, map_drop_lane_ids(scene, drop_rate, seed, future_len, radius_m, mode))
 
 
 def transform_scene(scene: Scene, rotation_rad: float, translation_m: tuple[float, float]) -> Scene:

@@ -76,30 +76,115 @@ class TrainResult:
 
 
 def mixed_batch(cache: FeatureCache, augment: FeatureCache | None, share: float, idx: np.ndarray,
-                step: int, seed: int) -> PiHBatch:
+                step: int, seed: int, mix: FeatureCache | None = None, mix_share: float = 0.0,
+                mirror_prob: float = 0.0) -> PiHBatch:
     """The batch of ``idx``; with an augmentation cache, each sample comes from it with
-    probability ``share`` (drawn from rng(seed, step), so resumed runs see the same batches)."""
+    probability ``share``; with a mix cache, each sample is replaced by a random sample of it with
+    probability ``mix_share``; then each is mirrored with probability ``mirror_prob``. All draws
+    come from rng(seed, step), so resumed runs see the same batches."""
     batch = batch_from_arrays(cache.arrays, idx)
-    if augment is None or share <= 0:
-        return batch
-    take = np.random.default_rng([seed, step, 1]).random(len(idx)) < share
-    if take.any():
-        aug = batch_from_arrays(augment.arrays, idx[take])
-        rows = torch.from_numpy(np.flatnonzero(take))
-        for name in BATCH_FIELDS:
-            getattr(batch, name)[rows] = getattr(aug, name)
+    rng = np.random.default_rng([seed, step, 1])
+    if augment is not None and share > 0:
+        take = rng.random(len(idx)) < share
+        if take.any():
+            _put(batch, np.flatnonzero(take), batch_from_arrays(augment.arrays, idx[take]))
+    if mix is not None and mix_share > 0:
+        take = rng.random(len(idx)) < mix_share
+        if take.any():
+            other = np.sort(rng.integers(0, mix.num_scenes, int(take.sum())))
+            _put(batch, np.flatnonzero(take), batch_from_arrays(mix.arrays, other))
+    if mirror_prob > 0:
+        flip = rng.random(len(idx)) < mirror_prob
+        if flip.any():
+            mirror_batch(batch, torch.from_numpy(flip))
     return batch
 
 
-def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_path: Path | None = None,
+def _put(batch: PiHBatch, rows: np.ndarray, other: PiHBatch) -> None:
+    r = torch.from_numpy(rows)
+    for name in BATCH_FIELDS:
+        getattr(batch, name)[r] = getattr(other, name)
+
+
+def mirror_batch(batch: PiHBatch, flip: torch.Tensor) -> None:
+    """Mirror the samples where ``flip`` [B] is True about the agent's heading axis (y -> -y), in
+    place: agents, lanes (left and right turns swap), candidate paths and ground truth. A
+    right-hand-traffic scene becomes a left-hand-traffic one."""
+    from pih.features import AGENT_INDEX, ROAD_INDEX
+
+    f = flip.view(-1, 1)
+    for name in ("y", "vy", "ay", "sin_yaw"):
+        i = AGENT_INDEX[name]
+        batch.x_tar[..., i] = torch.where(f, -batch.x_tar[..., i], batch.x_tar[..., i])  # [B, T]
+        batch.x_obs[..., i] = torch.where(f.unsqueeze(-1), -batch.x_obs[..., i], batch.x_obs[..., i])  # [B, P, T]
+    fr = flip.view(-1, 1, 1)
+    for name in ("y", "dir_y"):
+        i = ROAD_INDEX[name]
+        batch.x_road[..., i] = torch.where(fr, -batch.x_road[..., i], batch.x_road[..., i])
+    left, right = ROAD_INDEX["turn_left"], ROAD_INDEX["turn_right"]
+    l_val, r_val = batch.x_road[..., left].clone(), batch.x_road[..., right].clone()
+    batch.x_road[..., left] = torch.where(fr, r_val, l_val)
+    batch.x_road[..., right] = torch.where(fr, l_val, r_val)
+    sign = torch.where(flip, -1.0, 1.0)
+    batch.road_paths[..., 1] *= sign.view(-1, 1, 1)
+    batch.future_xy[..., 1] *= sign.view(-1, 1)
+    batch.gt_path[..., 1] *= sign.view(-1, 1)
+
+
+class ConcatArray:
+    """Rows of several [S_i, ...] arrays seen as one [sum S_i, ...] array (no copy)."""
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+        self.shape = (int(self.offsets[-1]),) + tuple(parts[0].shape[1:])
+        self.dtype = parts[0].dtype
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index):
+        rows = np.arange(len(self))[index] if isinstance(index, slice) else np.asarray(index)
+        part = np.searchsorted(self.offsets, rows, side="right") - 1
+        out = np.empty((len(rows),) + self.shape[1:], dtype=self.dtype)
+        for k in np.unique(part):
+            sel = part == k
+            out[sel] = self.parts[k][rows[sel] - self.offsets[k]]
+        return out
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.concatenate([np.asarray(p) for p in self.parts])
+        return out if dtype is None else out.astype(dtype)
+
+
+def load_caches(paths: list[Path]) -> FeatureCache:
+    """One FeatureCache over several caches of the same FeatureConfig (rows concatenated)."""
+    caches = [load_cache(p) for p in paths]
+    if len(caches) == 1:
+        return caches[0]
+    cfg = caches[0].feature_config
+    for p, c in zip(paths, caches):
+        if c.feature_config != cfg:
+            raise PiHError(f"{p}: cache was built with another FeatureConfig than {paths[0]}")
+    arrays = {n: ConcatArray([c.arrays[n] for c in caches]) for n in BATCH_FIELDS}
+    return FeatureCache(path=Path(paths[0]), arrays=arrays, feature_config=cfg,  # type: ignore[arg-type]
+                        scenario_ids=sum((c.scenario_ids for c in caches), []),
+                        behaviours=sum((c.behaviours for c in caches), []))
+
+
+def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, val_cache_path: Path | None = None,
           resume: bool = False, progress: bool = True, threads: int | None = None,
-          stop_at: int | None = None, augment_cache_path: Path | None = None) -> TrainResult:
+          stop_at: int | None = None, augment_cache_path: Path | None = None,
+          mix_cache_path: Path | list[Path] | None = None) -> TrainResult:
     """Train a model; the final weights-only checkpoint is ``out_dir/model.pt``.
 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
     ``stop_at`` ends this run early at that step (after saving last.pt), to be resumed later.
     ``augment_cache_path``: a map-dropped cache of the same scenes (``pih cache --max-drop-rate``),
-    read for a ``cfg.map_drop_augment`` share of the samples.
+    read for a ``cfg.map_drop_augment`` share of the samples. Several training caches are read as
+    one. ``mix_cache_path``: cache(s) drawn at random for a ``cfg.mix_share`` of the samples (e.g.
+    synthetic scenes beside real ones). ``cfg.init_checkpoint`` starts from trained weights and keeps
+    their free-move anchors (fine-tuning).
     """
     rank, world, local_rank = _dist_env()
     distributed = world > 1
@@ -111,7 +196,17 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
         torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
 
-    cache = load_cache(train_cache_path)
+    cache = load_caches(train_cache_path if isinstance(train_cache_path, list) else [train_cache_path])
+    mix = None
+    if cfg.mix_share > 0:
+        if mix_cache_path is None:
+            raise PiHError("mix_share > 0 needs a mix cache (--mix-cache)")
+        mix = load_caches(mix_cache_path if isinstance(mix_cache_path, list) else [mix_cache_path])
+        if mix.feature_config != cfg.model.features:
+            raise PiHError("the mix cache was built with another FeatureConfig than the model's")
+    for name, v in (("--mix-share", cfg.mix_share), ("--mirror", cfg.mirror_prob)):
+        if not 0.0 <= v <= 1.0:
+            raise PiHError(f"{name} {v} is outside 0..1 (a share of the samples)")
     if cache.feature_config != cfg.model.features:
         raise PiHError(f"{train_cache_path}: cache was built with another FeatureConfig than the model's")
     val_cache = load_cache(val_cache_path) if val_cache_path else None
@@ -128,7 +223,17 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
     last_path = out_dir / "last.pt"
 
     anchors = None
-    if cfg.model.uses_free_move:
+    init_state = None
+    if cfg.init_checkpoint:
+        from pih.checkpoint import load_model
+
+        init_model, init_cfg, _ = load_model(cfg.init_checkpoint)
+        if init_cfg.model != cfg.model:
+            raise PiHError(f"{cfg.init_checkpoint}: holds another model config than this run's ({init_cfg.variant})")
+        init_state = init_model.state_dict()
+        if cfg.model.uses_free_move:
+            anchors = init_state["free_move_anchors"].clone()
+    elif cfg.model.uses_free_move:
         m = cfg.model.features.anchors.num_waypoints
         anchors = torch.zeros(cfg.model.num_free_move, m, 2)
         if rank == 0:
@@ -141,6 +246,8 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
             dist.broadcast(anchors, src=0)
             anchors = anchors.cpu()
     model = PiH(cfg.model, anchors).to(device)
+    if init_state is not None:
+        model.load_state_dict(init_state)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.steps, eta_min=cfg.min_lr)
     step, history = 0, []
@@ -173,7 +280,8 @@ def train(cfg: TrainConfig, train_cache_path: Path, out_dir: Path, val_cache_pat
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     while step < end:
         idx = step_indices(cache.num_scenes, step, cfg.batch_size, world, rank, cfg.seed)
-        batch: PiHBatch = mixed_batch(cache, augment, cfg.map_drop_augment, idx, step, cfg.seed).to(device)
+        batch: PiHBatch = mixed_batch(cache, augment, cfg.map_drop_augment, idx, step, cfg.seed, mix, cfg.mix_share,
+                                      cfg.mirror_prob).to(device)
         losses = step_module(batch)
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()

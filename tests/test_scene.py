@@ -101,3 +101,54 @@ def test_transform_scene_moves_everything_rigidly():
     d0 = np.linalg.norm(s.lanes.centerline_m[0, 0] - s.lanes.centerline_m[5, 3])
     d1 = np.linalg.norm(t.lanes.centerline_m[0, 0] - t.lanes.centerline_m[5, 3])
     assert d0 == pytest.approx(d1)
+
+
+# ------------------------------------------------------------------ drop modes (future-blind)
+
+
+def _future_moved(scene, dy: float):
+    import dataclasses
+
+    ag = scene.agents
+    fut = (np.arange(ag.num_timesteps) > scene.current_step)[None] & ag.valid
+    return scene.replace(agents=dataclasses.replace(
+        ag, position_m=np.where(fut[..., None], ag.position_m + np.array([0.0, dy]), ag.position_m)))
+
+
+def test_random_drop_mode_is_blind_to_the_future():
+    from pih.data import synth
+    from pih.scene import map_drop_lane_ids
+
+    scene = synth.generate_scene(4, 0, behaviour="right_turn")
+    a = map_drop_lane_ids(scene, 0.1, 3, mode="random")
+    b = map_drop_lane_ids(_future_moved(scene, 40.0), 0.1, 3, mode="random")
+    assert len(a) > 0
+    np.testing.assert_array_equal(a, b)
+    # The evaluation rule does follow the future.
+    c = map_drop_lane_ids(scene, 0.1, 3, mode="near-future")
+    d = map_drop_lane_ids(_future_moved(scene, 40.0), 0.1, 3, mode="near-future")
+    assert not np.array_equal(c, d)
+
+
+def test_off_route_drop_never_touches_lanes_near_the_true_future():
+    from pih.data import synth
+    from pih.scene import drop_pool, lanes_near_points
+
+    hits = 0
+    for i in range(6):
+        scene = synth.generate_scene(i, 0, behaviour="left_turn")
+        steps = scene.future_steps(30)
+        fut = scene.agents.position_m[scene.focal_index, steps]
+        pool = drop_pool(scene, "off-route")
+        assert not (pool & lanes_near_points(scene.lanes, fut, 5.0)).any()
+        hits += int(pool.any())
+    assert hits > 0  # at junctions some route is not taken
+
+
+def test_unknown_drop_mode_is_an_error():
+    from pih.errors import SceneError
+    from pih.scene import map_drop_lane_ids
+    from tests.helpers import straight_scene
+
+    with pytest.raises(SceneError, match="unknown drop mode"):
+        map_drop_lane_ids(straight_scene(), 0.1, 0, mode="nearby")

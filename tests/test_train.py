@@ -142,3 +142,73 @@ def test_map_drop_augmentation_cache_and_mixing(tiny_cache, tmp_path):
     with pytest.raises(PiHError, match="outside 0..1"):
         train(dataclasses.replace(cfg(), map_drop_augment=1.5), tiny_cache, tmp_path / "r", progress=False,
               augment_cache_path=tmp_path / "aug")
+
+
+# ------------------------------------------------------------- fine-tuning, mixing, mirroring
+
+
+def _mirror_scene(scene):
+    """The scene reflected about the world x axis (y -> -y): left and right boundaries swap."""
+    from pih.scene import LaneGraph
+
+    ag = scene.agents
+    flip = np.array([1.0, -1.0])
+    agents = dataclasses.replace(ag, position_m=ag.position_m * flip, velocity_mps=ag.velocity_mps * flip,
+                                 heading_rad=-ag.heading_rad)
+    ln = scene.lanes
+    f3 = np.array([1.0, -1.0, 1.0])
+    lanes = LaneGraph.build(
+        ln.lane_id.tolist(),
+        [b[v] * f3 for b, v in zip(ln.right_boundary_m, ln.right_boundary_valid)],
+        [b[v] * f3 for b, v in zip(ln.left_boundary_m, ln.left_boundary_valid)],
+        ln.is_intersection.tolist(), ln.lane_type.tolist(),
+        [r[m].tolist() for r, m in zip(ln.successors, ln.successors_valid)],
+        [r[m].tolist() for r, m in zip(ln.predecessors, ln.predecessors_valid)],
+        [None if x < 0 else int(x) for x in ln.right_neighbor_id], [None if x < 0 else int(x) for x in ln.left_neighbor_id])
+    return scene.replace(agents=agents, lanes=lanes)
+
+
+def test_mirror_batch_equals_features_of_the_mirrored_scene():
+    from pih.data import synth
+    from pih.features import collate, scene_features
+    from pih.train import mirror_batch
+
+    scene = synth.generate_scene(3, 0, behaviour="left_turn")
+    batch = collate([scene_features(scene)])
+    mirrored = collate([scene_features(_mirror_scene(scene))])
+    mirror_batch(batch, torch.tensor([True]))
+    for name in ("x_tar", "x_obs", "x_road", "road_paths", "future_xy", "gt_path"):
+        torch.testing.assert_close(getattr(batch, name), getattr(mirrored, name), atol=2e-3, rtol=0, msg=name)
+    # Twice is the identity; an unflipped sample is untouched.
+    b2 = collate([scene_features(scene)] * 2)
+    orig = collate([scene_features(scene)] * 2)
+    mirror_batch(b2, torch.tensor([True, False]))
+    mirror_batch(b2, torch.tensor([True, False]))
+    torch.testing.assert_close(b2.x_road, orig.x_road)
+    torch.testing.assert_close(b2.gt_path, orig.gt_path)
+
+
+def test_concat_caches_read_rows_of_each(tiny_cache):
+    from pih.train import load_caches
+
+    one = load_cache(tiny_cache)
+    both = load_caches([tiny_cache, tiny_cache])
+    assert both.num_scenes == 16 and both.arrays["x_road"].shape[0] == 16
+    idx = np.array([1, 7, 8, 15])
+    np.testing.assert_array_equal(both.arrays["x_tar"][idx], one.arrays["x_tar"][np.array([1, 7, 0, 7])])
+
+
+def test_fine_tune_starts_from_the_checkpoint_and_keeps_its_anchors(tiny_cache, tmp_path):
+    base = train(cfg(steps=2), tiny_cache, tmp_path / "base", progress=False, threads=1)
+    base_model, _, _ = load_model(base.checkpoint)
+    tuned_cfg = dataclasses.replace(cfg(steps=2), init_checkpoint=str(base.checkpoint), lr=1e-9, min_lr=1e-9,
+                                    mix_share=0.5, mirror_prob=0.5)
+    tuned = train(tuned_cfg, tiny_cache, tmp_path / "tuned", mix_cache_path=tiny_cache, progress=False, threads=1)
+    torch.testing.assert_close(tuned.model.free_move_anchors, base_model.free_move_anchors)
+    for (n, a), (_, b) in zip(tuned.model.state_dict().items(), base_model.state_dict().items()):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=n)  # lr ~ 0: the weights are the start's
+    with pytest.raises(PiHError, match="mix cache"):
+        train(dataclasses.replace(cfg(steps=2), mix_share=0.5), tiny_cache, tmp_path / "x", progress=False, threads=1)
+    with pytest.raises(PiHError, match="another model config"):
+        train(dataclasses.replace(cfg(steps=2, variant="road_only"), init_checkpoint=str(base.checkpoint)), tiny_cache,
+              tmp_path / "y", progress=False, threads=1)

@@ -479,17 +479,17 @@ def _record_scene(rec, root: str, prediction: Prediction, *, model: str = "", no
 
 
 def _expand(scene_dirs: Iterable[Path | str], warn: Callable[[str], None]) -> list[Path]:
-    from pih.data.av2 import find_scenario_dirs
+    from pih.data import find_scenes
 
     out: list[Path] = []
     for d in scene_dirs:
         try:
-            found = find_scenario_dirs(d)
+            found = find_scenes(d)
         except PiHError as e:
             warn(_skipped(d, e))
             continue
         if not found:
-            # A folder with no scenario inside: let read_scenario say what is missing.
+            # A folder with no scene inside: let read_scene say what is missing.
             found = [Path(d)]
         out.extend(found)
     return out
@@ -506,7 +506,7 @@ def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint:
     """
     from tqdm import tqdm
 
-    from pih.data.av2 import read_scenario
+    from pih.data import read_scene
     from pih.evaluate import ROBUSTNESS_RATES
     from pih.predictor import Predictor
     from pih.scene import drop_map
@@ -528,7 +528,7 @@ def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint:
     try:
         for d in tqdm(dirs, desc="record", unit="scene", disable=not progress, file=sys.stderr):
             try:
-                scene = read_scenario(d)
+                scene = read_scene(d)
                 prediction = predictor.predict(scene)
                 sweep = None
                 if drop_sweep:

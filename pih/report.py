@@ -127,7 +127,7 @@ class _Log:
 
 def ensure_data(spec: DataSpec, work: Path, workers: int, log) -> Path:
     """The folder of ``spec``: its path, or synthetic scenes generated once into work/data/<name>."""
-    from pih.data.av2 import find_scenario_dirs
+    from pih.data import find_scenes
 
     if spec.path:
         p = Path(spec.path)
@@ -137,7 +137,7 @@ def ensure_data(spec: DataSpec, work: Path, workers: int, log) -> Path:
     if spec.synth_n <= 0:
         raise PiHError(f"data set {spec.name!r} needs either a path or synth_n > 0")
     out = work / "data" / f"{spec.name}_seed{spec.seed}_n{spec.synth_n}"
-    if out.is_dir() and len(find_scenario_dirs(out)) == spec.synth_n:
+    if out.is_dir() and len(find_scenes(out)) == spec.synth_n:
         return out
     from pih.data import synth
 
@@ -229,20 +229,23 @@ def real_windows(real_root: Path, work: Path, log) -> Path | None:
     """The real AV2 evaluation set: sensor-log windows (converted once) plus the forecasting scenarios."""
     if not real_root or not real_root.exists():
         return None
-    from pih.data.av2 import WindowConfig, convert_sensor_log, find_scenario_dirs
+    from pih.data import detect_format, find_scenes
+    from pih.data.av2 import WindowConfig, convert_sensor_log
 
     out = work / "data" / "real_av2"
     sensor = sorted((real_root / "sensor").glob("*")) if (real_root / "sensor").is_dir() else []
-    if not out.is_dir() or not find_scenario_dirs(out):
+    if not out.is_dir() or not find_scenes(out):
         import shutil
 
         out.mkdir(parents=True, exist_ok=True)
         for log_dir in sensor:
             convert_sensor_log(log_dir, out / "sensor_windows", WindowConfig())
         fc = real_root / "forecasting"
-        for d in (find_scenario_dirs(fc) if fc.is_dir() else []):
+        for d in (find_scenes(fc) if fc.is_dir() else []):
+            if detect_format(d) != "av2":
+                continue
             shutil.copytree(d, out / "forecasting" / d.name, dirs_exist_ok=True)
-        log(f"real AV2 set: {len(find_scenario_dirs(out))} scenario folders -> {out}")
+        log(f"real AV2 set: {len(find_scenes(out))} scenario folders -> {out}")
     return out
 
 

@@ -1,0 +1,96 @@
+"""The registry of scene formats: one reader interface over every dataset PiH reads.
+
+A format is one module (or object) with ``name``, ``detect(path) -> bool`` (a file or folder),
+``find(root) -> list[Path]`` (its scene sources at or below ``root``) and
+``read(path) -> Scene``. Adding a dataset: write the module, add one line to :data:`FORMATS`,
+add its tests (README, "Adding a dataset format").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pih.data import av2, scenarionet
+from pih.errors import DataFormatError
+from pih.scene import Scene
+
+
+@dataclass(frozen=True)
+class SceneFormat:
+    """One entry of the registry."""
+
+    name: str
+    detect: Callable[[Path], bool]
+    find: Callable[[Path], list[Path]]
+    read: Callable[[Path], Scene]
+
+    @staticmethod
+    def of(module) -> "SceneFormat":
+        """The entry of a format module (module-level ``name``, ``detect``, ``find``, ``read``)."""
+        return SceneFormat(module.name, module.detect, module.find, module.read)
+
+
+def _av2_find(root: Path) -> list[Path]:
+    root = Path(root)
+    return av2.find_scenario_dirs(root) if root.is_dir() else []
+
+
+#: Every format PiH reads, tried in this order by :func:`detect_format`.
+FORMATS: tuple[SceneFormat, ...] = (
+    SceneFormat("av2", av2.is_scenario_dir, _av2_find, av2.read_scenario),
+    SceneFormat.of(scenarionet),
+)
+
+
+def format_names() -> list[str]:
+    return [f.name for f in FORMATS]
+
+
+def get_format(name: str) -> SceneFormat:
+    for f in FORMATS:
+        if f.name == name:
+            return f
+    raise DataFormatError(name, f"unknown scene format (known: {', '.join(format_names())})")
+
+
+def detect_format(path: Path | str) -> str:
+    """The name of the format of the scene source ``path`` (a file or a folder)."""
+    path = Path(path)
+    if not path.exists():
+        raise DataFormatError(path, "no such file or directory")
+    for f in FORMATS:
+        if f.detect(path):
+            return f.name
+    raise DataFormatError(path, f"not a scene of any known format ({', '.join(format_names())})")
+
+
+def find_scenes(root: Path | str) -> list[Path]:
+    """Every scene source of every format at or below ``root`` (sorted); a single scene source
+    (an AV2 scenario folder, a ScenarioNet file) gives [root]."""
+    root = Path(root)
+    if not root.exists():
+        raise DataFormatError(root, "no such file or directory")
+    if root.is_file() or av2.is_scenario_dir(root):
+        return [root] if any(f.detect(root) for f in FORMATS) else []
+    found: set[Path] = set()
+    for f in FORMATS:
+        found.update(Path(p) for p in f.find(root))
+    return sorted(found)
+
+
+def read_scene(path: Path | str) -> Scene:
+    """Read the scene at ``path`` in whatever format it is; ``extras["format"]`` names it.
+
+    A folder that no format recognises goes to the AV2 reader, which says what it lacks.
+    """
+    path = Path(path)
+    for f in FORMATS:
+        if path.exists() and f.detect(path):
+            scene = f.read(path)
+            return scene.replace(extras={**scene.extras, "format": f.name})
+    if path.is_dir() or not path.exists():
+        scene = av2.read_scenario(path)  # raises: says which file the folder lacks
+        return scene.replace(extras={**scene.extras, "format": "av2"})
+    raise DataFormatError(path, f"not a scene of any known format ({', '.join(format_names())})")

@@ -13,7 +13,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
-from pih.data.av2 import find_scenario_dirs, read_scenario
+from pih.data import find_scenes, read_scene
 from pih.errors import DataFormatError, PiHError
 from pih.scene import Scene
 
@@ -55,7 +55,7 @@ class SceneCatalog:
             raise DataFormatError(root, "no such file or directory")
         if not self.root.is_dir():
             raise DataFormatError(root, "not a directory")
-        dirs = [d.resolve() for d in find_scenario_dirs(self.root)]
+        dirs = [d.resolve() for d in find_scenes(self.root)]
         broken = self._broken_looking_dirs(set(dirs))
         dirs = sorted(set(dirs) | set(broken))
         if not dirs:
@@ -133,7 +133,7 @@ class SceneCatalog:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                s = read_scenario(entry.path)
+                s = read_scene(entry.path)
         except PiHError as e:
             entry.error = self._short(one_line(e))
             raise PiHError(f"{entry.name}: {entry.error}") from None

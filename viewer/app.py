@@ -31,6 +31,7 @@ from pih.predictor import Prediction, Predictor, SelectorSettings
 from pih.scene import Scene, map_drop_lane_ids, without_lanes
 from viewer import draw
 from viewer.catalog import SceneCatalog, one_line
+from viewer.guard import WILDCARD_HOSTS, ConnectionGuard, guarded
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -186,6 +187,7 @@ class ViewerApp:
         self._sessions_lock = threading.Lock()
         self._session_event = threading.Condition(self._sessions_lock)
         self.server = None
+        self.guard: ConnectionGuard | None = None
         self.recorder: SessionRecorder | None = None
         self.recorder_note = ""
         self.share_requests_refused = 0
@@ -206,9 +208,19 @@ class ViewerApp:
             self.recorder = SessionRecorder(self.record_dir / f"session_{stamp}.rrd")
             if self.recorder.error:
                 self.recorder_note = f"session recording off: {self.recorder.error}"
-        server = _quiet(lambda: viser.ViserServer(host=self.host, port=self.port, label="PiH viewer", verbose=False))
-        self.server = server
+        self.guard = ConnectionGuard(self.host)
+        try:
+            with guarded(self.guard):
+                server = _quiet(lambda: viser.ViserServer(host=self.host, port=self.port, label="PiH viewer",
+                                                          verbose=False))
+                self.server = server
+        except RuntimeError:
+            if self.server is not None:
+                _quiet(self.server.stop)
+                self.server = None
+            raise
         self.port = server.get_port()
+        self.guard.port = self.port
         self._disable_sharing(server, _messages)
         server.gui.configure_theme(show_share_button=False, control_width="large", show_logo=False,
                                    brand_color=(22, 120, 72))
@@ -255,8 +267,11 @@ class ViewerApp:
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}"
+        """The page's URL with this run's token: usable as is (a wildcard bind shows 127.0.0.1)."""
+        host = "127.0.0.1" if self.host in WILDCARD_HOSTS else self.host
+        host = f"[{host}]" if ":" in host else host
+        token = f"?token={self.guard.token}" if self.guard is not None else ""
+        return f"http://{host}:{self.port}/{token}"
 
     def banner(self) -> str:
         cmp = f", compare {self.compare_predictor.name}" if self.compare_predictor else ""
@@ -1185,6 +1200,7 @@ def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_
           host: str = "127.0.0.1", port: int = 8080, record_dir: Path | str = "recordings",
           session_recording: bool = True) -> None:
     """Run the viewer until Ctrl-C. Bad checkpoints / scene folders raise PiHError (one line)."""
+    import socket
     import sys
 
     app = ViewerApp(scenes_dir, checkpoint=checkpoint, compare_checkpoint=compare_checkpoint, host=host, port=port,
@@ -1193,8 +1209,10 @@ def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_
     try:
         print(app.banner(), flush=True)
         if host not in LOCAL_HOSTS:
-            print(f"pih: warning: bound to {host}: anyone who can reach this port can use the viewer "
-                  "(no authentication)", file=sys.stderr, flush=True)
+            where = (f"from other machines open http://{socket.gethostname()}:{app.port}/?token={app.guard.token}; "
+                     if host in WILDCARD_HOSTS else "")
+            print(f"pih: warning: bound to {host}: {where}anyone who can reach this port and knows the URL's "
+                  "token can use the viewer (plain http: the token travels unencrypted)", file=sys.stderr, flush=True)
         for note in (app.compare_note, app.recorder_note, app.catalog.index_note):
             if note:
                 print(f"pih: warning: {note}", file=sys.stderr, flush=True)

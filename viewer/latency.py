@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     from viewer.headless import HeadlessClient, open_scene, start_tool_app
 
     app = start_tool_app(args.scenes, args.checkpoint, args.compare_checkpoint, torch_threads=args.threads)
-    client = HeadlessClient(app.port)
+    client = HeadlessClient(app.url)
     try:
         try:
             s = open_scene(app, args.scene, args.compare)

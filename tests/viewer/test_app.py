@@ -92,7 +92,7 @@ def app(scenes_dir, checkpoints, tmp_path_factory):
 def tab(app):
     """(client, session) of a fresh browser-tab stand-in."""
     before = set(app.sessions)
-    c = HeadlessClient(app.port)
+    c = HeadlessClient(app.url)
     s = app.wait_for_session(timeout=60, exclude=before)
     s.select(index_of(app, SCENES[1]))
     yield c, s
@@ -128,7 +128,8 @@ def test_start_binds_local_and_draws_the_scene_tree(app, tab):
     c, s = tab
     assert app.host == "127.0.0.1" and app.port > 0 and app.url.startswith("http://127.0.0.1:")
     banner = app.banner()
-    assert banner.startswith(f"PiH viewer on http://127.0.0.1:{app.port} (") and "scenes" in banner
+    assert banner.startswith(f"PiH viewer on http://127.0.0.1:{app.port}/?token={app.guard.token} (")
+    assert "scenes" in banner
     names = set(s.nodes)
     for n in ("/map/lanes", "/map/drivable", "/map/crosswalks", "/agents/boxes", "/agents/history",
               "/agents/future_gt", "/pih/anchors/road_following", "/pih/lateral/paths", "/pih/longitudinal/goals",
@@ -158,6 +159,99 @@ def test_share_is_disabled(app, tab):
     wait_for(lambda: app.share_requests_refused > n)
     time.sleep(0.2)
     assert app.server._share_tunnel is None
+
+
+def _handshake(port: int, path: str = "/", headers: dict | None = None, websocket: bool = True):
+    """(status, headers, body) of one raw HTTP request / websocket handshake to the viewer."""
+    import http.client
+
+    import viser
+
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    h = {"Host": f"127.0.0.1:{port}"}
+    if websocket:
+        h.update({"Upgrade": "websocket", "Connection": "Upgrade", "Sec-WebSocket-Version": "13",
+                  "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==", "Sec-WebSocket-Protocol": f"viser-v{viser.__version__}"})
+    h.update(headers or {})
+    conn.putrequest("GET", path, skip_host=True, skip_accept_encoding=True)
+    for k, v in h.items():
+        conn.putheader(k, v)
+    conn.endheaders()
+    r = conn.getresponse()
+    out = (r.status, dict(r.getheaders()), r.read() if r.status != 101 else b"")
+    conn.close()
+    return out
+
+
+def test_foreign_origin_and_missing_token_are_refused(app, tab):
+    """Only the viewer's own page (right Host, own Origin or none, this run's token) connects."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    import viser
+
+    port, token = app.port, app.guard.token
+    sub = [f"viser-v{viser.__version__}"]
+    own = f"http://127.0.0.1:{port}"
+    # A raw websocket client: a foreign Origin is refused with 403 even with the token.
+    for origin in ("http://evil.example", f"http://evil.example:{port}", "null", f"http://127.0.0.1:{port + 1}"):
+        with pytest.raises(InvalidStatus) as e:
+            connect(f"ws://127.0.0.1:{port}/?token={token}", subprotocols=sub, origin=origin, open_timeout=10)
+        assert e.value.response.status_code == 403, origin
+    # No token, a wrong token: refused.
+    for url in (f"ws://127.0.0.1:{port}/", f"ws://127.0.0.1:{port}/?token=wrong"):
+        with pytest.raises(InvalidStatus) as e:
+            connect(url, subprotocols=sub, origin=own, open_timeout=10)
+        assert e.value.response.status_code == 403
+    # DNS rebinding: a foreign Host name is refused (the Origin matches it, the token is right).
+    st, _, _ = _handshake(port, f"/?token={token}", {"Host": f"rebind.example:{port}",
+                                                      "Origin": f"http://rebind.example:{port}"})
+    assert st == 403
+    # The right origin (or localhost) with the token is accepted.
+    for origin in (own, f"http://localhost:{port}", None):
+        ws = connect(f"ws://127.0.0.1:{port}/?token={token}", subprotocols=sub, origin=origin, open_timeout=10)
+        ws.close()
+    # The page: 403 without the token; with it, 200 and the token as a port-specific cookie...
+    st, _, body = _handshake(port, "/", websocket=False)
+    assert st == 403 and b"token" in body
+    st, hdr, body = _handshake(port, f"/?token={token}", websocket=False)
+    assert st == 200 and b"<html" in body
+    cookie = hdr["Set-Cookie"]
+    assert cookie.startswith(f"pih_token_{port}={token};") and "HttpOnly" in cookie and "SameSite=Strict" in cookie
+    # ... which the page's websocket (opened without the query string) presents.
+    st, _, _ = _handshake(port, "/", {"Origin": own, "Cookie": f"pih_token_{port}={token}"})
+    assert st == 101
+    st, _, _ = _handshake(port, "/", {"Origin": own, "Cookie": f"pih_token_{port + 1}={token}"})
+    assert st == 403
+    assert app.guard.refused > 0
+
+
+def test_guard_rules_for_other_binds():
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    from viewer.guard import ConnectionGuard
+
+    def req(host, origin=None, path="/?token=t"):
+        h = Headers({"Host": host})
+        if origin:
+            h["Origin"] = origin
+        return Request(path, h)
+
+    g = ConnectionGuard("0.0.0.0", token="t")
+    g.port = 8080
+    assert g.refusal(req("myhost:8080", "http://myhost:8080")) is None
+    assert g.refusal(req("192.168.1.5:8080")) is None
+    assert g.refusal(req("myhost:8080", "http://evil.example:8080")) == "foreign Origin"
+    assert g.refusal(req("myhost:8080", path="/")) == "missing or wrong token"
+    assert g.refusal(req("myhost:9999")) == "unexpected Host header"
+    g = ConnectionGuard("192.168.1.5", token="t")
+    g.port = 8080
+    assert g.refusal(req("192.168.1.5:8080", "https://192.168.1.5:8080")) is None
+    assert g.refusal(req("localhost:8080")) == "unexpected Host header"
+    g = ConnectionGuard("::1", token="t")
+    g.port = 8080
+    assert g.refusal(req("[::1]:8080", "http://localhost:8080")) is None
 
 
 def test_wrong_kind_checkpoint_is_one_line_error(tmp_path, scenes_dir, monkeypatch, capsys):
@@ -392,7 +486,7 @@ def test_robustness_plot(app, tab):
 def test_two_tabs_do_not_fight(app, tab):
     c1, s1 = tab
     before = set(app.sessions)
-    c2 = HeadlessClient(app.port)
+    c2 = HeadlessClient(app.url)
     try:
         s2 = app.wait_for_session(timeout=60, exclude=before)
         assert s2 is not s1
@@ -460,7 +554,7 @@ def test_record_button_and_session_recording(scenes_dir, checkpoints, tmp_path):
                   record_dir=rec_dir, session_recording=True).start()
     try:
         assert a.recorder is not None and a.recorder.error is None, a.recorder and a.recorder.error
-        c = HeadlessClient(a.port)
+        c = HeadlessClient(a.url)
         s = a.wait_for_session(timeout=60)
         s.select(index_of(a, SCENES[1]))
         s.toggle_lane(lane_on_path(s))

@@ -153,3 +153,49 @@ def test_compare_mode_screenshot(page_and_session):
     assert orange.sum() > 100, "the road-only model's trajectories (orange) are not visible"
     s.set_compare(False)
     s.reset()
+
+
+_OPEN_WS = """([url, proto]) => new Promise((resolve) => {
+    const ws = new WebSocket(url, [proto]);
+    ws.onopen = () => { resolve("open"); ws.close(); };
+    ws.onerror = () => resolve("error");
+    setTimeout(() => resolve("timeout"), 15000);
+})"""
+
+
+def test_a_foreign_page_cannot_connect(page_and_session):
+    """A page of another origin on the same host (same-site: the browser even sends the token
+    cookie) cannot open the viewer's websocket; the viewer's own page can."""
+    import http.server
+    import threading
+
+    import viser
+
+    app, page, s = page_and_session
+
+    class Page(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802
+            body = b"<html><body>another site</body></html>"
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *a):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    ws_url, proto = f"ws://127.0.0.1:{app.port}/", f"viser-v{viser.__version__}"
+    other = page.context.new_page()
+    try:
+        other.goto(f"http://127.0.0.1:{srv.server_port}/", wait_until="domcontentloaded")
+        refused = app.guard.refused
+        assert other.evaluate(_OPEN_WS, [ws_url, proto]) == "error"
+        assert app.guard.refused > refused and app.guard.last_refusal == "foreign Origin"
+        # The viewer's own page opens the same URL (no query string: the cookie carries the token).
+        assert page.evaluate(_OPEN_WS, [ws_url, proto]) == "open"
+    finally:
+        other.close()
+        srv.shutdown()

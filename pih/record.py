@@ -43,6 +43,7 @@ description panel.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import uuid
@@ -571,11 +572,18 @@ def record_prediction_file(prediction: Prediction, path: Path | str, edits_descr
     """
     path = Path(path)
     root = scene_root(prediction.scene.scenario_id)
-    rec = _open(path, "pih", make_blueprint([(root, str(prediction.scene.scenario_id))]))
+    # Written under a temporary name in the same folder and renamed when complete: a failed or
+    # interrupted write never leaves a truncated file under the final name.
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
     try:
-        _record_scene(rec, root, prediction, model=model, note=edits_description)
+        rec = _open(tmp, "pih", make_blueprint([(root, str(prediction.scene.scenario_id))]))
+        try:
+            _record_scene(rec, root, prediction, model=model, note=edits_description)
+        finally:
+            rec.disconnect()
+        os.replace(tmp, path)
     finally:
-        rec.disconnect()
+        tmp.unlink(missing_ok=True)
     return path
 
 

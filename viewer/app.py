@@ -27,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 from pih.errors import CheckpointError, PiHError
+from pih.paths import inside, safe_name
 from pih.predictor import Prediction, Predictor, SelectorSettings
 from pih.scene import Scene, map_drop_lane_ids, without_lanes
 from viewer import draw
@@ -1160,8 +1161,9 @@ class ClientSession:
             self.g_record_md.content = "⚠ recording unavailable: pih.record is not installed."
             return None
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")[:-3]
-        path = self.app.record_dir / f"{base.scenario_id}_{stamp}.rrd"
         try:
+            # The scenario id comes from the data: it only names the file, never where it goes.
+            path = inside(self.app.record_dir, self.app.record_dir / f"{safe_name(base.scenario_id)}_{stamp}.rrd")
             path.parent.mkdir(parents=True, exist_ok=True)
             try:
                 out = Path(mod.record_prediction_file(pred, path, desc, model=self.app.model_desc))

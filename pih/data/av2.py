@@ -346,6 +346,11 @@ def write_scenario(scene: Scene, out_root: Path | str) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from pih.paths import is_safe_name
+
+    if not is_safe_name(scene.scenario_id):  # the id names the folder and files: it must not move them
+        raise DataFormatError(out_root, f"scenario id {scene.scenario_id!r} is not a safe file name "
+                              "(only A-Z a-z 0-9 _ . - allowed; pih.paths.safe_name makes one)")
     folder = Path(out_root) / scene.scenario_id
     folder.mkdir(parents=True, exist_ok=True)
     ag = scene.agents

@@ -578,6 +578,42 @@ def test_record_button_and_session_recording(scenes_dir, checkpoints, tmp_path):
     assert any("edit" in ch.timeline_names for ch in chunks)
 
 
+@pytest.mark.parametrize("sid", ["../../x", "/abs/x", "a\x00b", ""])
+def test_record_names_from_data_stay_in_the_folder(app, tab, sid):
+    """The scenario id only names the recording: ``../../x``, absolute ids, NUL and empty ids
+    write a safely named file in the recordings folder and nowhere else."""
+    pytest.importorskip("pih.record")
+    c, s = tab
+    rec_dir = app.record_dir.resolve()
+    outside = {p for p in rec_dir.parent.parent.rglob("*")}
+    with s.lock:
+        s.base = s.base.replace(scenario_id=sid)
+    path = s.record()
+    assert path is not None, s.g_record_md.content
+    assert path.resolve().parent == rec_dir and path.is_file() and path.stat().st_size > 0
+    assert "\x00" not in path.name and ".." not in path.name and path.name.endswith(".rrd")
+    assert not list(rec_dir.glob(".*.partial"))  # written under a temp name, then renamed
+    new = {p for p in rec_dir.parent.parent.rglob("*")} - outside
+    assert new == {path.resolve()} or new == {path}
+
+
+def test_record_file_is_renamed_into_place(tmp_path, app, tab, monkeypatch):
+    """record_prediction_file writes a temporary name and renames it; a failure leaves nothing."""
+    record = pytest.importorskip("pih.record")
+    c, s = tab
+    out = record.record_prediction_file(s.prediction, tmp_path / "a.rrd", "test")
+    assert out == tmp_path / "a.rrd" and out.stat().st_size > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.rrd"]
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(record, "_record_scene", boom)
+    with pytest.raises(RuntimeError):
+        record.record_prediction_file(s.prediction, tmp_path / "b.rrd", "test")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.rrd"]
+
+
 # ------------------------------------------------------------------------------ drawing helpers
 
 

@@ -56,6 +56,7 @@ MAP_LAYERS = {"lanes", "lane_ids", "drivable", "crosswalks", "agents", "history"
 STAGE_LAYERS = {"road_anchors", "free_anchors", "paths", "goals", "decoded", "final"}
 
 PREDICTION_CACHE = 128
+DRAWING_CACHE = 32
 CAMERA_FOV_RAD = np.deg2rad(24.0)
 
 
@@ -183,7 +184,8 @@ class ViewerApp:
         self.model_lock = threading.Lock()
         self._cache_lock = threading.Lock()
         self._pred_cache: OrderedDict[tuple, Prediction] = OrderedDict()
-        self._drawings: OrderedDict[int, draw.SceneDrawing] = OrderedDict()
+        self._drawings: OrderedDict[tuple, draw.SceneDrawing] = OrderedDict()
+        self._drawing_locks: dict[tuple, threading.Lock] = {}
         self.sessions: dict[int, ClientSession] = {}
         self._sessions_lock = threading.Lock()
         self._session_event = threading.Condition(self._sessions_lock)
@@ -316,17 +318,49 @@ class ViewerApp:
 
     # ------------------------------------------------------------------ shared, locked
 
+    def _drawing_key(self, index: int) -> tuple:
+        """Identity of scene ``index`` on disk: its folder and the (name, mtime, size) of its files,
+        so a drawing is reused by every tab (and after the catalog re-reads the scene) until the
+        files change."""
+        path = self.catalog.entries[index].path
+        try:
+            files = tuple(sorted((f.name, st.st_mtime_ns, st.st_size) for f in path.iterdir()
+                                 if f.is_file() for st in [f.stat()]))
+        except OSError:
+            files = ()
+        return (str(path), files)
+
+    def build_drawing(self, scene: Scene) -> draw.SceneDrawing:
+        return draw.SceneDrawing(scene, self.obs_steps, self.future_steps)
+
     def drawing(self, index: int, scene: Scene) -> draw.SceneDrawing:
+        """The static drawing of scene ``index``, computed once for all tabs: an LRU of
+        DRAWING_CACHE entries; a per-scene lock makes two tabs that open it at once wait for
+        one computation."""
+        key = self._drawing_key(index)
         with self._cache_lock:
-            d = self._drawings.get(index)
-            if d is not None and d.scene is scene:
-                self._drawings.move_to_end(index)
+            d = self._drawings.get(key)
+            if d is not None:
+                self._drawings.move_to_end(key)
                 return d
-        d = draw.SceneDrawing(scene, self.obs_steps, self.future_steps)
-        with self._cache_lock:
-            self._drawings[index] = d
-            while len(self._drawings) > 64:
-                self._drawings.popitem(last=False)
+            lock = self._drawing_locks.setdefault(key, threading.Lock())
+        with lock:
+            with self._cache_lock:
+                d = self._drawings.get(key)
+                if d is not None:
+                    self._drawings.move_to_end(key)
+                    return d
+            try:
+                d = self.build_drawing(scene)
+            except BaseException:
+                with self._cache_lock:
+                    self._drawing_locks.pop(key, None)
+                raise
+            with self._cache_lock:  # stored and unlocked in one step: a later tab finds one or the other
+                self._drawings[key] = d
+                self._drawing_locks.pop(key, None)
+                while len(self._drawings) > DRAWING_CACHE:
+                    self._drawings.popitem(last=False)
         return d
 
     def clear_prediction_cache(self) -> None:
@@ -617,6 +651,8 @@ class ClientSession:
                 desc.append(e.description or scene.description)
             desc.append(f"`{e.name}` · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
                         f"city {scene.city or '–'}")
+            if drawing.notes:
+                desc.append("⚠ large map, drawing limited: " + "; ".join(drawing.notes) + " (the model sees all of it)")
             self.g_desc.content = "  \n".join(desc)
             self.g_robust_md.content = "This scene, both models, drop rates 0–10 % (current seed)."
             self._aim_camera()

@@ -151,51 +151,63 @@ def array_segments(lines: np.ndarray, z: float) -> np.ndarray:
 
 
 def triangulate_polygon(poly: np.ndarray) -> np.ndarray:
-    """Ear-clipping triangulation of a simple polygon [P, 2] -> faces [P - 2, 3] (indices into ``poly``).
+    """Triangulation of a polygon [P, 2] -> faces [F, 3] (indices into ``poly``; F = P - 2 for
+    a simple polygon). Earcut (mapbox-earcut, C++): O(P log P) in practice, and it copes with
+    self-touching map data. A closing point equal to the first is ignored; a polygon with
+    fewer than 3 points or non-finite coordinates has no faces."""
+    import mapbox_earcut
 
-    Falls back to a fan for the remainder if the polygon is not simple (self-touching map data).
-    """
-    pts = np.asarray(poly, dtype=np.float64)
+    pts = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
     n = len(pts)
-    if n >= 2 and np.allclose(pts[0], pts[-1]):
+    if n >= 2 and np.array_equal(pts[0], pts[-1]):
         n -= 1
-    if n < 3:
+    if n < 3 or not np.isfinite(pts[:n]).all():
         return np.zeros((0, 3), np.int64)
-    idx = list(range(n))
-    area = 0.5 * np.sum(pts[:n, 0] * np.roll(pts[:n, 1], -1) - np.roll(pts[:n, 0], -1) * pts[:n, 1])
-    if area < 0:
-        idx.reverse()
-    faces: list[tuple[int, int, int]] = []
-    guard = 0
-    i = 0
-    while len(idx) > 3 and guard < 4 * n:
-        m = len(idx)
-        a, b, c = idx[(i - 1) % m], idx[i % m], idx[(i + 1) % m]
-        pa, pb, pc = pts[a], pts[b], pts[c]
-        cross = (pb[0] - pa[0]) * (pc[1] - pa[1]) - (pb[1] - pa[1]) * (pc[0] - pa[0])
-        is_ear = cross > 1e-12
-        if is_ear:
-            others = np.array([j for j in idx if j not in (a, b, c)], dtype=np.int64)
-            if len(others):
-                q = pts[others]
+    idx = mapbox_earcut.triangulate_float64(np.ascontiguousarray(pts[:n]), np.array([n], dtype=np.uint32))
+    return np.asarray(idx, dtype=np.int64).reshape(-1, 3)
 
-                def side(p1, p2):
-                    return (p2[0] - p1[0]) * (q[:, 1] - p1[1]) - (p2[1] - p1[1]) * (q[:, 0] - p1[0])
 
-                inside = (side(pa, pb) >= -1e-12) & (side(pb, pc) >= -1e-12) & (side(pc, pa) >= -1e-12)
-                is_ear = not bool(inside.any())
-        if is_ear:
-            faces.append((a, b, c))
-            idx.pop(i % m)
-            guard = 0
-        else:
-            i += 1
-            guard += 1
-    if len(idx) == 3:
-        faces.append((idx[0], idx[1], idx[2]))
-    elif len(idx) > 3:  # not simple: fan the rest
-        faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
-    return np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+#: What one scene may send to a browser (software WebGL draws ~10k segments in ~2 s): beyond
+#: these, lanes and polygons farthest from the focal agent are left out and long polylines /
+#: polygons are thinned; SceneDrawing.notes says what was cut (shown in the scene panel).
+MAX_LANES = 3000
+MAX_POLYLINE_POINTS = 400  # per lane boundary
+MAX_POLYGON_POINTS = 20_000  # per drivable-area / crosswalk polygon
+MAX_AREA_POINTS = 120_000  # per layer (all drivable areas, all crosswalks)
+
+
+def thin(line: np.ndarray, max_points: int) -> np.ndarray:
+    """Every k-th point of a polyline / polygon ring so that at most ``max_points`` remain
+    (the last point is kept)."""
+    line = np.asarray(line)
+    if len(line) <= max_points:
+        return line
+    k = int(np.ceil((len(line) - 1) / max(max_points - 1, 1)))
+    out = line[::k]
+    return out if np.array_equal(out[-1], line[-1]) else np.concatenate([out, line[-1:]])
+
+
+def bound_polygons(polys: Sequence[np.ndarray], what: str, notes: list[str],
+                   max_points: int = MAX_POLYGON_POINTS, max_total: int = MAX_AREA_POINTS) -> list[np.ndarray]:
+    """Re-centred polygons within the caps: each thinned to ``max_points``, then the nearest to
+    the origin kept until ``max_total`` points; what was cut is appended to ``notes``."""
+    polys = [np.asarray(p, dtype=np.float64) for p in polys if len(p)]
+    thinned = sum(len(p) > max_points for p in polys)
+    polys = [thin(p, max_points) for p in polys]
+    if thinned:
+        notes.append(f"{thinned} {what} polygon{'s' if thinned != 1 else ''} simplified (over {max_points} points)")
+    total = sum(len(p) for p in polys)
+    if total <= max_total:
+        return polys
+    near = [float(np.min(np.linalg.norm(p, axis=-1))) if np.isfinite(p).all() else np.inf for p in polys]
+    kept, used = [], 0
+    for i in np.argsort(near, kind="stable"):
+        if used + len(polys[i]) > max_total:
+            continue
+        kept.append(polys[i])
+        used += len(polys[i])
+    notes.append(f"{len(polys) - len(kept)} of {len(polys)} {what} polygons far from the focal agent not drawn")
+    return kept
 
 
 def fill_polygons(polys: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -230,19 +242,34 @@ class SceneDrawing:
         self.heading_rad = float(foc.heading_rad[scene.focal_index, scene.current_step])
         g: MapGeometry = map_geometry(scene)
         o = self.origin
+        #: What the caps (MAX_*) left out or simplified, for the UI; empty for ordinary scenes.
+        self.notes: list[str] = []
         self.lane_id = np.asarray(g.lane_id, dtype=np.int64)
         self.centerline = (np.asarray(g.centerline_m, dtype=np.float64) - o) if len(self.lane_id) else np.zeros((0, 2, 2))
         self.is_intersection = np.asarray(g.is_intersection, dtype=bool)
+        left, right = list(g.left_boundaries), list(g.right_boundaries)
+        if len(self.lane_id) > MAX_LANES:
+            near = np.nan_to_num(np.linalg.norm(self.centerline, axis=-1), nan=np.inf).min(-1)
+            rows = np.sort(np.argsort(near, kind="stable")[:MAX_LANES])
+            self.notes.append(f"showing the {MAX_LANES} lanes nearest the focal agent of {len(self.lane_id)}")
+            self.lane_id, self.centerline, self.is_intersection = self.lane_id[rows], self.centerline[rows], \
+                self.is_intersection[rows]
+            left, right = [left[r] for r in rows], [right[r] for r in rows]
+        long_b = sum(len(b) > MAX_POLYLINE_POINTS for b in left + right)
+        if long_b:
+            self.notes.append(f"{long_b} lane boundaries simplified (over {MAX_POLYLINE_POINTS} points)")
+        left = [thin(b, MAX_POLYLINE_POINTS) for b in left]
+        right = [thin(b, MAX_POLYLINE_POINTS) for b in right]
         # Boundaries of every lane as segments, with their owner lane row, so a drop is a mask.
-        bsegs, bown = polyline_segments([b - o for b in g.left_boundaries] + [b - o for b in g.right_boundaries], Z["lanes"])
+        bsegs, bown = polyline_segments([b - o for b in left] + [b - o for b in right], Z["lanes"])
         n = len(self.lane_id)
         self.boundary_segments = bsegs
         self.boundary_owner = np.where(bown >= n, bown - n, bown)
         self.centre_segments = array_segments(self.centerline, Z["lanes"] + 0.01)
         per = max(self.centerline.shape[1] - 1, 0) if n else 0
         self.centre_owner = np.repeat(np.arange(n), per)
-        self.drivable = fill_polygons([p - o for p in g.drivable_areas])
-        self.crosswalks = fill_polygons([p - o for p in g.crosswalks])
+        self.drivable = fill_polygons(bound_polygons([p - o for p in g.drivable_areas], "drivable-area", self.notes))
+        self.crosswalks = fill_polygons(bound_polygons([p - o for p in g.crosswalks], "crosswalk", self.notes))
         boxes = agent_boxes(scene)
         self.box_corners = boxes.corners_m() - o  # [A', 4, 2]
         self.box_center = boxes.center_m - o

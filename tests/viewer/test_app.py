@@ -629,3 +629,88 @@ def test_triangulation_and_colours():
     c = draw.prob_colors(np.array([0.0, 0.5, 1.0]))
     assert c.dtype == np.uint8 and c.shape == (3, 3) and (c[0] != c[2]).any()
     assert draw.cluster_colors(np.array([0, 1, -1])).dtype == np.uint8
+
+
+def _tri_area(poly: np.ndarray, faces: np.ndarray) -> float:
+    tri = poly[faces]
+    return float(0.5 * np.abs((tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
+                              - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1])).sum())
+
+
+def _shoelace(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)))
+
+
+def test_large_polygon_triangulates_exactly():
+    """A 20k-point star-shaped (concave) polygon: earcut covers exactly its area. (It took 28 s in
+    the old pure-Python ear clipping; no timing is asserted here.)"""
+    t = np.linspace(0, 2 * np.pi, 20_000, endpoint=False)
+    r = 100 + 20 * np.sin(37 * t)
+    poly = np.stack([r * np.cos(t), r * np.sin(t)], 1)
+    for p in (poly, poly[::-1], np.concatenate([poly, poly[:1]])):  # either orientation, closed ring
+        f = draw.triangulate_polygon(p)
+        assert f.shape == (19_998, 3) and f.max() < 20_000
+        assert np.isclose(_tri_area(p, f), _shoelace(p[:20_000]), rtol=1e-9)
+    assert draw.triangulate_polygon(np.array([[0, 0], [1, 1]])).shape == (0, 3)
+    assert draw.triangulate_polygon(np.array([[0, 0], [1, np.nan], [1, 0]])).shape == (0, 3)
+
+
+def test_scene_drawing_caps_what_one_scene_sends(app, monkeypatch):
+    scene = app.catalog.scene(index_of(app, SCENES[1]))
+    full = draw.SceneDrawing(scene)
+    assert full.notes == []
+    monkeypatch.setattr(draw, "MAX_LANES", 5)
+    monkeypatch.setattr(draw, "MAX_POLYLINE_POINTS", 3)
+    d = draw.SceneDrawing(scene)
+    assert len(d.lane_id) == 5 and len(d.boundary_segments) <= 2 * 5 * 2
+    assert any("5 lanes nearest" in n for n in d.notes) and any("boundaries simplified" in n for n in d.notes)
+    # The kept lanes are the nearest to the focal agent.
+    near = np.linalg.norm(full.centerline, axis=-1).min(-1)
+    assert set(d.lane_id.tolist()) == set(full.lane_id[np.argsort(near)[:5]].tolist())
+    t = np.linspace(0, 2 * np.pi, 5000, endpoint=False)
+    ring = np.stack([np.cos(t), np.sin(t)], 1)
+    notes: list[str] = []
+    kept = draw.bound_polygons([ring * 10, ring * 10 + 1000, ring * 5], "drivable-area", notes,
+                               max_points=1000, max_total=2500)
+    assert len(kept) == 2 and all(len(p) <= 1000 for p in kept)
+    assert max(np.abs(p).max() for p in kept) < 20  # the far one is left out
+    assert len(notes) == 2
+
+
+def test_two_tabs_opening_a_scene_build_its_drawing_once(app, monkeypatch):
+    import threading
+
+    i = index_of(app, SCENES[2])
+    scene = app.catalog.scene(i)
+    with app._cache_lock:
+        app._drawings.clear()
+    calls = []
+    real = app.build_drawing
+
+    def slow_build(sc):
+        calls.append(sc)
+        time.sleep(0.3)  # both tabs arrive while the first computes
+        return real(sc)
+
+    monkeypatch.setattr(app, "build_drawing", slow_build)
+    out = []
+    threads = [threading.Thread(target=lambda: out.append(app.drawing(i, scene))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert len(calls) == 1 and len(out) == 2 and out[0] is out[1]
+    # Two real tabs opening it: still no new build.
+    before = set(app.sessions)
+    c1, c2 = HeadlessClient(app.url), HeadlessClient(app.url)
+    try:
+        for _ in range(2):
+            s = app.wait_for_session(timeout=60, exclude=before)
+            before.add(s.client.client_id)
+            assert s.select(i) and s.drawing is out[0]
+    finally:
+        c1.close()
+        c2.close()
+    # (a new tab first shows the first scene: that one may be built once now)
+    assert [c.scenario_id for c in calls].count(scene.scenario_id) == 1

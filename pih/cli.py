@@ -122,6 +122,37 @@ def convert_sensor_cmd(
     print(f"wrote {len(paths)} windows to {out}")
 
 
+@app.command("convert-scenarionet")
+def convert_scenarionet_cmd(
+    src: Annotated[Path, typer.Argument(help="A ScenarioNet .pkl file, or a folder holding some (searched recursively).")],
+    out: Annotated[Path, typer.Option(help="Folder to write the windows into, as AV2 scenario folders.")],
+    num_observed: Annotated[int, typer.Option(help="Observed steps per window.")] = 20,
+    num_future: Annotated[int, typer.Option(help="Future steps per window.")] = 30,
+    stride: Annotated[int, typer.Option(help="Steps between window starts (nuScenes: rounded to keyframes).")] = 10,
+    min_travel_m: Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")] = 5.0,
+) -> None:
+    """Cut ScenarioNet scenarios (nuScenes, Waymo, ...) into forecasting windows, one per moving vehicle and start."""
+    from pih.data.av2 import WindowConfig
+    from pih.data.scenarionet import convert_scenarionet
+
+    if num_observed < 2 or num_future < 1 or stride < 1:
+        _fail("--num-observed must be >= 2, --num-future and --stride >= 1")
+    cfg = WindowConfig(num_observed=num_observed, num_future=num_future, stride=stride, min_travel_m=min_travel_m)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # repairs are counted in the summary below
+        res = convert_scenarionet(src, out, cfg)
+    for msg in res.failed:
+        print(f"pih: error: {msg}", file=sys.stderr)
+    print(f"wrote {len(res.written)} windows from {res.files - len(res.failed)} of {res.files} files to {out}")
+    for reason, n in sorted(res.skipped.items()):
+        print(f"skipped {n}: {reason}")
+    for kind, n in sorted(res.repairs.items()):
+        print(f"repaired in {n} file(s): {kind}")
+    if res.failed:
+        print(f"failed {len(res.failed)} file(s) (see the errors above)")
+        raise typer.Exit(code=2)
+
+
 @app.command("cache")
 def cache_cmd(
     data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders.")],

@@ -75,6 +75,8 @@ CROP_RADIUS_M = 200.0
 LINK_DISTANCE_M = 1.5
 #: ... and their headings there agree within this.
 LINK_ANGLE_DEG = 40.0
+#: Windows keep lanes within this of the focal agent (pih.data.windows.cut_track_windows).
+WINDOW_MAP_RADIUS_M = 150.0
 #: nuScenes annotates at 2 Hz; ScenarioNet interpolates to 10 Hz: keyframes every 5 steps.
 NUSCENES_KEYFRAME_PERIOD = 5
 
@@ -110,6 +112,11 @@ def _safe_globals() -> dict[tuple[str, str], object]:
                  "str", "bytes", "bytearray", "range"):
         allowed[("builtins", attr)] = getattr(builtins, attr)
         allowed[("__builtin__", attr)] = getattr(builtins, attr)  # protocol-2 pickles of Python 2
+    import _codecs
+
+    # Protocol-2 pickles store bytes (e.g. array data) as _codecs.encode(text, "latin1"): a pure
+    # text-to-bytes function of the standard codecs.
+    allowed[("_codecs", "encode")] = _codecs.encode
     allowed[("collections", "defaultdict")] = collections.defaultdict
     allowed[("collections", "OrderedDict")] = collections.OrderedDict
     return allowed
@@ -119,8 +126,8 @@ _ALLOWED: dict[tuple[str, str], object] | None = None
 
 
 class SafeUnpickler(pickle.Unpickler):
-    """An Unpickler that builds only numpy arrays / dtypes / scalars, builtin containers and
-    ``collections.defaultdict`` / ``OrderedDict`` (an explicit allow-list: no ``eval``, ``exec``,
+    """An Unpickler that builds only numpy arrays / dtypes / scalars, builtin containers,
+    ``collections.defaultdict`` / ``OrderedDict`` and ``_codecs.encode`` (protocol-2 bytes) (an explicit allow-list: no ``eval``, ``exec``,
     ``getattr``, ``__import__``, ``os.system``, no classes of the converter such as
     ``__main__.AgentType``). Anything else raises DataFormatError before it is imported."""
 
@@ -399,6 +406,8 @@ def _read_map(features: object, path: Path, dataset: str) -> _MapParts:
 def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two long sides of a crosswalk polygon / polyline's oriented bounding box, as
     ([2, 3], [2, 3]) edges running the same way (AV2's edge1 / edge2)."""
+    if len(polygon) > 3 and np.allclose(polygon[0, :2], polygon[-1, :2]):
+        polygon = polygon[:-1]  # a closed ring: drop the repeated first point
     xy = polygon[:, :2]
     c = xy.mean(0)
     cov = np.cov((xy - c).T) if len(xy) > 1 else np.eye(2)
@@ -736,7 +745,7 @@ def scenarionet_windows(path: Path | str, cfg=None) -> list[Scene]:
     return cut_track_windows(
         log.scenario_id, log.city, log.timestamps_ns, log.agents, log.lanes, log.areas, cfg,
         description=f"ScenarioNet {log.dataset} {log.source_id}", extras=log.extras(),
-        keyframe_period=log.keyframe_period,
+        keyframe_period=log.keyframe_period, map_radius_m=WINDOW_MAP_RADIUS_M,
     )
 
 
@@ -770,3 +779,92 @@ def read(path: Path | str) -> Scene:
     if path.is_dir():
         raise DataFormatError(path, "a folder of ScenarioNet files: read one file (see pih.data.find_scenes)")
     return read_scenarionet(path)
+
+
+# ------------------------------------------------------------------------------ conversion
+
+
+@dataclass
+class ConvertResult:
+    """What :func:`convert_scenarionet` did: written folders, per-file errors, counted skips."""
+
+    written: list[Path]
+    files: int
+    failed: list[str]  # "<file>: <reason>" (one DataFormatError each)
+    skipped: dict[str, int]  # reason -> count (files or windows)
+    repairs: dict[str, int]  # repair warning kind -> count of files
+
+
+def _repair_kind(message: str) -> str:
+    msg = message.split(": ", 1)[-1]
+    return re.sub(r"\d+", "N", msg.split(" (")[0])
+
+
+def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bool = True) -> ConvertResult:
+    """Cut every ScenarioNet file at or below ``src`` into windows (:func:`scenarionet_windows`)
+    and write each as an AV2 scenario folder under ``out``.
+
+    Nothing raises for one bad file: unreadable files are listed in ``failed``; files too short
+    for a window or without a moving vehicle, and windows equal to one already written (the same
+    focal agent at the same place: overlapping clips of one log) are counted in ``skipped``.
+    """
+    from tqdm import tqdm
+
+    from pih.data.av2 import WindowConfig, write_scenario
+
+    cfg = cfg or WindowConfig()
+    src = Path(src)
+    if not src.exists():
+        raise DataFormatError(src, "no such file or directory")
+    files = find(src)
+    if not files:
+        raise DataFormatError(src, "no ScenarioNet .pkl files found")
+    out = Path(out)
+    res = ConvertResult([], len(files), [], {}, {})
+    seen: set[tuple] = set()
+    used_ids: set[str] = set()
+    length = cfg.num_observed + cfg.num_future
+
+    def skip(reason: str, n: int = 1) -> None:
+        res.skipped[reason] = res.skipped.get(reason, 0) + n
+
+    for f in tqdm(files, desc="convert", unit="file", disable=not progress):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                log = read_log(f)
+            except DataFormatError as e:
+                res.failed.append(str(e))
+                continue
+        for kind in {_repair_kind(str(w.message)) for w in caught if issubclass(w.category, DataRepairWarning)}:
+            res.repairs[kind] = res.repairs.get(kind, 0) + 1
+        if log.agents.num_timesteps < length:
+            skip(f"file shorter than {cfg.num_observed}+{cfg.num_future} steps")
+            continue
+        try:
+            scenes = cut_track_windows(
+                log.scenario_id, log.city, log.timestamps_ns, log.agents, log.lanes, log.areas, cfg,
+                description=f"ScenarioNet {log.dataset} {log.source_id}", extras=log.extras(),
+                keyframe_period=log.keyframe_period, map_radius_m=WINDOW_MAP_RADIUS_M)
+        except SceneError as e:
+            res.failed.append(f"{f}: {e}")
+            continue
+        if not scenes:
+            skip("file without a moving vehicle tracked over a whole window")
+            continue
+        for s in scenes:
+            f_row, cur = s.focal_index, s.current_step
+            key = (s.city, s.focal_track_id, *np.round(s.agents.position_m[f_row, cur], 1).tolist(),
+                   *np.round(s.agents.position_m[f_row, -1], 1).tolist())
+            if key in seen:
+                skip("window duplicate of one already written (overlapping clips)")
+                continue
+            seen.add(key)
+            sid = s.scenario_id
+            k = 1
+            while sid in used_ids:
+                k += 1
+                sid = f"{s.scenario_id}_{k}"
+            used_ids.add(sid)
+            res.written.append(write_scenario(s.replace(scenario_id=sid), out))
+    return res

@@ -11,7 +11,7 @@ import re
 
 import numpy as np
 
-from pih.scene import CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, LaneGraph, MapAreas, Scene
+from pih.scene import CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, LaneGraph, MapAreas, Scene, lanes_near_points
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
@@ -64,7 +64,7 @@ def zero_velocity_at_run_starts(agents: AgentTracks, step: int) -> AgentTracks:
 
 def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents: AgentTracks, lanes: LaneGraph,
                       areas: MapAreas, cfg, description: str = "", *, extras: dict | None = None,
-                      keyframe_period: int | None = None,
+                      keyframe_period: int | None = None, map_radius_m: float | None = None,
                       vehicle_types: tuple[str, ...] = ("vehicle", "bus")) -> list[Scene]:
     """Forecasting windows of a log: every vehicle fully tracked over a window that travels at
     least ``cfg.min_travel_m`` becomes the focal agent of one Scene.
@@ -74,6 +74,11 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
     ``max_agents_radius_m`` of the focal one. Categories: focal 3, others fully tracked over the
     window 2, the rest 1. Scene ids: ``<safe log id>_<start>_<focal id[:8]>``; ``description``
     gets ", steps a..b, focal <id>" appended; ``extras`` is copied into every scene.
+
+    ``map_radius_m``: keep only lanes passing within this of the focal agent's current position
+    (None: the whole map). 150 m leaves every model input unchanged (road features look 100 m
+    around the agent, road-following paths 60 m along lanes that start within 4.5 m of it) and
+    keeps windows of large maps light; ``extras["lane_ids"]`` (if any) is cut to the kept lanes.
     """
     length = cfg.num_observed + cfg.num_future
     ag = agents
@@ -102,13 +107,22 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
                 size_m=ag.size_m[keep].copy(),
             )
             win = zero_velocity_at_run_starts(win, cur_off)
+            win_lanes = lanes
+            win_extras = dict(extras or {})
+            if map_radius_m is not None and lanes.num_lanes:
+                keep_l = lanes_near_points(lanes, here[None], map_radius_m)
+                if not keep_l.all():
+                    win_lanes = lanes.select(keep_l)
+                    if isinstance(win_extras.get("lane_ids"), dict):
+                        kept = set(win_lanes.lane_id.tolist())
+                        win_extras["lane_ids"] = {k: v for k, v in win_extras["lane_ids"].items() if int(k) in kept}
             tid = str(ag.track_id[f])
             text = f"{description}, " if description else ""
             scenes.append(Scene(
                 scenario_id=f"{safe_id(log_id, 80)}_{start:03d}_{safe_id(tid, 8)}", city=city,
                 timestamps_ns=np.asarray(timestamps_ns[sl]), num_observed=cfg.num_observed,
-                focal_index=int(np.flatnonzero(keep == f)[0]), agents=win, lanes=lanes, areas=areas,
+                focal_index=int(np.flatnonzero(keep == f)[0]), agents=win, lanes=win_lanes, areas=areas,
                 description=f"{text}steps {start}..{start + length - 1}, focal {tid}",
-                extras=dict(extras or {}),
+                extras=win_extras,
             ))
     return scenes

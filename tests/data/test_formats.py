@@ -1,0 +1,73 @@
+"""The reader registry: find_scenes / read_scene / detect_format over a mixed tree of formats."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import subprocess
+import sys
+
+import pytest
+
+from pih.data import detect_format, find_scenes, read_scene
+from pih.data.av2 import write_scenario
+from pih.data.formats import FORMATS
+from pih.errors import DataFormatError
+from tests.data.test_scenarionet import synthetic
+from tests.helpers import straight_scene
+
+
+@pytest.fixture()
+def mixed_tree(tmp_path):
+    root = tmp_path / "data"
+    av2_dir = write_scenario(straight_scene(), root / "av2")
+    sn = root / "sn" / "deeper"
+    sn.mkdir(parents=True)
+    pkl = sn / "sd_test_1.pkl"
+    pkl.write_bytes(pickle.dumps(synthetic(), protocol=4))
+    for name in ("dataset_summary.pkl", "dataset_mapping.pkl"):
+        (root / "sn" / name).write_bytes(pickle.dumps({"sd_test_1.pkl": {}}))
+    (root / "notes.txt").write_text("not a scene")
+    return root, av2_dir, pkl
+
+
+def test_registry_lists_formats():
+    assert [f.name for f in FORMATS] == ["av2", "scenarionet"]
+
+
+def test_find_scenes_in_a_mixed_tree(mixed_tree):
+    root, av2_dir, pkl = mixed_tree
+    assert find_scenes(root) == sorted([av2_dir, pkl])
+    assert find_scenes(av2_dir) == [av2_dir]
+    assert find_scenes(pkl) == [pkl]
+    assert find_scenes(root / "notes.txt") == []
+    assert detect_format(av2_dir) == "av2" and detect_format(pkl) == "scenarionet"
+    assert detect_format(pkl.parent) == "scenarionet"  # a folder holding ScenarioNet files
+    with pytest.raises(DataFormatError, match="no such file"):
+        find_scenes(root / "missing")
+    with pytest.raises(DataFormatError, match="not a scene of any known format"):
+        detect_format(root / "notes.txt")
+
+
+def test_read_scene_names_the_format(mixed_tree):
+    root, av2_dir, pkl = mixed_tree
+    a, b = read_scene(av2_dir), read_scene(pkl)
+    assert a.extras["format"] == "av2" and a.scenario_id == "straight"
+    assert b.extras["format"] == "scenarionet" and b.focal_track_id == "11"
+    with pytest.raises(DataFormatError, match="not a scene of any known format"):
+        read_scene(root / "notes.txt")
+    with pytest.raises(DataFormatError, match="read one file"):
+        read_scene(pkl.parent)
+    # A folder of no known format: the AV2 reader says what it lacks (historical message).
+    (root / "empty").mkdir()
+    with pytest.raises(DataFormatError, match=r"no scenario_\*\.parquet"):
+        read_scene(root / "empty")
+
+
+def test_scenes_info_json_reports_the_format(mixed_tree):
+    root, av2_dir, pkl = mixed_tree
+    r = subprocess.run([sys.executable, "-m", "pih.cli", "scenes", "info", str(root), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(x) for x in r.stdout.strip().splitlines()]
+    assert {(row["path"], row["format"]) for row in rows} == {(str(av2_dir), "av2"), (str(pkl), "scenarionet")}

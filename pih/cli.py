@@ -321,13 +321,18 @@ def view_cmd(
     record_dir: Annotated[Path, typer.Option(help="Where the Record button writes .rrd files.")] = Path("recordings"),
     session_recording: Annotated[bool, typer.Option(
         "--session-recording/--no-session-recording",
-        help="Log every prediction to a session .rrd in --record-dir (an `edit` timeline).")] = True,
+        help="Log every new prediction to a session .rrd in --record-dir (an `edit` timeline).")] = True,
+    session_recording_max_mb: Annotated[float, typer.Option(
+        help="Stop the session recording (the file stays complete) once it reaches this size.")] = 200.0,
 ) -> None:
     """Open the interactive debugger: browse scenes, inspect each PiH stage, break the map live."""
     from viewer.app import serve
 
+    if not session_recording_max_mb > 0:
+        _fail(f"--session-recording-max-mb must be > 0 (got {session_recording_max_mb})")
     serve(scenes_dir=scenes or sample_scenes_dir(), checkpoint=checkpoint, compare_checkpoint=compare_checkpoint,
-          host=host, port=port, record_dir=record_dir, session_recording=session_recording)
+          host=host, port=port, record_dir=record_dir, session_recording=session_recording,
+          session_recording_max_mb=session_recording_max_mb)
 
 
 @app.command("record")

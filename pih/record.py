@@ -644,6 +644,12 @@ class SceneRecorder:
                 note += f"\n\ncompare model: {compare_model or 'second model'} (under `compare/`)"
             _log_text(rec, root, describe(prediction, origin, model=model, note=note, metrics=metrics), static=False)
 
+    def flush(self) -> None:
+        """Write what is logged so far to the file (its size then tells how big it is)."""
+        with self._lock:
+            if not self._closed:
+                self._rec.flush()
+
     def close(self) -> None:
         """Flush and disconnect: the file is complete afterwards. Safe to call twice."""
         with self._lock:

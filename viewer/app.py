@@ -56,6 +56,8 @@ MAP_LAYERS = {"lanes", "lane_ids", "drivable", "crosswalks", "agents", "history"
 STAGE_LAYERS = {"road_anchors", "free_anchors", "paths", "goals", "decoded", "final"}
 
 PREDICTION_CACHE = 128
+SESSION_RECORDING_MAX_MB = 200  # default cap of one session recording (--session-recording-max-mb)
+SESSION_QUEUE = 64  # predictions waiting to be logged; more are dropped (and counted)
 DRAWING_CACHE = 32
 CAMERA_FOV_RAD = np.deg2rad(24.0)
 
@@ -78,23 +80,41 @@ def _record_module():
 
 
 class SessionRecorder:
-    """Logs every prediction to ``record_dir/session_<ts>.rrd`` on an ``edit`` timeline.
+    """Logs new predictions to ``record_dir/session_<ts>.rrd`` on an ``edit`` timeline.
 
     One worker thread owns the pih.record.SceneRecorder (Rerun's time is per thread), so
-    logging never delays the UI; ``log`` only enqueues and takes the counter lock.
+    logging never delays the UI; ``log`` only enqueues (never blocks) and takes the counter lock.
+
+    Bounded: the queue holds ``max_queue`` predictions (more are dropped and counted in
+    ``dropped``), and when the file reaches ``max_bytes`` the recording is closed (complete, with
+    its footer) and later predictions are counted in ``skipped``; ``note`` then says so (the UI
+    shows it).
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, max_bytes: int = SESSION_RECORDING_MAX_MB * 2**20,
+                 max_queue: int = SESSION_QUEUE) -> None:
         self.path = path
+        self.max_bytes = int(max_bytes)
         self.error: str | None = None
+        self.note = ""
         self.count = 0
         self.logged = 0
+        self.dropped = 0  # queue full
+        self.skipped = 0  # after the size cap stopped the recording
+        self.stopped = False
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self._closing = threading.Event()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pih-session-recorder", daemon=True)
         self._thread.start()
         self._ready.wait(30)
+
+    def _size(self) -> int:
+        try:
+            return self.path.stat().st_size
+        except OSError:
+            return 0
 
     def _run(self) -> None:
         rec = None
@@ -109,37 +129,73 @@ class SessionRecorder:
         self._ready.set()
         while True:
             item = self._queue.get()
-            if item is None:
-                break
-            if rec is None:
-                continue
-            pred, index, label, compare = item
             try:
-                rec.log_prediction(pred, index, label, compare)
-                self.logged += 1
-            except Exception as e:  # noqa: BLE001
-                self.error = one_line(e)
+                if item is None:
+                    break
+                if rec is None:
+                    continue
+                if self.stopped:
+                    with self._lock:
+                        self.skipped += 1
+                    continue
+                pred, index, label, compare = item
+                try:
+                    rec.log_prediction(pred, index, label, compare)
+                    self.logged += 1
+                    rec.flush()
+                except Exception as e:  # noqa: BLE001
+                    self.error = one_line(e)
+                if self._size() >= self.max_bytes:
+                    self._stop(rec)
+            finally:
+                self._queue.task_done()
         if rec is not None:
             try:
                 rec.close()
             except Exception as e:  # noqa: BLE001
                 self.error = one_line(e)
 
-    def log(self, pred: Prediction, label: str, compare: Prediction | None) -> int:
+    def _stop(self, rec) -> None:
+        """The size cap is reached: close the file (complete) and log nothing more."""
+        try:
+            rec.close()
+        except Exception as e:  # noqa: BLE001
+            self.error = one_line(e)
+        self.stopped = True
+        self.note = (f"session recording stopped at its {self.max_bytes / 2**20:.0f} MB cap after {self.logged} "
+                     f"predictions (file complete: {self.path}); raise it with --session-recording-max-mb")
+
+    def log(self, pred: Prediction, label: str, compare: Prediction | None) -> int | None:
+        """Queue one new prediction; its edit index, or None if it was not queued (queue full,
+        recording stopped or closing)."""
         with self._lock:
+            if self.stopped or self._closing.is_set():
+                self.skipped += 1
+                return None
             index = self.count
+            try:
+                self._queue.put_nowait((pred, index, label, compare))
+            except queue.Full:
+                self.dropped += 1
+                self.note = (f"session recording: {self.dropped} prediction{'s' if self.dropped != 1 else ''} "
+                             "not logged (the recorder fell behind)")
+                return None
             self.count += 1
-        self._queue.put((pred, index, label, compare))
         return index
 
     def flush(self, timeout: float = 30.0) -> None:
         """Wait until everything queued so far has been logged (tests)."""
         t_end = time.monotonic() + timeout
-        while not self._queue.empty() and time.monotonic() < t_end:
+        while self._queue.unfinished_tasks and time.monotonic() < t_end:
             time.sleep(0.02)
 
     def close(self, timeout: float = 60.0) -> None:
-        self._queue.put(None)
+        """Log what is queued, then write the footer; safe to call twice."""
+        with self._lock:
+            if self._closing.is_set():
+                return
+            self._closing.set()
+        self._queue.put(None)  # blocks while full: the worker drains it
         self._thread.join(timeout)
 
 
@@ -156,7 +212,7 @@ class ViewerApp:
     def __init__(self, scenes_dir: Path | str, checkpoint: Path | str | None = None,
                  compare_checkpoint: Path | str | None = None, host: str = "127.0.0.1", port: int = 8080,
                  record_dir: Path | str = "recordings", session_recording: bool = True,
-                 torch_threads: int | None = 1) -> None:
+                 torch_threads: int | None = 1, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB) -> None:
         self.catalog = SceneCatalog(scenes_dir)
         # Batch-1 inference is a few ms of small matmuls: one intra-op thread is as fast and,
         # on a busy 2-core machine, avoids OpenMP spin-waits that turned 15 ms into 500 ms.
@@ -179,6 +235,7 @@ class ViewerApp:
         self.host, self.port = host, port
         self.record_dir = Path(record_dir)
         self.session_recording = session_recording
+        self.session_recording_max_mb = float(session_recording_max_mb)
         self.future_steps = self.predictor.feature_config.future_steps
         self.obs_steps = self.predictor.feature_config.obs_steps
         self.model_lock = threading.Lock()
@@ -208,7 +265,8 @@ class ViewerApp:
             torch.set_num_threads(self.torch_threads)
         if self.session_recording:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-            self.recorder = SessionRecorder(self.record_dir / f"session_{stamp}.rrd")
+            self.recorder = SessionRecorder(self.record_dir / f"session_{stamp}.rrd",
+                                            max_bytes=int(self.session_recording_max_mb * 2**20))
             if self.recorder.error:
                 self.recorder_note = f"session recording off: {self.recorder.error}"
         self.guard = ConnectionGuard(self.host)
@@ -855,6 +913,7 @@ class ClientSession:
         tm = UpdateTiming(reason=reason, total_ms=0.0)
         error = None
         pred = cmp = None
+        fresh = False  # a prediction of this update was computed now (not from the cache)
         base, dropped, sel = view["base"], view["dropped"], view["sel"]
         if base is not None:
             scene = without_lanes(base, sorted(dropped)) if dropped else base
@@ -867,6 +926,7 @@ class ClientSession:
                     cmp, hit2 = app.predict(app.compare_predictor, key, scene, sel)
                     tm.cached = tm.cached and hit2
                     parts += [] if hit2 else [cmp]
+                fresh = bool(parts)
                 for p in parts:
                     tm.features_ms += p.timings_ms.get("features", 0.0)
                     tm.network_ms += p.timings_ms.get("network", 0.0)
@@ -912,7 +972,9 @@ class ClientSession:
             del self.timings[:-500]
             self.updates += 1
         self.g_timing.content = self._timing_md(tm)
-        if app.recorder is not None and pred is not None and not app.recorder.error:
+        # Only predictions computed now are logged: a cached one is already in the recording
+        # (it was logged when it was computed), and re-logging it on every click grew the file.
+        if app.recorder is not None and pred is not None and not app.recorder.error and fresh:
             app.recorder.log(pred, f"tab {self.client.client_id} · {base.scenario_id} · {reason}", cmp)
         return tm
 
@@ -1064,6 +1126,9 @@ class ClientSession:
         parts = []
         if self.error:
             parts.append(f"⚠ **{self.error}**")
+        rec = self.app.recorder
+        if rec is not None and rec.note:
+            parts.append(f"⚠ {rec.note}")
         if self.message:
             parts.append(self.message)
         if self.base is not None:
@@ -1236,13 +1301,23 @@ class ClientSession:
 
 def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_checkpoint: Path | str | None = None,
           host: str = "127.0.0.1", port: int = 8080, record_dir: Path | str = "recordings",
-          session_recording: bool = True) -> None:
-    """Run the viewer until Ctrl-C. Bad checkpoints / scene folders raise PiHError (one line)."""
+          session_recording: bool = True, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB) -> None:
+    """Run the viewer until Ctrl-C or SIGTERM (both close the session recording cleanly, with
+    its footer). Bad checkpoints / scene folders raise PiHError (one line)."""
+    import signal
     import socket
     import sys
 
     app = ViewerApp(scenes_dir, checkpoint=checkpoint, compare_checkpoint=compare_checkpoint, host=host, port=port,
-                    record_dir=record_dir, session_recording=session_recording)
+                    record_dir=record_dir, session_recording=session_recording,
+                    session_recording_max_mb=session_recording_max_mb)
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt  # SIGTERM (kill, systemd, docker stop) ends the viewer like Ctrl-C
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, on_term)
     app.start()
     try:
         print(app.banner(), flush=True)
@@ -1259,4 +1334,10 @@ def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_
     except KeyboardInterrupt:
         pass
     finally:
-        app.stop()
+        try:
+            app.stop()
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+        if app.recorder is not None and not app.recorder.error:
+            print(f"pih: session recording closed: {app.recorder.path}", file=sys.stderr, flush=True)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -714,3 +715,158 @@ def test_two_tabs_opening_a_scene_build_its_drawing_once(app, monkeypatch):
         c2.close()
     # (a new tab first shows the first scene: that one may be built once now)
     assert [c.scenario_id for c in calls].count(scene.scenario_id) == 1
+
+
+# ------------------------------------------------------------------------------ session recording bounds
+
+
+def _complete_rrd(path: Path) -> bool:
+    """The file ends with Rerun's footer (written when the recording is closed cleanly)."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "RRD file has no footer" is a warning
+        try:
+            return len(list(RrdReader(path).stream())) > 0
+        except Warning:
+            return False
+
+
+class _CountingRecorder:
+    error = None
+    note = ""
+
+    def __init__(self) -> None:
+        self.logged: list[str] = []
+
+    def log(self, pred, label, compare):
+        self.logged.append(label)
+        return len(self.logged) - 1
+
+
+def test_cached_predictions_are_not_logged_again(app, tab):
+    c, s = tab
+    fake = _CountingRecorder()
+    app.recorder = fake
+    try:
+        app.clear_prediction_cache()
+        lid = lane_on_path(s)
+        s.toggle_lane(lid)  # new prediction: logged
+        assert len(fake.logged) == 1 and f"drop lane {lid}" in fake.logged[0]
+        s.toggle_lane(lid)  # back to the unedited map: new for this cache, logged
+        s.toggle_lane(lid)  # dropped again: the cached prediction, not logged
+        s.toggle_lane(lid)
+        assert len(fake.logged) == 2 and s.timings[-1].cached
+        s.set_layer("goals", False)  # a redraw, no prediction at all
+        s.set_layer("goals", True)
+        s.select(s.index)  # the same scene again: cached
+        assert len(fake.logged) == 2
+        s.set_compare(True)  # the compared model's prediction is new: logged with the cached one
+        assert len(fake.logged) == 3
+    finally:
+        app.recorder = None
+        s.set_compare(False)
+
+
+def test_session_queue_is_bounded(tmp_path, monkeypatch):
+    """A recorder that falls behind drops (and counts) predictions instead of queueing without end."""
+    import types
+
+    import viewer.app as va
+
+    release = threading.Event()
+    logged = []
+
+    class SlowRecorder:
+        def __init__(self, path, app_id="pih"):
+            pass
+
+        def log_prediction(self, pred, index, label, compare):
+            release.wait(30)
+            logged.append(index)
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(va, "_record_module", lambda: types.SimpleNamespace(SceneRecorder=SlowRecorder))
+    r = va.SessionRecorder(tmp_path / "s.rrd", max_queue=3)
+    try:
+        got = [r.log(object(), f"edit {i}", None) for i in range(20)]
+        queued = [g for g in got if g is not None]
+        # At most the queue plus the one the worker holds; the rest dropped and counted.
+        assert 3 <= len(queued) <= 4 and r.dropped == 20 - len(queued) and "not logged" in r.note
+        assert queued == list(range(len(queued)))  # edit indices stay contiguous
+    finally:
+        release.set()
+        r.close()
+    assert logged == queued and r.logged == len(queued)
+
+
+def test_session_recording_stops_at_its_size_cap(app, tab, tmp_path):
+    pytest.importorskip("pih.record")
+    import viewer.app as va
+
+    c, s = tab
+    r = va.SessionRecorder(tmp_path / "session.rrd", max_bytes=50_000)
+    try:
+        for i in range(40):
+            r.log(s.prediction, f"edit {i}", None)
+            r.flush()
+            if r.stopped:
+                break
+        assert r.stopped and "cap" in r.note and "--session-recording-max-mb" in r.note
+        n = r.logged
+        assert 1 <= n < 40
+        assert r.log(s.prediction, "after the cap", None) is None and r.skipped >= 1
+        size = (tmp_path / "session.rrd").stat().st_size
+        assert _complete_rrd(tmp_path / "session.rrd")  # closed with its footer at the cap
+        # The app shows the note in every tab's status line.
+        app.recorder = r
+        try:
+            s.update(reason="after cap")
+            assert "session recording stopped" in s.g_status.content
+        finally:
+            app.recorder = None
+    finally:
+        r.close()
+    assert (tmp_path / "session.rrd").stat().st_size == size and r.logged == n
+
+
+def test_sigterm_closes_the_session_recording(tmp_path, checkpoints):
+    """`pih view` ended by SIGTERM (kill, docker stop) writes the session recording's footer."""
+    pytest.importorskip("pih.record")
+    import os
+    import signal
+    import subprocess
+
+    rec = tmp_path / "rec"
+    p = subprocess.Popen([sys.executable, "-m", "pih.cli", "view", "--scenes", str(SAMPLE_SCENES), "--port", "0",
+                          "--checkpoint", str(checkpoints["full"]), "--compare-checkpoint", str(checkpoints["road_only"]),
+                          "--record-dir", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("PiH viewer on http://127.0.0.1:"), (line, p.stderr.read() if p.poll() else "")
+        url = line.split()[3]
+        c = HeadlessClient(url)  # opens the first scene: one new prediction to log
+        files = []
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end:
+            files = list(rec.glob("session_*.rrd"))
+            if files and files[0].stat().st_size > 20_000:
+                break
+            time.sleep(0.1)
+        c.close()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 0, err
+    assert "session recording closed" in err
+    assert len(files) == 1 and _complete_rrd(files[0])

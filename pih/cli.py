@@ -25,6 +25,9 @@ scenes_app = typer.Typer(help="Inspect scenario folders.", no_args_is_help=True)
 app.add_typer(scenes_app, name="scenes")
 anchors_app = typer.Typer(help="Free-move path anchors (K-means over training paths).", no_args_is_help=True)
 app.add_typer(anchors_app, name="anchors")
+real_app = typer.Typer(help="The real-data benchmark: windows of every real log, leave-one-log-out.",
+                       no_args_is_help=True)
+app.add_typer(real_app, name="real")
 
 VariantOpt = Annotated[Optional[str], typer.Option(
     help="Model variant: full, road_only, free_only, no_temporal, goal_only, goal_only_temporal, fm28, fm38, fm48.")]
@@ -360,6 +363,58 @@ def sample_scenes_dir() -> Path:
     if here.is_dir():
         return here
     return Path("sample_scenes")
+
+
+@real_app.command("build")
+def real_build_cmd(
+    data: Annotated[Path, typer.Option(help="Data root: AV2 sensor logs, AV2 scenarios, ScenarioNet files (any depth).")],
+    out: Annotated[Path, typer.Option(help="Folder for the windows, one sub-folder per log, and real_set.json.")],
+    num_observed: Annotated[int, typer.Option(help="Observed steps per window.")] = 20,
+    num_future: Annotated[int, typer.Option(help="Future steps per window.")] = 30,
+    stride: Annotated[int, typer.Option(help="Steps between window starts.")] = 10,
+    min_travel_m: Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")] = 5.0,
+) -> None:
+    """Cut every real log under DATA into windows (every moving vehicle a target), grouped by log."""
+    from pih.data.av2 import WindowConfig
+    from pih.realbench import build_real_set
+
+    cfg = WindowConfig(num_observed=num_observed, num_future=num_future, stride=stride, min_travel_m=min_travel_m)
+    summary = build_real_set(data, out, cfg)
+    for e in summary["logs"]:
+        extra = f", skipped {len(e['skipped'])} files ({e['skipped'][0]})" if e["skipped"] else ""
+        print(f"{e['name']}: {e['windows']} windows ({e['source']}, {e['city']}){extra}")
+    print(f"wrote {sum(e['windows'] for e in summary['logs'])} windows of {len(summary['logs'])} logs to {out}")
+
+
+@real_app.command("lolo")
+def real_lolo_cmd(
+    real: Annotated[Path, typer.Option(help="A real set (pih real build).")],
+    base: Annotated[Path, typer.Option(help="The synthetic-pretrained checkpoint every fold starts from.")],
+    synthetic_cache: Annotated[list[Path], typer.Option(help="Synthetic feature cache(s) mixed into fine-tuning.")],
+    work: Annotated[Path, typer.Option(help="Work folder: per-log caches and per-fold runs.")],
+    out: Annotated[Path, typer.Option(help="Where to write lolo.json and lolo.md.")],
+    name: Annotated[str, typer.Option(help="Recipe name (a run folder per fold under WORK/NAME).")] = "real-ft",
+    steps: Annotated[int, typer.Option(help="Fine-tuning steps per fold.")] = 400,
+    lr: Annotated[float, typer.Option(help="Fine-tuning learning rate (cosine).")] = 2e-4,
+    synthetic_share: Annotated[float, typer.Option(help="Share of each batch drawn from the synthetic cache.")] = 0.5,
+    mirror: Annotated[float, typer.Option(help="Share of samples mirrored left-right.")] = 0.0,
+    fold: Annotated[Optional[list[str]], typer.Option(help="Only these held-out logs (repeatable).")] = None,
+) -> None:
+    """Leave-one-log-out: fine-tune on all logs but one (plus synthetic), score the held-out one."""
+    from dataclasses import asdict
+
+    from pih.realbench import FineTuneRecipe, lolo_table, pooled, run_lolo
+
+    recipe = FineTuneRecipe(name=name, steps=steps, lr=lr, synthetic_share=synthetic_share, mirror_prob=mirror)
+    folds = run_lolo(real, base, list(synthetic_cache), work, recipe, folds=fold)
+    models = [name, "synthetic-only", "cv", "cv-k6"]
+    table = lolo_table(folds, models)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "lolo.json").write_text(json.dumps({
+        "recipe": asdict(recipe), "base": str(base), "real": str(real),
+        "folds": [asdict(f) for f in folds], "pooled": {m: pooled(folds, m) for m in models}}, indent=2))
+    (out / "lolo.md").write_text(table)
+    print(table)
 
 
 def main() -> None:

@@ -806,7 +806,8 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
 
     Nothing raises for one bad file: unreadable files are listed in ``failed``; files too short
     for a window or without a moving vehicle, and windows equal to one already written (the same
-    focal agent at the same place: overlapping clips of one log) are counted in ``skipped``.
+    focal track id moving the same step lengths, to 1 mm: overlapping clips of one log, even when
+    each clip has its own frame) are counted in ``skipped``.
     """
     from tqdm import tqdm
 
@@ -821,7 +822,7 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
         raise DataFormatError(src, "no ScenarioNet .pkl files found")
     out = Path(out)
     res = ConvertResult([], len(files), [], {}, {})
-    seen: set[tuple] = set()
+    seen: dict[tuple, list[np.ndarray]] = {}
     used_ids: set[str] = set()
     length = cfg.num_observed + cfg.num_future
 
@@ -853,13 +854,14 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
             skip("file without a moving vehicle tracked over a whole window")
             continue
         for s in scenes:
-            f_row, cur = s.focal_index, s.current_step
-            key = (s.city, s.focal_track_id, *np.round(s.agents.position_m[f_row, cur], 1).tolist(),
-                   *np.round(s.agents.position_m[f_row, -1], 1).tolist())
-            if key in seen:
+            # The same focal agent over the same stretch of time, whatever the clip's frame (the
+            # nuScenes clips of UniTraj are each re-centred on the ego): same id, same step lengths.
+            steps_m = np.linalg.norm(np.diff(s.agents.position_m[s.focal_index], axis=0), axis=-1)
+            key = (s.city, s.focal_track_id)
+            if any(np.abs(prev - steps_m).max() < 1e-3 for prev in seen.get(key, [])):
                 skip("window duplicate of one already written (overlapping clips)")
                 continue
-            seen.add(key)
+            seen.setdefault(key, []).append(steps_m)
             sid = s.scenario_id
             k = 1
             while sid in used_ids:

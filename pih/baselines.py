@@ -8,6 +8,8 @@ import numpy as np
 from pih.features import AGENT_INDEX, DT_S, SceneFeatures
 
 BASELINES = ("cv", "cv-k6")
+#: Steps of history the constant-velocity baselines average their velocity over.
+CV_WINDOW_STEPS = 3
 #: (speed factor, yaw-rate offset rad/s, score) of the cv-k6 modes; the first is plain CV with
 #: the observed yaw rate.
 CV_K6_MODES: tuple[tuple[float, float, float], ...] = (
@@ -18,7 +20,14 @@ CV_K6_MODES: tuple[tuple[float, float, float], ...] = (
 def _current_motion(f: SceneFeatures) -> tuple[np.ndarray, float]:
     """(velocity [2] at the current step, yaw rate rad/s over the last 0.5 s) in the agent frame."""
     x, v = f.x_tar, f.x_tar_valid
-    vel = x[-1, [AGENT_INDEX["vx"], AGENT_INDEX["vy"]]].astype(np.float64)
+    xy = [AGENT_INDEX["x"], AGENT_INDEX["y"]]
+    k = CV_WINDOW_STEPS
+    if len(v) > k and v[-1 - k]:
+        # Mean velocity over the last 0.3 s of positions: a one-step difference carries the full
+        # position noise (chosen on synthetic scenes of a design seed, not on real logs).
+        vel = (x[-1, xy] - x[-1 - k, xy]).astype(np.float64) / (k * DT_S)
+    else:
+        vel = x[-1, [AGENT_INDEX["vx"], AGENT_INDEX["vy"]]].astype(np.float64)
     idx = np.flatnonzero(v)
     yaw_rate = 0.0
     if len(idx) >= 2:

@@ -20,8 +20,6 @@ from pih.errors import DataFormatError, DataRepairWarning, SceneError
 from pih.kinematics import backward_velocity
 from pih.scene import (
     AGENT_TYPES,
-    CATEGORY_FOCAL,
-    CATEGORY_SCORED,
     LANE_TYPES,
     NO_LANE,
     AgentTracks,
@@ -522,42 +520,15 @@ class WindowConfig:
 
 def cut_windows(log: SensorLog, cfg: WindowConfig = WindowConfig()) -> list[Scene]:
     """Forecasting windows of a sensor log: every vehicle fully tracked over a window that
-    travels at least ``min_travel_m`` becomes the focal agent of one Scene."""
-    length = cfg.num_observed + cfg.num_future
-    ag = log.agents
-    scenes: list[Scene] = []
-    vehicle = np.isin(ag.object_type, ("vehicle", "bus"))
-    for start in range(0, log.timestamps_ns.shape[0] - length + 1, cfg.stride):
-        sl = slice(start, start + length)
-        win_valid = ag.valid[:, sl]
-        full = win_valid.all(-1)
-        travel = np.linalg.norm(ag.position_m[:, start + length - 1] - ag.position_m[:, start], axis=-1)
-        focal_candidates = np.flatnonzero(vehicle & full & (travel >= cfg.min_travel_m))
-        present = win_valid[:, cfg.num_observed - 1]
-        for f in focal_candidates:
-            here = ag.position_m[f, start + cfg.num_observed - 1]
-            near = present & (np.linalg.norm(ag.position_m[:, start + cfg.num_observed - 1] - here, axis=-1)
-                              <= cfg.max_agents_radius_m)
-            near |= np.arange(ag.num_agents) == f
-            keep = np.flatnonzero(near & win_valid.any(-1))
-            category = np.where(keep == f, CATEGORY_FOCAL, 1)
-            category = np.where((keep != f) & full[keep], CATEGORY_SCORED, category)
-            agents = AgentTracks(
-                track_id=ag.track_id[keep], object_type=ag.object_type[keep], object_category=category,
-                position_m=ag.position_m[keep, sl], heading_rad=ag.heading_rad[keep, sl],
-                velocity_mps=ag.velocity_mps[keep, sl], valid=ag.valid[keep, sl], size_m=ag.size_m[keep],
-            )
-            tid = str(ag.track_id[f])
-            short = tid if tid == EGO_TRACK_ID else tid[:8]
-            scenes.append(Scene(
-                scenario_id=f"{log.log_id[:8]}_{start:03d}_{short}", city=log.city,
-                timestamps_ns=log.timestamps_ns[sl], num_observed=cfg.num_observed,
-                focal_index=int(np.flatnonzero(keep == f)[0]), agents=agents, lanes=log.map.lanes,
-                areas=log.map.areas,
-                description=f"AV2 sensor log {log.log_id}, sweeps {start}..{start + length - 1}, focal {tid}",
-                extras={"map_id": 0, "slice_id": log.log_id},
-            ))
-    return scenes
+    travels at least ``min_travel_m`` becomes the focal agent of one Scene
+    (:func:`pih.data.windows.cut_track_windows`, shared with the other readers of long logs)."""
+    from pih.data.windows import cut_track_windows
+
+    return cut_track_windows(
+        log.log_id[:8], log.city, log.timestamps_ns, log.agents, log.map.lanes, log.map.areas, cfg,
+        description=f"AV2 sensor log {log.log_id}", extras={"map_id": 0, "slice_id": log.log_id},
+        step_word="sweeps",
+    )
 
 
 def convert_sensor_log(log_dir: Path | str, out_dir: Path | str, cfg: WindowConfig = WindowConfig()) -> list[Path]:

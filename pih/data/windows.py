@@ -65,6 +65,7 @@ def zero_velocity_at_run_starts(agents: AgentTracks, step: int) -> AgentTracks:
 def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents: AgentTracks, lanes: LaneGraph,
                       areas: MapAreas, cfg, description: str = "", *, extras: dict | None = None,
                       keyframe_period: int | None = None, map_radius_m: float | None = None,
+                      step_word: str = "steps",
                       vehicle_types: tuple[str, ...] = ("vehicle", "bus")) -> list[Scene]:
     """Forecasting windows of a log: every vehicle fully tracked over a window that travels at
     least ``cfg.min_travel_m`` becomes the focal agent of one Scene.
@@ -73,7 +74,7 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
     min_travel_m, max_agents_radius_m). Kept agents: those valid at the current step within
     ``max_agents_radius_m`` of the focal one. Categories: focal 3, others fully tracked over the
     window 2, the rest 1. Scene ids: ``<safe log id>_<start>_<focal id[:8]>``; ``description``
-    gets ", steps a..b, focal <id>" appended; ``extras`` is copied into every scene.
+    gets ", <step_word> a..b, focal <id>" appended; ``extras`` is copied into every scene.
 
     ``map_radius_m``: keep only lanes passing within this of the focal agent's current position
     (None: the whole map). 150 m leaves every model input unchanged (road features look 100 m
@@ -122,7 +123,7 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
                 scenario_id=f"{safe_id(log_id, 80)}_{start:03d}_{safe_id(tid, 8)}", city=city,
                 timestamps_ns=np.asarray(timestamps_ns[sl]), num_observed=cfg.num_observed,
                 focal_index=int(np.flatnonzero(keep == f)[0]), agents=win, lanes=win_lanes, areas=areas,
-                description=f"{text}steps {start}..{start + length - 1}, focal {tid}",
+                description=f"{text}{step_word} {start}..{start + length - 1}, focal {tid}",
                 extras=win_extras,
             ))
     return scenes

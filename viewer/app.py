@@ -33,6 +33,7 @@ from pih.scene import Scene, map_drop_lane_ids, without_lanes
 from viewer import draw
 from viewer.catalog import SceneCatalog, one_line
 from viewer.guard import WILDCARD_HOSTS, ConnectionGuard, guarded
+from viewer.mdsafe import md_code, md_text, safe_markdown
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -345,7 +346,7 @@ class ViewerApp:
         try:
             session = ClientSession(self, client)
         except Exception as e:  # noqa: BLE001 - one broken tab must not break the server
-            client.gui.add_markdown(f"⚠ **viewer error:** {one_line(e)}")
+            client.gui.add_markdown(f"⚠ **viewer error:** {md_text(one_line(e))}")
             raise
         with self._session_event:
             self.sessions[client.client_id] = session
@@ -580,8 +581,8 @@ class ClientSession:
         with gui.add_folder("Record", order=7, expand_by_default=False):
             self.g_record = gui.add_button("Record scene + edits (.rrd)")
             rec = self.app.recorder
-            note = (f"Session recording: `{rec.path}`" if rec and not rec.error else
-                    (self.app.recorder_note or "Session recording: off"))
+            note = (f"Session recording: {md_code(rec.path)}" if rec and not rec.error else
+                    md_text(self.app.recorder_note or "Session recording: off"))
             self.g_record_md = gui.add_markdown(note)
 
         self.g_scene.on_update(lambda e: self._on_scene_dropdown())
@@ -604,11 +605,11 @@ class ClientSession:
             self.on_scene_click(event.ray_origin, event.ray_direction)
 
     def _model_md(self) -> str:
-        lines = [f"Model: **{self.app.model_desc}**"]
+        lines = [f"Model: **{md_text(self.app.model_desc)}**"]  # the checkpoint's file name
         if self.app.compare_predictor:
-            lines.append(f"Compare: **{self.app.compare_predictor.name}**")
+            lines.append(f"Compare: **{md_text(self.app.compare_predictor.name)}**")
         elif self.app.compare_note:
-            lines.append(self.app.compare_note)
+            lines.append(md_text(self.app.compare_note))
         return "  \n".join(lines)
 
     @property
@@ -665,7 +666,7 @@ class ClientSession:
         self.set_drop_rate(int(self.g_rate.value), seed, t0=t0)
 
     def _refuse(self, msg: str) -> None:
-        self.message = f"⚠ {msg}"
+        self.message = f"⚠ {md_text(msg)}"  # messages quote paths and names from the user / data
         self._set_status(self._status_md())
 
     # ------------------------------------------------------------------ actions (public API, tests drive these too)
@@ -704,11 +705,12 @@ class ClientSession:
             self.message = ""
             self._show_index(index)
             e = cat.entries[index]
-            desc = [f"**{e.title}**" if e.title else f"**{scene.scenario_id}**"]
+            # Titles, descriptions, ids and names come from the data: no images, no HTML (mdsafe).
+            desc = [f"**{md_text(e.title)}**" if e.title else f"**{md_code(scene.scenario_id)}**"]
             if e.description or scene.description:
-                desc.append(e.description or scene.description)
-            desc.append(f"`{e.name}` · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
-                        f"city {scene.city or '–'}")
+                desc.append(safe_markdown(e.description or scene.description))
+            desc.append(f"{md_code(e.name)} · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
+                        f"city {md_text(scene.city or '–')}")
             if drawing.notes:
                 desc.append("⚠ large map, drawing limited: " + "; ".join(drawing.notes) + " (the model sees all of it)")
             self.g_desc.content = "  \n".join(desc)
@@ -1125,16 +1127,16 @@ class ClientSession:
     def _status_md(self) -> str:
         parts = []
         if self.error:
-            parts.append(f"⚠ **{self.error}**")
+            parts.append(f"⚠ **{md_text(self.error)}**")
         rec = self.app.recorder
         if rec is not None and rec.note:
-            parts.append(f"⚠ {rec.note}")
+            parts.append(f"⚠ {md_text(rec.note)}")
         if self.message:
             parts.append(self.message)
         if self.base is not None:
             n = len(self.dropped)
             pred = "PiH (green)" + (" vs road-following only (orange)" if self.compare_prediction is not None else "")
-            parts.append(f"`{self.base.scenario_id}` · {pred} · {n} lane{'s' if n != 1 else ''} dropped")
+            parts.append(f"{md_code(self.base.scenario_id)} · {pred} · {n} lane{'s' if n != 1 else ''} dropped")
         return "  \n".join(parts) if parts else "**PiH viewer**"
 
     def _edits_md(self) -> str:
@@ -1244,7 +1246,7 @@ class ClientSession:
                 self.robustness = res
             return res
         except Exception as e:  # noqa: BLE001
-            self.g_robust_md.content = f"⚠ robustness failed: {one_line(e)}"
+            self.g_robust_md.content = f"⚠ robustness failed: {md_text(one_line(e))}"
             return None
         finally:
             self.g_robust_btn.disabled = False
@@ -1271,10 +1273,10 @@ class ClientSession:
             except TypeError:  # an older pih.record without the model keyword
                 out = Path(mod.record_prediction_file(pred, path, desc))
         except Exception as e:  # noqa: BLE001
-            self.g_record_md.content = f"⚠ recording failed: {one_line(e)}"
+            self.g_record_md.content = f"⚠ recording failed: {md_text(one_line(e))}"
             return None
         self.last_record = out
-        self.g_record_md.content = f"Wrote `{out.resolve()}`"
+        self.g_record_md.content = f"Wrote {md_code(out.resolve())}"
         try:
             self.client.add_notification("Recording written", str(out.resolve()), auto_close_seconds=8.0)
         except Exception:  # noqa: BLE001

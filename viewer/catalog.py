@@ -20,6 +20,7 @@ from pih.scene import Scene
 #: Folders read eagerly at start-up (so that broken ones are listed as broken at once).
 EAGER_LIMIT = 300
 CACHE_SIZE = 256
+LINKED_OUT = "refused: a symlink to somewhere outside the scenes folder"
 
 
 def one_line(err: BaseException) -> str:
@@ -55,10 +56,13 @@ class SceneCatalog:
             raise DataFormatError(root, "no such file or directory")
         if not self.root.is_dir():
             raise DataFormatError(root, "not a directory")
-        dirs = [d.resolve() for d in find_scenes(self.root)]
+        found = find_scenes(self.root)
+        dirs = [d.resolve() for d in found if d.resolve().is_relative_to(self.root)]
+        # A scene that is a symlink to somewhere outside the root is listed, refused, never read.
+        linked_out = sorted({d for d in found if not d.resolve().is_relative_to(self.root)})
         broken = self._broken_looking_dirs(set(dirs))
         dirs = sorted(set(dirs) | set(broken))
-        if not dirs:
+        if not dirs and not linked_out:
             raise DataFormatError(root, "no scenario folders found")
         self.index_note = ""
         meta = self._read_index()
@@ -68,6 +72,8 @@ class SceneCatalog:
             m = meta.get(d.name, {})
             self.entries.append(SceneEntry(d, name, str(m.get("title", "") or ""), str(m.get("description", "") or ""),
                                            str(m.get("behaviour", "") or "")))
+        for d in linked_out:
+            self.entries.append(SceneEntry(d, d.relative_to(self.root).as_posix(), error=LINKED_OUT))
         self._cache: OrderedDict[int, Scene] = OrderedDict()
         self._lock = threading.Lock()
         if eager:
@@ -130,6 +136,10 @@ class SceneCatalog:
                 self._cache.move_to_end(i)
                 return self._cache[i]
         entry = self.entries[i]
+        outside = self._linked_out(entry)
+        if outside:
+            entry.error = outside
+            raise PiHError(f"{entry.name}: {entry.error}")
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -147,6 +157,22 @@ class SceneCatalog:
         if not entry.title and s.description:
             entry.description = entry.description or s.description
         return s
+
+    def _linked_out(self, entry: SceneEntry) -> str:
+        """Why ``entry`` must not be read: it, or a file in its folder, is a symlink that points
+        out of the root ("" if none does)."""
+        if entry.error == LINKED_OUT:
+            return LINKED_OUT
+        try:
+            if not entry.path.resolve().is_relative_to(self.root):
+                return LINKED_OUT
+            children = sorted(entry.path.iterdir()) if entry.path.is_dir() else []
+            for f in children:
+                if f.is_symlink() and not f.resolve().is_relative_to(self.root):
+                    return f"refused: {f.name} is a symlink to a file outside the scenes folder"
+        except (OSError, RuntimeError) as e:
+            return f"cannot check the folder ({one_line(e)})"
+        return ""
 
     def _short(self, msg: str) -> str:
         """Strip the root folder from a message (paths in errors are relative to it)."""
@@ -179,12 +205,14 @@ class SceneCatalog:
     def resolve(self, path: str | Path) -> int:
         """The entry that ``path`` (absolute, or relative to the root) names; refuses anything
         outside the root or not listed."""
-        p = Path(path).expanduser()
-        if not p.is_absolute():
-            p = self.root / p
+        if "\x00" in str(path):
+            raise PiHError(f"{str(path).replace(chr(0), '')!r}: refused, the path holds a NUL byte")
         try:
+            p = Path(path).expanduser()
+            if not p.is_absolute():
+                p = self.root / p
             r = p.resolve()
-        except (OSError, RuntimeError) as e:
+        except (OSError, RuntimeError, ValueError) as e:
             raise PiHError(f"{path}: cannot resolve the path ({one_line(e)})") from None
         if not r.is_relative_to(self.root):
             raise PiHError(f"{path}: refused, the viewer only opens folders under {self.root}")

@@ -870,3 +870,74 @@ def test_sigterm_closes_the_session_recording(tmp_path, checkpoints):
     assert p.returncode == 0, err
     assert "session recording closed" in err
     assert len(files) == 1 and _complete_rrd(files[0])
+
+
+# ------------------------------------------------------------------------------ hostile input
+
+
+def test_a_nul_byte_in_a_typed_path_is_a_one_line_error(app, tab):
+    c, s = tab
+    with pytest.raises(PiHError, match="NUL"):
+        app.catalog.resolve("synth_101\x00000")
+    cur = s.index
+    assert s.open_path("synth_101\x00000") is False
+    assert s.index == cur and "NUL byte" in s.g_status.content and "\x00" not in s.g_status.content
+    s.g_open_path.value = "../\x00x"
+    s._on_open()  # the UI callback: no exception escapes
+    assert "NUL byte" in s.g_status.content
+
+
+def test_symlinks_out_of_the_scenes_folder_are_not_read(tmp_path):
+    from viewer.catalog import SceneCatalog
+
+    root, outside = tmp_path / "scenes", tmp_path / "outside"
+    root.mkdir()
+    shutil.copytree(SAMPLE_SCENES / SCENES[0], root / SCENES[0])
+    shutil.copytree(SAMPLE_SCENES / SCENES[1], outside / SCENES[1])
+    shutil.copytree(SAMPLE_SCENES / SCENES[2], outside / SCENES[2])
+    # A scene folder whose files link out of the root, and a scene folder that is a link out.
+    (root / SCENES[1]).mkdir()
+    for f in (outside / SCENES[1]).iterdir():
+        (root / SCENES[1] / f.name).symlink_to(f)
+    (root / SCENES[2]).symlink_to(outside / SCENES[2], target_is_directory=True)
+    cat = SceneCatalog(root)
+    names = {e.name: e for e in cat.entries}
+    # The linked-out folder is either not listed or listed as refused; it can't be opened by path.
+    assert SCENES[0] in names and SCENES[1] in names
+    with pytest.raises(PiHError, match="refused"):
+        cat.resolve(SCENES[2])
+    ok = next(i for i, e in enumerate(cat.entries) if e.name == SCENES[0])
+    assert cat.readable(ok)
+    for name in [n for n in SCENES[1:3] if n in names]:
+        i = next(k for k, e in enumerate(cat.entries) if e.name == name)
+        assert not cat.readable(i)
+        with pytest.raises(PiHError, match="symlink"):
+            cat.scene(i)
+        assert "symlink" in cat.entries[i].label and "outside the scenes folder" in cat.entries[i].error
+    # A link that stays inside the root is fine.
+    (root / "inner").mkdir()
+    for f in (root / SCENES[0]).iterdir():
+        (root / "inner" / f.name).symlink_to(f)
+    cat = SceneCatalog(root)
+    assert cat.readable(next(i for i, e in enumerate(cat.entries) if e.name == "inner"))
+
+
+def test_index_markdown_cannot_load_external_images(app, tab, monkeypatch):
+    from viewer.mdsafe import md_code, md_text, safe_markdown
+
+    hostile = ('Nice **scene** ![x](http://evil.example/a.png) <img src="http://evil.example/b.png"> '
+               '![y][ref] <http://evil.example/auto> [a link](http://example.org)\n\n[ref]: http://evil.example/c.png')
+    out = safe_markdown(hostile)
+    assert "![" not in out and "<img" not in out and "<http" not in out and "evil.example/c.png" not in out
+    assert "**scene**" in out and "[a link](http://example.org)" in out and "x" in out
+    assert "![" not in safe_markdown("![a](![b](http://e/x.png))") and "\x00" not in safe_markdown("a\x00b")
+    assert md_text("![t](http://e/x.png)<b>") == "\\!\\[t\\](http://e/x.png)&lt;b&gt;"
+    assert md_code("a`b\nc") == "`a'b c`"
+    c, s = tab
+    i = s.index
+    e = app.catalog.entries[i]
+    monkeypatch.setattr(e, "title", '<img src="http://evil.example/t.png">![t](http://evil.example/t2.png)')
+    monkeypatch.setattr(e, "description", hostile)
+    s.select(i)
+    content = s.g_desc.content
+    assert "![" not in content and "<img" not in content and "<http" not in content, content

@@ -78,11 +78,18 @@ def discover_real_logs(root: Path | str) -> list[RealLog]:
 
 
 def _dedupe_key(s: Scene) -> tuple:
-    """The focal track and its motion over the last 1 s and the next 3 s (0.5 m cells). Clips of
-    one log restart their clocks and move their origin, so neither time nor position is used."""
+    """The focal track, its motion over the last 1 s and the next 3 s, and where its nearest
+    neighbour stands relative to it (0.5 m / 1 m cells). Clips of one log restart their clocks
+    and move their origin, so neither time nor absolute position is used."""
     f, cur = s.focal_index, s.current_step
-    pts = s.agents.position_m[f, [max(0, cur - 10), cur, s.num_timesteps - 1]]
-    return (s.focal_track_id, *np.round(np.diff(pts, axis=0) / 0.5).astype(int).ravel().tolist())
+    ag = s.agents
+    pts = ag.position_m[f, [max(0, cur - 10), cur, s.num_timesteps - 1]]
+    others = np.flatnonzero(ag.valid[:, cur] & (np.arange(ag.num_agents) != f))
+    rel = (0, 0)
+    if len(others):
+        d = ag.position_m[others, cur] - ag.position_m[f, cur]
+        rel = tuple(np.round(d[np.argmin(np.linalg.norm(d, axis=-1))]).astype(int).tolist())
+    return (s.focal_track_id, *np.round(np.diff(pts, axis=0) / 0.5).astype(int).ravel().tolist(), *rel)
 
 
 def windows_of(log: RealLog, cfg) -> tuple[list[Scene], list[str]]:
@@ -92,30 +99,27 @@ def windows_of(log: RealLog, cfg) -> tuple[list[Scene], list[str]]:
     from pih.data.scenarionet import scenarionet_windows
     from pih.data.windows import cut_track_windows
 
-    scenes: list[Scene] = []
+    unique: list[Scene] = []
     skipped: list[str] = []
+    seen: set[tuple] = set()  # keys of windows of earlier files: one file never repeats a window
     for p in log.paths:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 if log.source == "av2-sensor":
-                    scenes += cut_windows(read_sensor_log(p), cfg)
+                    scenes = cut_windows(read_sensor_log(p), cfg)
                 elif log.source == "av2-scenario":
                     s = read_scene(p)
-                    scenes += cut_track_windows(s.scenario_id, s.city, s.timestamps_ns, s.agents, s.lanes, s.areas, cfg,
-                                                description=f"AV2 scenario {s.scenario_id}")
+                    scenes = cut_track_windows(s.scenario_id, s.city, s.timestamps_ns, s.agents, s.lanes, s.areas, cfg,
+                                               description=f"AV2 scenario {s.scenario_id}")
                 else:
-                    scenes += scenarionet_windows(p, cfg)
+                    scenes = scenarionet_windows(p, cfg)
         except PiHError as e:
             skipped.append(str(e))
-    seen: set[tuple] = set()
-    unique = []
-    for s in scenes:
-        k = _dedupe_key(s)
-        if k in seen:
             continue
-        seen.add(k)
-        unique.append(s)
+        keys = [_dedupe_key(s) for s in scenes]
+        unique += [s for s, k in zip(scenes, keys) if k not in seen]
+        seen.update(keys)
     return unique, skipped
 
 

@@ -81,7 +81,9 @@ def synth_cmd(
     map: Annotated[Optional[Path], typer.Option("--map", help="Populate this AV2 map JSON instead of procedural maps.")] = None,
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
     stats: Annotated[Optional[Path], typer.Option(help="Report behaviour mix and constant-velocity error of this folder instead of generating.")] = None,
-    real: Annotated[Optional[Path], typer.Option(help="Real AV2 data root to compare with (--stats).")] = Path("../shared/data/av2"),
+    real: Annotated[Optional[Path], typer.Option(
+        help="With --stats: also report the constant-velocity error on real data; pass your AV2 data root "
+             "(scenario folders and/or sensor logs). Default: none (synthetic figures only).")] = None,
 ) -> None:
     """Generate synthetic traffic scenes (AV2 scenario folders), or report statistics of a set."""
     from pih.data import synth
@@ -290,7 +292,13 @@ def report_cmd(
 ) -> None:
     """Reproduce the paper's tables and robustness figure: data, training, scoring, one report."""
     from pih.report import load_config, run_report
+    from pih.report_real import is_real_config, load_real_config, run_real_report
 
+    if is_real_config(config):
+        import tomllib
+
+        run_real_report(load_real_config(tomllib.loads(config.read_text()), config), out)
+        return
     run_report(load_config(config), out)
 
 

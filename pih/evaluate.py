@@ -72,9 +72,9 @@ def featurise(scenes: list[Scene], cfg: FeatureConfig, drop_rate: float = 0.0, s
     return out
 
 
-def score(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
-          batch_size: int = 64) -> dict:
-    """Metrics summary of a Predictor (or a baseline name: cv, cv-k6) on featurised scenes."""
+def score_rows(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
+               batch_size: int = 64) -> MetricAccumulator:
+    """Per-scene metrics of a Predictor (or a baseline name: cv, cv-k6) on featurised scenes."""
     acc = MetricAccumulator(k=sel.num_modes)
     for start in range(0, len(features), batch_size):
         chunk = features[start : start + batch_size]
@@ -86,7 +86,13 @@ def score(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSe
             out = model.run(chunk, sel)
             pred, scores, valid = out.trajectories.numpy(), out.scores.numpy(), out.trajectory_valid.numpy()
         acc.add(pred, scores, valid, gt, gt_valid)
-    return acc.summary()
+    return acc
+
+
+def score(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
+          batch_size: int = 64) -> dict:
+    """Metrics summary of a Predictor (or a baseline name: cv, cv-k6) on featurised scenes."""
+    return score_rows(model, features, sel, batch_size).summary()
 
 
 def model_name(model: Predictor | str) -> str:

@@ -410,7 +410,7 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     sweep = raw["robustness"]
     top = f"{rates[-1]:.2f}"
     L.append("## Figure 4 — robustness under map drop\n")
-    L.append(f"Map-drop protocol of DESIGN.md on the {n} held-out scenes, seed {cfg.drop_seed}.\n")
+    L.append(f"Map-drop protocol of docs/design.md on the {n} held-out scenes, seed {cfg.drop_seed}.\n")
     L.append("![robustness](robustness.png)\n")
     L.append("| method | " + " | ".join(f"minFDE @ {r:.0%}" for r in rates) + " | minADE +x @10% | minFDE +x @10% |")
     L.append("|---|" + "---|" * (len(rates) + 2))

@@ -1,6 +1,7 @@
 """ScenarioNet reader: one pickled scenario dict per file (nuScenes, Waymo, nuPlan, ... converted).
 
-Format notes: ../shared/data/scenarionet/README.md. A file is a pickle, so it is loaded with
+Format: ScenarioNet's scenario description (its own documentation); what this reader takes
+from a file is listed below and in docs/design.md (Data). A file is a pickle, so it is loaded with
 :class:`SafeUnpickler`, which builds only numpy arrays / dtypes / scalars, builtin containers
 and ``collections.defaultdict`` / ``OrderedDict``; any other class is refused before anything
 is imported or called.

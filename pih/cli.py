@@ -242,12 +242,38 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the metrics JSON here.")] = None,
+    per_scene: Annotated[Optional[Path], typer.Option(
+        "--per-scene", help="Also write one row per scene (Parquet): id, path, format, city, behaviour, target type "
+                            "and speed, K=6/K=1 metrics, lateral DE, top score, lanes dropped, model, drop rate, error. "
+                            "Unscorable scenes are rows with their error; pooled metrics are the means of the others.")] = None,
+    cache_dir: Annotated[Optional[Path], typer.Option(
+        help="With --per-scene: results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE); "
+             "keyed by scene files, checkpoint bytes and settings.")] = None,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="With --per-scene: neither read nor write the cache.")] = False,
 ) -> None:
     """minADE/minFDE/MR at K=6 and K=1, brier-minFDE and lateral DE of a model or baseline."""
-    from pih.evaluate import evaluate, resolve_model, write_json
+    from pih.evaluate import evaluate, model_name, resolve_model, write_json
 
     model = resolve_model(checkpoint, variant, baseline)
-    res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit)
+    if per_scene is not None:
+        from pih.results import per_scene_results, scored, summary_from_rows, write_rows
+
+        if per_scene.suffix != ".parquet":
+            _fail(f"--per-scene {per_scene}: the file name must end in .parquet")
+        rows, hit = per_scene_results(data, model, drop_rate=drop_rate, seed=seed, limit=limit,
+                                      cache=False if no_cache else cache_dir, progress=sys.stderr.isatty())
+        try:
+            write_rows(rows, per_scene)
+        except OSError as e:
+            _fail(f"--per-scene {per_scene}: cannot write ({e.strerror or e})")
+        bad = [r for r in rows if r["error"]]
+        res = summary_from_rows(rows)
+        res.update({"drop_rate": drop_rate, "model": model_name(model), "data": str(data),
+                    "skipped": [f"{r['path']}: {r['error']}" for r in bad]})
+        print(f"wrote {len(rows)} rows ({len(scored(rows))} scored) to {per_scene}" + (" (from cache)" if hit else ""),
+              file=sys.stderr)
+    else:
+        res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit)
     if json_out:
         write_json(res, json_out)
     k6, k1 = res["K6"], res["K1"]

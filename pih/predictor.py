@@ -54,13 +54,16 @@ class Predictor:
         self.model = model.eval()
         self.train_cfg = train_cfg
         self.name = name or train_cfg.variant
+        self.checkpoint: Path | None = None  # the file it was loaded from (results cache keys hash it)
 
     @classmethod
     def from_checkpoint(cls, path: Path | str | None = None, variant: str = "full") -> "Predictor":
         """Load ``path``, or the bundled checkpoint of ``variant`` when no path is given."""
         ckpt = Path(path) if path is not None else bundled_checkpoint(variant)
         model, cfg, _ = load_model(ckpt)
-        return cls(model, cfg, name=cfg.variant)
+        pred = cls(model, cfg, name=cfg.variant)
+        pred.checkpoint = ckpt
+        return pred
 
     @property
     def feature_config(self):

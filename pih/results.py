@@ -1,0 +1,379 @@
+"""Per-scene results: one row of metrics per scene (``pih eval --per-scene FILE.parquet``, the
+viewer's scenes table), cached on disk so a second run over the same data is instant.
+
+A row holds the scene's identity (scenario_id, path, format, city, behaviour), its target
+(type, speed over the last 0.5 s from positions), the K and K=1 metrics, lateral DE (mean over
+the counted arc lengths, and one column per arc length, NaN where not counted), the top mode
+score, lanes dropped, model name and drop rate. A scene that cannot be read or scored is a row
+too, with its one-line ``error`` and NaN metrics; pooled metrics leave such rows out.
+
+The cache key is a hash of the scene sources (path, size and mtime of every file), the
+checkpoint's bytes (or the baseline's name) and the settings; the rows are one Parquet file
+under ``~/.cache/pih/results/`` (or ``--cache-dir``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import threading
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from pih.errors import DataFormatError, PiHError
+from pih.metrics import LATERAL_ARC_LENGTHS_M, MetricAccumulator
+from pih.predictor import Predictor, SelectorSettings
+from pih.scene import Scene
+
+#: Bump when the row layout or a metric's definition changes: old cache files are then ignored.
+RESULTS_VERSION = 1
+SPEED_WINDOW_S = 0.5
+DEFAULT_CACHE_DIR = Path("~/.cache/pih/results")
+
+METRIC_COLUMNS = ("minADE_K6", "minFDE_K6", "MR_K6", "brier_minFDE_K6",
+                  "minADE_K1", "minFDE_K1", "MR_K1", "brier_minFDE_K1")
+LATERAL_COLUMNS = tuple(f"lateral_DE_{s}" for s in LATERAL_ARC_LENGTHS_M)
+#: Every column of a row, in file order, with its Arrow type name.
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("scenario_id", "string"), ("path", "string"), ("format", "string"), ("city", "string"),
+    ("behaviour", "string"), ("target_id", "string"), ("target_type", "string"), ("target_speed_mps", "float64"),
+    *((c, "float64") for c in METRIC_COLUMNS), ("lateral_DE", "float64"), *((c, "float64") for c in LATERAL_COLUMNS),
+    ("top_score", "float64"), ("lanes_dropped", "int64"), ("model", "string"), ("drop_rate", "float64"),
+    ("error", "string"),
+)
+NUMERIC = {c for c, t in COLUMNS if t in ("float64", "int64")}
+
+
+# ------------------------------------------------------------------------------ one row per scene
+
+
+def target_speed(scene: Scene, window_s: float = SPEED_WINDOW_S) -> float:
+    """The target's speed (m/s) over the last ``window_s`` of observed positions: distance from
+    the earliest valid observed position in the window to the current one over the time between
+    them. NaN with fewer than two valid positions in the window."""
+    ag, i, t = scene.agents, scene.focal_index, scene.current_step
+    ts = scene.timestamps_ns.astype(np.int64)
+    lo = ts[t] - int(round(window_s * 1e9)) - 1_000_000  # 1 ms slack for jittered clocks
+    steps = [j for j in range(t) if ts[j] >= lo and ag.valid[i, j]]
+    if not steps or not ag.valid[i, t]:
+        return float("nan")
+    j = steps[0]
+    dt = (ts[t] - ts[j]) * 1e-9
+    if dt <= 0:
+        return float("nan")
+    return float(np.linalg.norm(ag.position_m[i, t] - ag.position_m[i, j]) / dt)
+
+
+def _scene_info(scene: Scene, path: str) -> dict:
+    ag, i = scene.agents, scene.focal_index
+    return {"scenario_id": scene.scenario_id, "path": path, "format": str(scene.extras.get("format", "") or ""),
+            "city": str(scene.city or ""), "behaviour": str(scene.extras.get("behaviour", "") or ""),
+            "target_id": str(ag.track_id[i]), "target_type": str(ag.object_type[i]),
+            "target_speed_mps": target_speed(scene)}
+
+
+def empty_row(path: str, error: str, model: str = "", drop_rate: float = 0.0, scenario_id: str = "") -> dict:
+    """The row of a scene that could not be read or scored."""
+    row: dict = {c: (float("nan") if t == "float64" else "") for c, t in COLUMNS}
+    row.update(scenario_id=scenario_id or Path(path).name, path=path, lanes_dropped=0, model=model,
+               drop_rate=float(drop_rate), error=error)
+    return row
+
+
+def _predict(model: Predictor | str, feats: list, sel: SelectorSettings, lock) -> tuple[np.ndarray, ...]:
+    """(pred [B, K, F, 2], scores [B, K], valid [B, K]) of one batch: the score_rows inference."""
+    if isinstance(model, str):
+        from pih.baselines import predict_baseline
+
+        return predict_baseline(model, feats, feats[0].future_xy.shape[0])
+    with lock if lock is not None else _NoLock():
+        out = model.run(feats, sel)
+    return out.trajectories.numpy(), out.scores.numpy(), out.trajectory_valid.numpy()
+
+
+class _NoLock:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return msg if isinstance(e, PiHError) and msg else (f"{type(e).__name__}: {msg}" if msg else type(e).__name__)
+
+
+def _fill(row: dict, acc: MetricAccumulator, k: int, top: float) -> None:
+    """Copy sample ``k`` of ``acc`` into ``row``."""
+    for prefix, block in (("k", "K6"), ("1", "K1")):
+        row[f"minADE_{block}"] = float(acc.column(f"{prefix}_ade")[k])
+        row[f"minFDE_{block}"] = float(acc.column(f"{prefix}_fde")[k])
+        row[f"MR_{block}"] = float(acc.column(f"{prefix}_miss")[k])
+        row[f"brier_minFDE_{block}"] = float(acc.column(f"{prefix}_brier")[k])
+    de, counted = acc.column("lat_de")[k], acc.column("lat_counted")[k]
+    for j, col in enumerate(LATERAL_COLUMNS):
+        row[col] = float(de[j]) if counted[j] else float("nan")
+    row["lateral_DE"] = float(de[counted].mean()) if counted.any() else float("nan")
+    row["top_score"] = float(top)
+
+
+def score_scenes(items: Sequence[tuple[str, "Scene | str"]], model: Predictor | str, drop_rate: float = 0.0,
+                 seed: int = 0, sel: SelectorSettings = SelectorSettings(), batch_size: int = 32,
+                 lock: threading.Lock | None = None) -> list[dict]:
+    """One row per (path, scene or its read error), in order. Scenes are featurised after the
+    map-drop protocol at ``drop_rate`` and scored in batches exactly as `pih eval` scores them;
+    ``lock`` (if given) is held around each network call (the viewer shares its model). A scene
+    without a future, or one that fails, is a row with its error."""
+    from pih.evaluate import model_name
+    from pih.features import FeatureConfig, scene_features
+    from pih.scene import drop_map
+
+    name = model_name(model)
+    cfg = model.feature_config if isinstance(model, Predictor) else FeatureConfig()
+    rows: list[dict] = []
+    todo: list[tuple[int, object]] = []  # (row index, features)
+    for path, scene in items:
+        if isinstance(scene, str):
+            rows.append(empty_row(path, scene, name, drop_rate))
+            continue
+        try:
+            seen = drop_map(scene, drop_rate, seed, future_len=cfg.future_steps) if drop_rate > 0 else scene
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                f = scene_features(seen, cfg)
+        except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
+            rows.append(empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id))
+            continue
+        row = {**empty_row(path, "", name, drop_rate), **_scene_info(scene, path),
+               "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes)}
+        rows.append(row)
+        if not f.has_future:
+            row["error"] = f"no {cfg.future_steps}-step future to score"
+            continue
+        todo.append((len(rows) - 1, f))
+    for start in range(0, len(todo), batch_size):
+        chunk = todo[start : start + batch_size]
+        try:
+            _score_chunk(rows, chunk, model, sel, lock)
+        except Exception:  # noqa: BLE001 - a bad batch: score its scenes one by one
+            for item in chunk:
+                try:
+                    _score_chunk(rows, [item], model, sel, lock)
+                except Exception as e:  # noqa: BLE001
+                    rows[item[0]]["error"] = f"scoring failed: {_one_line(e)}"
+    return rows
+
+
+def _score_chunk(rows: list[dict], chunk: list[tuple[int, object]], model, sel, lock) -> None:
+    feats = [f for _, f in chunk]
+    pred, scores, valid = _predict(model, feats, sel, lock)
+    gt = np.stack([f.future_xy for f in feats]).astype(np.float64)
+    gt_valid = np.stack([f.future_valid for f in feats])
+    acc = MetricAccumulator(k=sel.num_modes)
+    acc.add(pred, scores, valid, gt, gt_valid)
+    top = np.where(valid, scores, -np.inf).max(-1)
+    for k, (j, _) in enumerate(chunk):
+        _fill(rows[j], acc, k, top[k])
+
+
+# ------------------------------------------------------------------------------ pooled metrics
+
+
+def scored(rows: Iterable[dict]) -> list[dict]:
+    """The rows that carry metrics (no error)."""
+    return [r for r in rows if not r.get("error")]
+
+
+def summary_from_rows(rows: Sequence[dict], k: int = 6) -> dict:
+    """The `pih eval` summary (num_scenes, K6, K1, lateral_DE) pooled over the scored rows: every
+    metric is the mean of its column; lateral DE at s is the mean over the rows that count s."""
+    good = scored(rows)
+    if not good:
+        raise PiHError("no scene could be scored")
+    col = lambda c: np.asarray([r[c] for r in good], dtype=np.float64)  # noqa: E731
+
+    def block(b: str) -> dict:
+        return {m: float(col(f"{m}_{b}").mean()) for m in ("minADE", "minFDE", "MR", "brier_minFDE")}
+
+    lateral = {}
+    for s, c in zip(LATERAL_ARC_LENGTHS_M, LATERAL_COLUMNS):
+        v = col(c)
+        v = v[np.isfinite(v)]
+        lateral[str(s)] = [float(v.mean()) if len(v) else None, int(len(v))]
+    return {"num_scenes": len(good), f"K{k}": block("K6"), "K1": block("K1"), "lateral_DE": lateral}
+
+
+# ------------------------------------------------------------------------------ files and the cache
+
+
+def write_rows(rows: Sequence[dict], path: Path | str) -> Path:
+    """Write rows as Parquet (columns of :data:`COLUMNS`), via a temp name renamed into place."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    types = {"string": pa.string(), "float64": pa.float64(), "int64": pa.int64()}
+    table = pa.table({c: pa.array([r.get(c) for r in rows], type=types[t]) for c, t in COLUMNS})
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def read_rows(path: Path | str) -> list[dict]:
+    """Rows of a per-scene Parquet file (NaN for missing numbers)."""
+    import pyarrow.parquet as pq
+
+    try:
+        rows = pq.read_table(path).to_pylist()
+    except Exception as e:  # noqa: BLE001 - a torn or foreign file
+        raise DataFormatError(path, f"not a per-scene results file ({_one_line(e)})") from None
+    for r in rows:
+        for c in NUMERIC:
+            if c in r and r[c] is None:
+                r[c] = float("nan")
+    return rows
+
+
+def source_fingerprint(path: Path | str) -> list:
+    """(name, size, mtime_ns) of a scene source: the file itself, or every file of its folder."""
+    p = Path(path)
+    try:
+        files = [p] if p.is_file() else sorted(f for f in p.iterdir() if f.is_file())
+        return [str(p)] + [[f.name, st.st_size, st.st_mtime_ns] for f in files for st in [f.stat()]]
+    except OSError as e:
+        return [str(p), f"unreadable: {e.__class__.__name__}"]
+
+
+_MODEL_HASHES: dict[tuple, str] = {}
+_MODEL_HASH_LOCK = threading.Lock()
+
+
+def model_fingerprint(model: Predictor | str) -> str:
+    """``baseline:<name>``, or the sha256 of the checkpoint file's bytes (remembered per path,
+    size and mtime), or of the weights of a Predictor built without a file."""
+    if isinstance(model, str):
+        return f"baseline:{model}"
+    ckpt = getattr(model, "checkpoint", None)
+    if ckpt is not None and Path(ckpt).is_file():
+        st = Path(ckpt).stat()
+        key = (str(Path(ckpt).resolve()), st.st_size, st.st_mtime_ns)
+        with _MODEL_HASH_LOCK:
+            if key in _MODEL_HASHES:
+                return _MODEL_HASHES[key]
+        h = hashlib.sha256()
+        with open(ckpt, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        digest = "sha256:" + h.hexdigest()
+        with _MODEL_HASH_LOCK:
+            _MODEL_HASHES[key] = digest
+        return digest
+    h = hashlib.sha256()
+    for name, t in sorted(model.model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return "weights:" + h.hexdigest()
+
+
+def cache_key(paths: Sequence[str], model: Predictor | str, drop_rate: float, seed: int,
+              sel: SelectorSettings) -> str:
+    """The hash naming one cached result: scene sources, model, settings, row layout."""
+    payload = {"version": RESULTS_VERSION, "model": model_fingerprint(model), "drop_rate": float(drop_rate),
+               "seed": int(seed), "sel": asdict(sel), "drop_mode": "near-future",
+               "features": repr(model.feature_config) if isinstance(model, Predictor) else "",
+               "scenes": [source_fingerprint(p) for p in paths]}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:40]
+
+
+def cache_dir(path: Path | str | None = None) -> Path:
+    """``path``, else $PIH_RESULTS_CACHE, else ~/.cache/pih/results."""
+    return Path(path or os.environ.get("PIH_RESULTS_CACHE") or DEFAULT_CACHE_DIR).expanduser()
+
+
+class ResultsCache:
+    """Per-scene rows on disk, one Parquet file per :func:`cache_key`."""
+
+    def __init__(self, root: Path | str | None = None) -> None:
+        self.root = cache_dir(root)
+
+    def file(self, key: str) -> Path:
+        return self.root / f"{key}.parquet"
+
+    def get(self, key: str) -> list[dict] | None:
+        f = self.file(key)
+        if not f.is_file():
+            return None
+        try:
+            return read_rows(f)
+        except DataFormatError:
+            return None
+
+    def put(self, key: str, rows: Sequence[dict]) -> None:
+        try:
+            write_rows(rows, self.file(key))
+        except OSError:
+            pass  # a read-only cache folder only costs the next run its time
+
+
+# ------------------------------------------------------------------------------ a whole dataset
+
+
+def _read(path: str) -> Scene | str:
+    from pih.data import read_scene
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return read_scene(path)
+    except PiHError as e:
+        return _one_line(e)
+    except Exception as e:  # noqa: BLE001 - a reader bug is that scene's error
+        return _one_line(e)
+
+
+def per_scene_results(data: Path | str, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0,
+                      limit: int | None = None, sel: SelectorSettings = SelectorSettings(),
+                      cache: Path | str | None | bool = None, progress: bool = False,
+                      on_progress: Callable[[int, int], None] | None = None) -> tuple[list[dict], bool]:
+    """(rows, from cache) of every scene source under ``data`` (sorted, the first ``limit``).
+    ``cache``: a folder, None for the default folder, False for no cache."""
+    from pih.data import find_scenes
+
+    if not 0.0 <= drop_rate <= 1.0:
+        raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
+    paths = [str(p) for p in find_scenes(data)][:limit]
+    if not paths:
+        raise DataFormatError(data, "no scenario folders found")
+    store = None if cache is False else ResultsCache(cache)
+    key = cache_key(paths, model, drop_rate, seed, sel) if store is not None else ""
+    if store is not None:
+        rows = store.get(key)
+        if rows is not None and [r["path"] for r in rows] == paths:
+            return rows, True
+    rows = []
+    chunk = 64
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(paths), desc="per-scene", unit="scene", disable=not progress)
+    for start in range(0, len(paths), chunk):
+        part = paths[start : start + chunk]
+        rows += score_scenes([(p, _read(p)) for p in part], model, drop_rate, seed, sel)
+        bar.update(len(part))
+        if on_progress is not None:
+            on_progress(len(rows), len(paths))
+    bar.close()
+    if store is not None:
+        store.put(key, rows)
+    return rows, False

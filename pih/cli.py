@@ -361,6 +361,11 @@ def view_cmd(
         help="Log every new prediction to a session .rrd in --record-dir (an `edit` timeline).")] = True,
     session_recording_max_mb: Annotated[float, typer.Option(
         help="Stop the session recording (the file stays complete) once it reaches this size.")] = 200.0,
+    scenes_table: Annotated[bool, typer.Option(
+        "--scenes-table/--no-scenes-table",
+        help="Score every scene with both models in the background for the Dataset / Scenes panels.")] = True,
+    results_cache: Annotated[Optional[Path], typer.Option(
+        help="Per-scene results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE).")] = None,
 ) -> None:
     """Open the interactive debugger: browse scenes, inspect each PiH stage, break the map live."""
     from viewer.app import serve
@@ -369,7 +374,7 @@ def view_cmd(
         _fail(f"--session-recording-max-mb must be > 0 (got {session_recording_max_mb})")
     serve(scenes_dir=scenes or sample_scenes_dir(), checkpoint=checkpoint, compare_checkpoint=compare_checkpoint,
           host=host, port=port, record_dir=record_dir, session_recording=session_recording,
-          session_recording_max_mb=session_recording_max_mb)
+          session_recording_max_mb=session_recording_max_mb, scenes_table=scenes_table, results_cache=results_cache)
 
 
 @app.command("record")

@@ -37,3 +37,18 @@ def sample_scenes():
     dirs = find_scenario_dirs(SAMPLE_SCENES)
     assert dirs, "sample_scenes/ holds no scenario folders"
     return [read_quiet(d) for d in dirs]
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _results_cache(tmp_path_factory):
+    """Per-scene results (pih eval --per-scene, the viewer's scenes table) go to a temporary
+    cache, never the user's ~/.cache/pih/results."""
+    import os
+
+    old = os.environ.get("PIH_RESULTS_CACHE")
+    os.environ["PIH_RESULTS_CACHE"] = str(tmp_path_factory.mktemp("results-cache"))
+    yield
+    if old is None:
+        os.environ.pop("PIH_RESULTS_CACHE", None)
+    else:
+        os.environ["PIH_RESULTS_CACHE"] = old

@@ -34,6 +34,8 @@ from viewer import draw
 from viewer.catalog import SceneCatalog, one_line
 from viewer.guard import WILDCARD_HOSTS, ConnectionGuard, guarded
 from viewer.mdsafe import md_code, md_text, safe_markdown
+from viewer.scenes_table import ALL, SORTS, THRESHOLDS, ScenesTable, TableQuery, histogram, merge_rows, page_markdown
+from viewer.scenes_table import pooled, step_series, summary_markdown
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -60,6 +62,9 @@ PREDICTION_CACHE = 128
 SESSION_RECORDING_MAX_MB = 200  # default cap of one session recording (--session-recording-max-mb)
 SESSION_QUEUE = 64  # predictions waiting to be logged; more are dropped (and counted)
 DRAWING_CACHE = 32
+TABLE_PAGE_SIZE = 20
+TABLE_SELECTOR = SelectorSettings(6, 8, 6)  # the scenes table scores at the benchmark sizes
+TABLE_REFRESH_S = 0.4  # a tab redraws its table at most this often while the fill runs
 CAMERA_FOV_RAD = np.deg2rad(24.0)
 
 
@@ -213,7 +218,9 @@ class ViewerApp:
     def __init__(self, scenes_dir: Path | str, checkpoint: Path | str | None = None,
                  compare_checkpoint: Path | str | None = None, host: str = "127.0.0.1", port: int = 8080,
                  record_dir: Path | str = "recordings", session_recording: bool = True,
-                 torch_threads: int | None = 1, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB) -> None:
+                 torch_threads: int | None = 1, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
+                 scenes_table: bool = True, results_cache: Path | str | None | bool = None,
+                 table_page_size: int = TABLE_PAGE_SIZE) -> None:
         self.catalog = SceneCatalog(scenes_dir)
         # Batch-1 inference is a few ms of small matmuls: one intra-op thread is as fast and,
         # on a busy 2-core machine, avoids OpenMP spin-waits that turned 15 ms into 500 ms.
@@ -252,6 +259,58 @@ class ViewerApp:
         self.recorder: SessionRecorder | None = None
         self.recorder_note = ""
         self.share_requests_refused = 0
+        self.results_cache = results_cache
+        self.table_page_size = int(table_page_size)
+        self.table: ScenesTable | None = self._make_table() if scenes_table else None
+
+    # ------------------------------------------------------------------ the scenes table (whole dataset)
+
+    def _make_table(self) -> ScenesTable:
+        """The table of every catalog entry with both models' metrics (pih.results rows at the
+        benchmark selector sizes), read from the results cache or filled in the background."""
+        from pih import results
+
+        entries = [(i, e.name, e.error or "") for i, e in enumerate(self.catalog.entries)]
+        todo = [i for i, _, err in entries if not err]
+        raw: dict[tuple[str, int], dict] = {}
+        models = [("main", self.predictor)] + ([("cmp", self.compare_predictor)] if self.compare_predictor else [])
+
+        def scorer(indices: list[int]) -> list[dict]:
+            items = []
+            for i in indices:
+                path = str(self.catalog.entries[i].path)
+                try:
+                    items.append((path, self.catalog.scene(i)))
+                except PiHError as e:
+                    items.append((path, str(e)))
+            out = {}
+            for tag, m in models:
+                out[tag] = results.score_scenes(items, m, sel=TABLE_SELECTOR)
+                for i, r in zip(indices, out[tag]):
+                    raw[(tag, i)] = r
+            return [merge_rows(a, b) for a, b in zip(out["main"], out.get("cmp", [None] * len(indices)))]
+
+        store = None if self.results_cache is False else results.ResultsCache(self.results_cache or None)
+        paths = [str(self.catalog.entries[i].path) for i in todo]
+
+        def keys() -> dict[str, str]:
+            return {tag: results.cache_key(paths, m, 0.0, 0, TABLE_SELECTOR) for tag, m in models}
+
+        def load() -> list[dict] | None:
+            if store is None or not paths:
+                return None
+            got = {tag: store.get(k) for tag, k in keys().items()}
+            if any(v is None or [r["path"] for r in v] != paths for v in got.values()):
+                return None
+            return [merge_rows(a, b) for a, b in zip(got["main"], got.get("cmp", [None] * len(paths)))]
+
+        def save(_rows: list[dict]) -> None:
+            if store is None:
+                return
+            for tag, k in keys().items():
+                store.put(k, [raw[(tag, i)] for i in todo])
+
+        return ScenesTable(entries, scorer, load=load, save=save, chunk=4)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -293,6 +352,8 @@ class ViewerApp:
         server.initial_camera.fov = float(CAMERA_FOV_RAD)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
+        if self.table is not None:
+            self.table.start()
         return self
 
     def _disable_sharing(self, server, _messages) -> None:
@@ -316,6 +377,8 @@ class ViewerApp:
     def stop(self) -> None:
         for s in list(self.sessions.values()):
             s.closed = True
+        if self.table is not None:
+            self.table.stop()
         if self.server is not None:
             _quiet(self.server.stop)
             self.server = None
@@ -525,8 +588,16 @@ class ClientSession:
         self.robustness: dict | None = None
         self.last_record: Path | None = None
         self.updates = 0
+        self.table_query = TableQuery(page_size=app.table_page_size)
+        self.table_page = None  # the TablePage shown (its rows back the open buttons)
+        self._table_lock = threading.Lock()
+        self._table_shown_at = 0.0
+        self._table_hist_done = -1
         self._build_gui()
         self._bind_clicks()
+        if app.table is not None:
+            app.table.listeners.append(self._on_table_progress)
+            self.refresh_table(force=True)
         first = app.catalog.first_readable()
         self.ready = True
         if first is None:
@@ -544,6 +615,8 @@ class ClientSession:
         self.g_status = gui.add_markdown("**PiH viewer** — loading…", order=0)
         with gui.add_folder("Timing", order=0.5):
             self.g_timing = gui.add_markdown("")
+        if self.app.table is not None:
+            self._build_table_gui(gui)
         with gui.add_folder("Scene", order=1):
             self.g_scene = gui.add_dropdown("Scene", cat.labels, initial_value=cat.labels[0])
             self.g_prevnext = gui.add_button_group("Browse", ["◀ Previous", "Next ▶"])
@@ -598,6 +671,36 @@ class ClientSession:
         self.g_reset.on_click(lambda e: self.reset())
         self.g_robust_btn.on_click(lambda e: self.compute_robustness())
         self.g_record.on_click(lambda e: self.record())
+
+    def _build_table_gui(self, gui) -> None:
+        """The dataset summary (pooled metrics, minFDE histogram) and the paged scenes table."""
+        q = self.table_query
+        with gui.add_folder("Dataset", order=0.7):
+            self.g_ds_progress = gui.add_progress_bar(0.0, animated=True)
+            self.g_ds_md = gui.add_markdown("Scoring every scene in the background…")
+            self.g_ds_plot_folder = gui.add_folder("minFDE histogram (K=6)")
+            self.g_ds_plot = None
+        with gui.add_folder("Scenes", order=0.8):
+            self.g_tbl_sort = gui.add_dropdown("Sort by", tuple(SORTS), initial_value=q.sort)
+            self.g_tbl_reverse = gui.add_checkbox("Reverse order", False)
+            self.g_tbl_text = gui.add_text("Find id", "", hint="Part of a scenario id or folder name.")
+            self.g_tbl_behaviour = gui.add_dropdown("Behaviour", (ALL,), initial_value=ALL)
+            self.g_tbl_city = gui.add_dropdown("City", (ALL,), initial_value=ALL)
+            self.g_tbl_type = gui.add_dropdown("Agent type", (ALL,), initial_value=ALL)
+            self.g_tbl_thr_on = gui.add_dropdown("Threshold on", tuple(THRESHOLDS), initial_value=q.threshold_on)
+            self.g_tbl_thr = gui.add_number("At least (0 = off)", 0.0, min=0.0, step=0.5)
+            self.g_tbl_pages = gui.add_button_group("Page", ["◀ Prev page", "Next page ▶"])
+            self.g_tbl_info = gui.add_markdown("")
+            self.g_tbl_md = gui.add_markdown("")
+            self.g_tbl_open = []
+            for k in range(self.table_query.page_size):
+                b = gui.add_button(f"open #{k + 1}", visible=False)
+                b.on_click(lambda e, k=k: self.open_table_row(k))
+                self.g_tbl_open.append(b)
+        for h in (self.g_tbl_sort, self.g_tbl_reverse, self.g_tbl_text, self.g_tbl_behaviour, self.g_tbl_city,
+                  self.g_tbl_type, self.g_tbl_thr_on, self.g_tbl_thr):
+            h.on_update(lambda e: self._on_table_controls())
+        self.g_tbl_pages.on_click(lambda e: self.table_page_step(-1 if str(self.g_tbl_pages.value).startswith("◀") else 1))
 
     def _bind_clicks(self) -> None:
         @self.client.scene.on_click()
@@ -1189,6 +1292,144 @@ class ClientSession:
                 f"features {tm.features_ms:.1f} · network {tm.network_ms:.1f} · selector {tm.selector_ms:.1f} · "
                 f"metrics {tm.metrics_ms:.1f} · drawing {tm.drawing_ms:.1f} ms  \n_{tm.reason}_")
 
+    # ------------------------------------------------------------------ the scenes table
+
+    def _on_table_controls(self) -> None:
+        if self._suspend:
+            return
+        try:
+            thr = float(self.g_tbl_thr.value)
+        except (TypeError, ValueError):
+            thr = 0.0
+        self.set_table_query(sort=str(self.g_tbl_sort.value), reverse=bool(self.g_tbl_reverse.value),
+                             text=str(self.g_tbl_text.value), behaviour=str(self.g_tbl_behaviour.value),
+                             city=str(self.g_tbl_city.value), agent_type=str(self.g_tbl_type.value),
+                             threshold_on=str(self.g_tbl_thr_on.value), threshold=thr if thr > 0 else None, page=0)
+
+    def set_table_query(self, **changes) -> None:
+        """Change this tab's sort / filters / page (keys of TableQuery) and redraw the table; the
+        GUI controls follow (tests call this directly)."""
+        if "sort" in changes and changes["sort"] not in SORTS:
+            self._refuse(f"unknown sort {changes['sort']!r}")
+            return
+        with self._table_lock:
+            self.table_query = self.table_query.with_(**changes)
+            q = self.table_query
+        with self._suspended():
+            for h, v in ((self.g_tbl_sort, q.sort), (self.g_tbl_reverse, q.reverse), (self.g_tbl_text, q.text),
+                         (self.g_tbl_thr_on, q.threshold_on), (self.g_tbl_thr, q.threshold or 0.0)):
+                if h.value != v:
+                    h.value = v
+            for h, v in ((self.g_tbl_behaviour, q.behaviour), (self.g_tbl_city, q.city), (self.g_tbl_type, q.agent_type)):
+                if v not in h.options:
+                    h.options = tuple(h.options) + (v,)
+                if h.value != v:
+                    h.value = v
+        self.refresh_table(force=True)
+
+    def table_page_step(self, direction: int) -> None:
+        with self._table_lock:
+            page = self.table_page.page if self.table_page is not None else self.table_query.page
+        self.set_table_query(page=max(0, page + int(direction)))
+
+    def open_table_row(self, k: int, t0: float | None = None) -> bool:
+        """Open the scene of row ``k`` of the page shown (the row's button)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        with self._table_lock:
+            page = self.table_page
+        if page is None or not 0 <= k < len(page.rows):
+            return False
+        row = page.rows[k]
+        return self.select(int(row["index"]), t0=t0, reason=f"open #{page.first_rank + k} from the table")
+
+    def _on_table_progress(self, done: int, total: int) -> None:
+        if self.closed:
+            return
+        self.refresh_table(force=done >= total)
+
+    def refresh_table(self, force: bool = False) -> None:
+        """Redraw the dataset summary and this tab's page from the shared table (cheap: a sort of
+        the rows in memory). While the fill runs, at most every TABLE_REFRESH_S."""
+        table = self.app.table
+        if table is None or self.closed:
+            return
+        now = time.monotonic()
+        with self._table_lock:
+            if not force and now - self._table_shown_at < TABLE_REFRESH_S:
+                return
+            self._table_shown_at = now
+            q = self.table_query
+        from viewer.scenes_table import options, query
+
+        rows = table.rows()
+        done, total = sum(r["state"] != "pending" for r in rows), len(rows)
+        page = query(rows, q)
+        cmp = self.app.compare_predictor
+        failed = sum(r["state"] == "failed" for r in rows)
+        head = (f"**{done}/{total} scenes scored**" + (" (from the results cache)" if table.from_cache else "")
+                + (f" · {failed} failed" if failed else "") + (f" · ⚠ {md_text(table.error)}" if table.error else ""))
+        summary = summary_markdown(pooled(rows), pooled(rows, "cmp_") if cmp else None, self.app.predictor.name,
+                                   cmp.name if cmp else None)
+        info = (f"Page {page.page + 1}/{page.num_pages} · {page.num_matching} of {total} scenes match · "
+                "a button opens its scene")
+        with self.client.atomic():
+            self.g_ds_progress.value = 100.0 * done / max(total, 1)
+            self.g_ds_progress.animated = not table.finished
+            self.g_ds_md.content = head + "\n\n" + summary
+            with self._suspended():
+                for h, key in ((self.g_tbl_behaviour, "behaviour"), (self.g_tbl_city, "city"),
+                               (self.g_tbl_type, "target_type")):
+                    opts = tuple(options(rows, key))
+                    if h.value not in opts:
+                        opts += (str(h.value),)
+                    if tuple(h.options) != opts:
+                        h.options = opts
+            self.g_tbl_info.content = info
+            self.g_tbl_md.content = page_markdown(page, compare=cmp is not None)
+            for k, b in enumerate(self.g_tbl_open):
+                if k < len(page.rows):
+                    r = page.rows[k]
+                    sid = str(r.get("scenario_id") or r.get("name"))
+                    if r["state"] == "pending":
+                        tail = "…"
+                    elif r.get("error"):
+                        tail = "⚠ failed"
+                    else:
+                        tail = f"minFDE {r['minFDE_K6']:.2f} m"
+                    b.label = f"#{page.first_rank + k} {sid} · {tail}"
+                    b.visible = True
+                else:
+                    b.visible = False
+        with self._table_lock:
+            self.table_page = page
+        if done != self._table_hist_done and (table.finished or done - self._table_hist_done >= 16):
+            self._table_hist_done = done
+            self._draw_histogram(rows)
+        self.client.flush()
+
+    def _draw_histogram(self, rows: list[dict]) -> None:
+        cmp = self.app.compare_predictor
+        prefixes = ("", "cmp_") if cmp else ("",)
+        edges, counts = histogram(rows, "minFDE_K6", prefixes=prefixes)
+        if sum(int(c.sum()) for c in counts) == 0:
+            return
+        data, series = [], [{"label": "minFDE m"}]
+        for p, c, name, color in zip(prefixes, counts, (self.app.predictor.name, cmp.name if cmp else ""),
+                                     ("#16a048", "#ff820e")):
+            x, y = step_series(edges, c)
+            if not data:
+                data.append(x)
+            data.append(y)
+            series.append({"label": f"{name} scenes", "stroke": color, "width": 2})
+        with self._table_lock:
+            if self.g_ds_plot is not None:
+                self.g_ds_plot.data = tuple(np.asarray(d, np.float64) for d in data)
+                return
+            with self.g_ds_plot_folder:
+                self.g_ds_plot = self.client.gui.add_uplot(
+                    tuple(np.asarray(d, np.float64) for d in data), tuple(series), title="scenes per minFDE bin (K=6)",
+                    aspect=1.6, scales={"x": {"time": False}}, axes=({"label": "minFDE m"}, {"label": "scenes"}))
+
     # ------------------------------------------------------------------ robustness and recording
 
     def compute_robustness(self) -> dict | None:
@@ -1303,7 +1544,8 @@ class ClientSession:
 
 def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_checkpoint: Path | str | None = None,
           host: str = "127.0.0.1", port: int = 8080, record_dir: Path | str = "recordings",
-          session_recording: bool = True, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB) -> None:
+          session_recording: bool = True, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
+          scenes_table: bool = True, results_cache: Path | str | None = None) -> None:
     """Run the viewer until Ctrl-C or SIGTERM (both close the session recording cleanly, with
     its footer). Bad checkpoints / scene folders raise PiHError (one line)."""
     import signal
@@ -1312,7 +1554,8 @@ def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_
 
     app = ViewerApp(scenes_dir, checkpoint=checkpoint, compare_checkpoint=compare_checkpoint, host=host, port=port,
                     record_dir=record_dir, session_recording=session_recording,
-                    session_recording_max_mb=session_recording_max_mb)
+                    session_recording_max_mb=session_recording_max_mb, scenes_table=scenes_table,
+                    results_cache=results_cache)
 
     def on_term(signum, frame):
         raise KeyboardInterrupt  # SIGTERM (kill, systemd, docker stop) ends the viewer like Ctrl-C

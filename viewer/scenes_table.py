@@ -204,29 +204,30 @@ def _f(v, nd: int = 2) -> str:
 
 
 def page_markdown(page: TablePage, compare: bool) -> str:
-    """The page as a markdown table (ids and errors from the data are plain text)."""
+    """The page as a markdown table (ids and errors from the data are plain text): rank, scene,
+    behaviour, minFDE (K=6), miss, top mode score p, and Δcmp = compare − main minFDE."""
     if not page.rows:
         return "_No scene matches._"
-    head = "| # | scene | behaviour | type | minFDE | MR | top p |"
-    sep = "|---:|---|---|---|---:|---:|---:|"
+    head = "| # | scene | behaviour | minFDE | MR | p |"
+    sep = "|---:|---|---|---:|---:|---:|"
     if compare:
-        head += " cmp minFDE | Δ |"
-        sep += "---:|---:|"
+        head += " Δcmp |"
+        sep += "---:|"
     lines = [head, sep]
     for k, r in enumerate(page.rows):
         rank = page.first_rank + k
         sid = md_code(str(r.get("scenario_id") or r.get("name", "")).replace("|", "¦"))
         if r.get("state") == "pending":
-            cells = [f"{rank}", sid, "…", "", "…", "…", "…"] + (["…", "…"] if compare else [])
+            cells = [f"{rank}", sid, "…", "…", "…", "…"] + (["…"] if compare else [])
         elif r.get("error"):
             err = md_text(str(r["error"])[:90])
-            cells = [f"{rank}", f"{sid} ⚠ {err}", md_text(r.get("behaviour", "")), md_text(r.get("target_type", "")),
-                     "–", "–", "–"] + (["–", "–"] if compare else [])
+            cells = [f"{rank}", f"{sid} ⚠ {err}", md_text(r.get("behaviour", "")), "–", "–", "–"] + (
+                ["–"] if compare else [])
         else:
-            cells = [f"{rank}", sid, md_text(r.get("behaviour", "") or "–"), md_text(r.get("target_type", "")),
-                     _f(r.get("minFDE_K6")), "miss" if _num(r.get("MR_K6")) >= 0.5 else "", _f(r.get("top_score"))]
+            cells = [f"{rank}", sid, md_text(r.get("behaviour", "") or "–"), _f(r.get("minFDE_K6")),
+                     "miss" if _num(r.get("MR_K6")) >= 0.5 else "", _f(r.get("top_score"))]
             if compare:
-                cells += [_f(r.get("cmp_minFDE_K6")), _f(r.get("d_minFDE"))]
+                cells.append(_f(r.get("d_minFDE"), 1))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

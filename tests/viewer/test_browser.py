@@ -199,3 +199,38 @@ def test_a_foreign_page_cannot_connect(page_and_session):
     finally:
         other.close()
         srv.shutdown()
+
+
+def test_scenes_table_sort_and_open_the_worst_scene(page_and_session):
+    """In the page: sort the Scenes table by minFDE (worst first) with its dropdown, click the
+    first row's button, and the worst scene opens with its prediction drawn."""
+    app, page, s = page_and_session
+    assert app.table is not None and app.table.wait(120)
+    s.set_table_query(sort="scenario id")
+    page.get_by_label("Sort by").first.click()
+    page.get_by_role("option", name="minFDE K6 (worst first)").first.click()
+    t_end = time.monotonic() + 20
+    while s.table_query.sort != "minFDE K6 (worst first)" and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert s.table_query.sort == "minFDE K6 (worst first)"
+    scored = [r for r in app.table.rows() if r["state"] == "done"]
+    worst = max(scored, key=lambda r: r["minFDE_K6"])
+    assert s.table_page.rows[0]["index"] == worst["index"]
+    label = s.g_tbl_open[0].label
+    assert worst["scenario_id"] in label
+    page.get_by_text("Dataset", exact=True).first.scroll_into_view_if_needed()
+    OUT.mkdir(parents=True, exist_ok=True)
+    save_png(wait_settled(page), OUT / "05_dataset_panel.png")
+    n = len(s.timings)
+    page.get_by_role("button", name=label).first.click()
+    t_end = time.monotonic() + 60
+    while (s.base is None or s.base.scenario_id != worst["scenario_id"] or len(s.timings) <= n) \
+            and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert s.base.scenario_id == worst["scenario_id"] and s.prediction is not None
+    assert s.metrics["K6"]["minFDE"] == pytest.approx(worst["minFDE_K6"], rel=1e-4, abs=1e-4)
+    assert "/pih/prediction/trajectories" in s.nodes
+    img = wait_settled(page, _clip(page))
+    save_png(wait_settled(page), OUT / "06_worst_scene_from_table.png")
+    green = (img[..., 1] > 130) & (img[..., 0] < 80) & (img[..., 2] < 120)
+    assert green.sum() > 200, "the opened scene's prediction (green) is not drawn"

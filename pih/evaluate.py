@@ -129,8 +129,10 @@ def evaluate(data: Path, model: Predictor | str, drop_rate: float = 0.0, seed: i
 
 
 def robustness_sweep(scenes: list[Scene], models: list[Predictor | str], rates=ROBUSTNESS_RATES, seed: int = 0,
-                     sel: SelectorSettings = SelectorSettings(), progress: bool = True) -> dict:
-    """{model: {rate: summary}} with features built once per rate and shared by all models."""
+                     sel: SelectorSettings = SelectorSettings(), progress: bool = True,
+                     drop_mode: str = "near-future") -> dict:
+    """{model: {rate: summary}} with features built once per rate and shared by all models; holes
+    are placed by ``drop_mode`` (pih.scene.DROP_MODES)."""
     cfgs = {id(m): (m.feature_config if isinstance(m, Predictor) else FeatureConfig()) for m in models}
     out: dict[str, dict[str, dict]] = {model_name(m): {} for m in models}
     for rate in rates:

@@ -83,7 +83,8 @@ class RealReportConfig:
     def recipe(self, name: str):
         from pih.realbench import FineTuneRecipe
 
-        return FineTuneRecipe(name=name, steps=self.ft_steps, lr=self.ft_lr, synthetic_share=self.ft_synthetic_share,
+        return FineTuneRecipe(name=name, steps=self.ft_steps, batch_size=self.batch_size, lr=self.ft_lr,
+                              synthetic_share=self.ft_synthetic_share,
                               seed=self.seed, threads=self.threads, **RECIPES[name])
 
 

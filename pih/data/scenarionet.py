@@ -807,8 +807,9 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
 
     Nothing raises for one bad file: unreadable files are listed in ``failed``; files too short
     for a window or without a moving vehicle, and windows equal to one already written (the same
-    focal track id moving the same step lengths, to 1 mm: overlapping clips of one log, even when
-    each clip has its own frame) are counted in ``skipped``.
+    focal track id moving the same step lengths, to 1 mm, in another file: overlapping clips of
+    one log, even when each clip has its own frame; a file never merges its own windows) are
+    counted in ``skipped``.
     """
     from tqdm import tqdm
 
@@ -823,7 +824,7 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
         raise DataFormatError(src, "no ScenarioNet .pkl files found")
     out = Path(out)
     res = ConvertResult([], len(files), [], {}, {})
-    seen: dict[tuple, list[np.ndarray]] = {}
+    seen: dict[tuple, list[tuple[Path, np.ndarray]]] = {}
     used_ids: set[str] = set()
     length = cfg.num_observed + cfg.num_future
 
@@ -859,10 +860,10 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
             # nuScenes clips of UniTraj are each re-centred on the ego): same id, same step lengths.
             steps_m = np.linalg.norm(np.diff(s.agents.position_m[s.focal_index], axis=0), axis=-1)
             key = (s.city, s.focal_track_id)
-            if any(np.abs(prev - steps_m).max() < 1e-3 for prev in seen.get(key, [])):
+            if any(src_file != f and np.abs(prev - steps_m).max() < 1e-3 for src_file, prev in seen.get(key, [])):
                 skip("window duplicate of one already written (overlapping clips)")
                 continue
-            seen.setdefault(key, []).append(steps_m)
+            seen.setdefault(key, []).append((f, steps_m))
             sid = s.scenario_id
             k = 1
             while sid in used_ids:

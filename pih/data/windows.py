@@ -7,26 +7,23 @@ to :func:`cut_track_windows`; only the log's own fields (id, city, extras) diffe
 from __future__ import annotations
 
 import dataclasses
-import re
 
 import numpy as np
 
 from pih.scene import CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, LaneGraph, MapAreas, Scene, lanes_near_points
 
-_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 
 def safe_id(text: object, max_len: int = 120) -> str:
-    """``text`` as a safe folder / file name: only [A-Za-z0-9_.-], no '..', no leading '.' or '-'.
+    """``text`` cut to ``max_len`` characters and made a safe folder name by the project's one
+    rule, :func:`pih.paths.safe_name` (only [A-Za-z0-9_.-], no '..', no leading '.' or '-').
 
     Ids read from data end up as folder names (``write_scenario``); this keeps them inside the
     output folder whatever the file claims (``../../etc``, ``/abs``, NUL bytes, ...).
     """
-    s = _UNSAFE.sub("_", str(text))
-    while ".." in s:
-        s = s.replace("..", "_")
-    s = s.lstrip(".-")[:max_len]
-    return s or "scenario"
+    from pih.paths import MAX_NAME, safe_name
+
+    return safe_name(str(text)[:max_len], max_len=max(max_len, MAX_NAME), empty="scenario")
 
 
 def window_starts(num_timesteps: int, length: int, stride: int, num_observed: int,

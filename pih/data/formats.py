@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from pih.data import av2, scenarionet
+from pih.data import av1, av2, scenarionet
 from pih.errors import DataFormatError
 from pih.scene import Scene
 
@@ -41,6 +41,7 @@ def _av2_find(root: Path) -> list[Path]:
 FORMATS: tuple[SceneFormat, ...] = (
     SceneFormat("av2", av2.is_scenario_dir, _av2_find, av2.read_scenario),
     SceneFormat.of(scenarionet),
+    SceneFormat.of(av1),
 )
 
 
@@ -68,7 +69,7 @@ def detect_format(path: Path | str) -> str:
 
 def find_scenes(root: Path | str) -> list[Path]:
     """Every scene source of every format at or below ``root`` (sorted); a single scene source
-    (an AV2 scenario folder, a ScenarioNet file) gives [root]."""
+    (an AV2 scenario folder, a ScenarioNet file, an Argoverse 1 CSV) gives [root]."""
     root = Path(root)
     if not root.exists():
         raise DataFormatError(root, "no such file or directory")

@@ -69,8 +69,8 @@ class Predictor:
     def feature_config(self):
         return self.train_cfg.model.features
 
-    def features(self, scene: Scene) -> SceneFeatures:
-        return scene_features(scene, self.feature_config)
+    def features(self, scene: Scene, with_future: bool = True) -> SceneFeatures:
+        return scene_features(scene, self.feature_config, with_future=with_future)
 
     def run(self, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
             timings: dict | None = None) -> PiHOutput:
@@ -79,10 +79,11 @@ class Predictor:
         with torch.inference_mode():
             return self.model(batch, sel.num_paths, sel.num_goals, sel.num_modes, timings=timings)
 
-    def predict(self, scene: Scene, sel: SelectorSettings = SelectorSettings()) -> Prediction:
-        """Featurise and predict one scene, timing each stage (milliseconds)."""
+    def predict(self, scene: Scene, sel: SelectorSettings = SelectorSettings(), with_future: bool = True) -> Prediction:
+        """Featurise and predict one scene, timing each stage (milliseconds). ``with_future``
+        False: no ground truth is read (for a target without a full future; no metrics)."""
         t0 = time.perf_counter()
-        f = self.features(scene)
+        f = self.features(scene, with_future=with_future)
         t1 = time.perf_counter()
         timings: dict[str, float] = {}
         out = self.run([f], sel, timings)

@@ -29,7 +29,7 @@ import numpy as np
 from pih.errors import CheckpointError, PiHError
 from pih.paths import inside, safe_name
 from pih.predictor import Prediction, Predictor, SelectorSettings
-from pih.scene import Scene, map_drop_lane_ids, without_lanes
+from pih.scene import CATEGORY_SCORED, Scene, map_drop_lane_ids, without_lanes
 from viewer import draw
 from viewer.catalog import SceneCatalog, one_line
 from viewer.guard import WILDCARD_HOSTS, ConnectionGuard, guarded
@@ -45,7 +45,7 @@ LAYERS: tuple[tuple[str, str, bool], ...] = (
     ("lane_ids", "Lane ids", True),
     ("drivable", "Drivable area", True),
     ("crosswalks", "Crosswalks", True),
-    ("agents", "Agents (focal: blue)", True),
+    ("agents", "Agents (target: blue)", True),
     ("history", "Observed history", True),
     ("future_gt", "Ground-truth future (pink)", True),
     ("road_anchors", "Road-following candidates", True),
@@ -66,6 +66,7 @@ TABLE_PAGE_SIZE = 20
 TABLE_SELECTOR = SelectorSettings(6, 8, 6)  # the scenes table scores at the benchmark sizes
 TABLE_REFRESH_S = 0.4  # a tab redraws its table at most this often while the fill runs
 CAMERA_FOV_RAD = np.deg2rad(24.0)
+PLAY_HZ = 10.0  # Play steps the drawn frame this often (the data's rate: real time)
 
 
 def _quiet(fn: Callable[[], Any]) -> Any:
@@ -490,7 +491,9 @@ class ViewerApp:
             self._pred_cache.clear()
 
     def predict(self, predictor: Predictor, key: tuple, scene: Scene, sel: SelectorSettings) -> tuple[Prediction, bool]:
-        """(prediction, cache hit) of ``scene`` — cached on (model, scene, dropped set, sizes)."""
+        """(prediction, cache hit) of ``scene`` — cached on (model, scene, dropped set, target,
+        current step, sizes): ``key`` is (index, dropped, target row, current step). A target
+        without a full ground-truth future is predicted without one (no metrics)."""
         full_key = (id(predictor),) + key + (sel,)
         with self._cache_lock:
             p = self._pred_cache.get(full_key)
@@ -498,7 +501,10 @@ class ViewerApp:
                 self._pred_cache.move_to_end(full_key)
                 return p, True
         with self.model_lock:
-            p = predictor.predict(scene, sel)
+            if has_full_future(scene, self.future_steps):
+                p = predictor.predict(scene, sel)
+            else:
+                p = predictor.predict(scene, sel, with_future=False)
         with self._cache_lock:
             self._pred_cache[full_key] = p
             while len(self._pred_cache) > PREDICTION_CACHE:
@@ -521,6 +527,18 @@ class UpdateTiming:
     metrics_ms: float = 0.0
     drawing_ms: float = 0.0
     cached: bool = False
+
+
+def has_full_future(scene: Scene, future_steps: int) -> bool:
+    """True if the scene's target is valid at the last step of its ground-truth future (what
+    featurising with ground truth needs)."""
+    last = scene.current_step + int(future_steps)
+    return last < scene.num_timesteps and bool(scene.agents.valid[scene.focal_index, last])
+
+
+def observed_steps(scene: Scene, agent: int, step: int, window: int) -> int:
+    """Valid steps of ``agent`` in the ``window`` steps up to and including ``step``."""
+    return int(scene.agents.valid[agent, max(0, step + 1 - window): step + 1].sum())
 
 
 def multi_mode_key(metrics: dict) -> str:
@@ -571,6 +589,17 @@ class ClientSession:
         self.drop_rate_pct = 0
         self.seed = 0
         self.layers = {k: v for k, _, v in LAYERS}
+        # Target and time: ``target`` (agent row) and ``pred_step`` (current step) say what the model
+        # predicts; ``frame`` is the step drawn (agents, history, future) and scrubs freely.
+        self.scene: Scene | None = None  # base with the target and current step applied
+        self.target: int | None = None
+        self.pred_step: int | None = None
+        self.frame = 0
+        self.time_note = ""
+        self.playing = False
+        self._play_stop = threading.Event()
+        self._play_thread: threading.Thread | None = None
+        self._target_labels: dict[str, int] = {}
         self.sel = SelectorSettings(6, 8, 6)
         self.compare = False
         self.prediction: Prediction | None = None
@@ -624,6 +653,19 @@ class ClientSession:
             self.g_open_path = gui.add_text("Open folder", "", hint="A scenario folder under the scenes folder "
                                             "(relative or absolute); anything outside it is refused.")
             self.g_open = gui.add_button("Open")
+            self.g_target = gui.add_dropdown("Target", ("—",), initial_value="—",
+                                             hint="The agent to predict: agents valid at the current step with >= 2 "
+                                             "observed steps (★ scored / to predict). Clicking an agent's box in the "
+                                             "view also picks it.")
+        with gui.add_folder("Time", order=1.5):
+            self.g_frame = gui.add_slider("Frame", 0, 1, 1, 0, hint="The step drawn (agents, history, ground-truth "
+                                          "future); the prediction stays until 'Predict from here'.")
+            self.g_play = gui.add_button("▶ Play")
+            self.g_time_md = gui.add_markdown("")
+            self.g_here = gui.add_button("Predict from here", hint="Re-run the model with the current step moved "
+                                         "to this frame (needs the model's 2 s of history).")
+            self.g_back = gui.add_button("Back to the scene's own current step")
+            self.g_time_note = gui.add_markdown("")
         with gui.add_folder("Map edits", order=2):
             gui.add_markdown("Click a lane to drop it; click a dashed red lane to restore it.")
             self.g_rate = gui.add_slider("Drop rate %", 0, 10, 1, 0, hint="Map-drop protocol: lanes within 5 m of "
@@ -671,6 +713,11 @@ class ClientSession:
         self.g_reset.on_click(lambda e: self.reset())
         self.g_robust_btn.on_click(lambda e: self.compute_robustness())
         self.g_record.on_click(lambda e: self.record())
+        self.g_target.on_update(lambda e: self._on_target_dropdown())
+        self.g_frame.on_update(lambda e: self._on_frame_slider())
+        self.g_play.on_click(lambda e: self.set_playing(not self.playing))
+        self.g_here.on_click(lambda e: self.predict_from_here())
+        self.g_back.on_click(lambda e: self.back_to_own_step())
 
     def _build_table_gui(self, gui) -> None:
         """The dataset summary (pooled metrics, minFDE histogram) and the paged scenes table."""
@@ -797,13 +844,18 @@ class ClientSession:
                 self._refuse(f"cannot draw {cat.entries[index].name}: {one_line(e)}")
                 self._show_index(self.index)
             return False
+        self.set_playing(False)
         with self.lock:
             self.index = index
             self.base = scene
+            self.scene = scene
+            self.target, self.pred_step, self.frame = scene.focal_index, scene.current_step, scene.current_step
+            self.time_note = ""
             self.drawing = drawing
             self.manual_dropped.clear()
             self.manual_restored.clear()
             self.protocol_dropped = self._protocol_ids()
+            self._refresh_time_gui(slider_range=True)
             self.robustness = None
             self.message = ""
             self._show_index(index)
@@ -920,7 +972,9 @@ class ClientSession:
         return now
 
     def on_scene_click(self, ray_origin, ray_direction, t0: float | None = None) -> int | None:
-        """A click in the 3-D view: intersect the ray with the ground (z = 0), toggle the nearest lane."""
+        """A click in the 3-D view: intersect the ray with the ground (z = 0); inside another
+        agent's box (as drawn at the current frame) it picks that agent as the target, else it
+        toggles the nearest lane."""
         t0 = time.perf_counter() if t0 is None else t0
         with self.lock:
             if self.drawing is None or ray_origin is None or ray_direction is None:
@@ -930,6 +984,15 @@ class ClientSession:
             if abs(d[2]) < 1e-9 or -o[2] / d[2] <= 0:
                 return None
             p = o + (-o[2] / d[2]) * d
+            agent = self.drawing.agent_at(p[:2], self.frame)
+            if agent is not None and agent != self.target:
+                self.last_click = {"xy": p[:2].tolist(), "lane": None, "agent": agent}
+            else:
+                agent = None
+        if agent is not None:
+            self.set_target(agent, t0=t0, reason="click on agent")
+            return None
+        with self.lock:
             lane = self.drawing.nearest_lane(p[:2])
             self.last_click = {"xy": p[:2].tolist(), "lane": lane}
             if lane is None:
@@ -956,9 +1019,10 @@ class ClientSession:
         self.update(t0, f"drop rate {rate_pct} % seed {seed}")
 
     def _protocol_ids(self) -> set[int]:
-        if self.base is None or self.drop_rate_pct == 0:
+        """The map-drop protocol's lanes: near the ground-truth future of the current target."""
+        if self.scene is None or self.drop_rate_pct == 0:
             return set()
-        ids = map_drop_lane_ids(self.base, self.drop_rate_pct / 100.0, self.seed, future_len=self.app.future_steps)
+        ids = map_drop_lane_ids(self.scene, self.drop_rate_pct / 100.0, self.seed, future_len=self.app.future_steps)
         return {int(i) for i in ids}
 
     def reset(self, t0: float | None = None) -> None:
@@ -972,18 +1036,260 @@ class ClientSession:
             self.message = "Map reset."
         self.update(t0, "reset map")
 
+    # ------------------------------------------------------------------ target agent and time
+
+    def _on_target_dropdown(self) -> None:
+        if self._suspend:
+            return
+        t0 = time.perf_counter()
+        agent = self._target_labels.get(str(self.g_target.value))
+        if agent is None:
+            self._refuse(f"{self.g_target.value!r} is not an agent of this scene")
+            return
+        self.set_target(agent, t0=t0)
+
+    def _on_frame_slider(self) -> None:
+        if self._suspend:
+            return
+        try:
+            self.set_frame(int(self.g_frame.value))
+        except (TypeError, ValueError):
+            pass
+
+    def _target_problem(self, agent: int, step: int) -> str | None:
+        """Why ``agent`` cannot be the target at current step ``step`` (None: it can)."""
+        base = self.base
+        ag = base.agents
+        tid = str(ag.track_id[agent])
+        if not ag.valid[agent, step]:
+            return f"agent {tid} is not valid at step {step}: it cannot be the target there"
+        n = observed_steps(base, agent, step, self.app.obs_steps)
+        if n < 2:
+            return f"agent {tid} has {n} observed step{'s' if n != 1 else ''} up to step {step}: a target needs 2"
+        return None
+
+    def _target_desc(self, agent: int | None = None) -> str:
+        agent = self.target if agent is None else agent
+        ag = self.base.agents
+        return f"{md_code(ag.track_id[agent])} ({md_text(str(ag.object_type[agent]))})"
+
+    def _target_choices(self) -> list[tuple[str, int]]:
+        """(label, agent row) of the agents that may be the target at the current step: the
+        scene's focal first, then scored / to-predict agents, then the rest, nearest first."""
+        base, step = self.base, self.pred_step
+        ag = base.agents
+        ttp = {str(t) for t in (base.extras.get("tracks_to_predict") or [])}
+        here = ag.position_m[self.target if self.target is not None else base.focal_index, step]
+        out = []
+        for a in range(ag.num_agents):
+            if a != self.target and self._target_problem(a, step) is not None:
+                continue  # (the target itself is always listed, so the dropdown can show it)
+            tid = str(ag.track_id[a])
+            focal = a == base.focal_index
+            marks = []
+            if focal:
+                marks.append("focal")
+            if int(ag.object_category[a]) == CATEGORY_SCORED:
+                marks.append("★ scored")
+            if tid in ttp:
+                marks.append("★ to predict")
+            label = f"{tid} · {ag.object_type[a]}" + (f" · {', '.join(marks)}" if marks else "")
+            rank = 0 if focal else 1 if marks else 2
+            out.append((rank, float(np.linalg.norm(ag.position_m[a, step] - here)), label, a))
+        out.sort(key=lambda r: r[:2])
+        return [(label, a) for _, _, label, a in out]
+
+    def _refresh_time_gui(self, slider_range: bool = False) -> None:
+        """Target dropdown, frame slider and time notes from the state (``self.lock`` held)."""
+        if self.base is None:
+            return
+        choices = self._target_choices()
+        self._target_labels = {label: a for label, a in choices}
+        current = next((label for label, a in choices if a == self.target), None)
+        with self._suspended():
+            opts = tuple(label for label, _ in choices) or ("—",)
+            if tuple(self.g_target.options) != opts:
+                self.g_target.options = opts
+            if current is not None and self.g_target.value != current:
+                self.g_target.value = current
+            if slider_range and self.g_frame.max != self.base.num_timesteps - 1:
+                self.g_frame.max = self.base.num_timesteps - 1
+            if self.g_frame.value != self.frame:
+                self.g_frame.value = self.frame
+        self.g_time_md.content = self._time_md()
+        self.g_time_note.content = self.time_note
+
+    def _time_md(self) -> str:
+        base, f, step = self.base, self.frame, self.pred_step
+        dt = (f - step) / 10.0
+        rel = "the current step" if f == step else f"{dt:+.1f} s from the current step"
+        own = "" if step == base.current_step else f" (moved from the scene's own {base.current_step})"
+        return (f"Frame **{f}** of 0–{base.num_timesteps - 1} · {rel}  \n"
+                f"Prediction from step **{step}**{own}; target {self._target_desc()}")
+
+    def _time_refuse(self, msg: str) -> None:
+        self.time_note = f"⚠ {md_text(msg)}"
+        self.g_time_note.content = self.time_note
+
+    def set_target(self, agent: int, t0: float | None = None, reason: str | None = None) -> bool:
+        """Predict agent row ``agent`` (at the current step); an agent that cannot be the target
+        there is refused with a note and the target stays."""
+        with self.lock:
+            if self.base is None:
+                return False
+            agent = int(agent)
+            if not 0 <= agent < self.base.agents.num_agents:
+                self._refuse(f"agent row {agent} is not in this scene")
+                return False
+            if agent == self.target:
+                return True
+            why = self._target_problem(agent, self.pred_step)
+            scene = None
+            if why is None:
+                try:
+                    scene = self.base.replace(focal_index=agent, num_observed=self.pred_step + 1)
+                except PiHError as e:
+                    why = str(e)
+            if why is not None:
+                self._refuse(why)
+                self._refresh_time_gui()  # the dropdown shows the target that stays
+                return False
+            self.target, self.scene = agent, scene
+            self.protocol_dropped = self._protocol_ids()
+            self.manual_restored &= self.protocol_dropped
+            self.message = ""  # the status line names the target
+            self.time_note = ""
+            self._refresh_time_gui()
+            self._aim_camera()
+            tid = scene.focal_track_id
+        self.update(t0, f"{reason or 'target'} {tid}")
+        return True
+
+    def set_frame(self, frame: int, _stop: threading.Event | None = None) -> None:
+        """Draw agents, history and ground-truth future at ``frame`` (the model does not run)."""
+        with self.lock:
+            if self.base is None or self.closed or (_stop is not None and _stop.is_set()):
+                return
+            frame = int(np.clip(frame, 0, self.base.num_timesteps - 1))
+            if frame == self.frame and self.g_frame.value == frame:
+                return
+            self.frame = frame
+            with self._suspended():
+                if self.g_frame.value != frame:
+                    self.g_frame.value = frame
+            self.g_time_md.content = self._time_md()
+        self.redraw()
+
+    def set_playing(self, on: bool) -> None:
+        """Play (a thread of this tab steps the frame at PLAY_HZ until the last frame, Pause or
+        the tab closing) or pause."""
+        with self.lock:
+            on = bool(on) and self.base is not None and not self.closed
+            if on == self.playing:
+                return
+            self.playing = on
+            self._play_stop.set()
+            if on:
+                if self.frame >= self.base.num_timesteps - 1:
+                    self.frame = 0
+                stop = self._play_stop = threading.Event()
+                self._play_thread = threading.Thread(target=self._play_loop, args=(stop,), daemon=True,
+                                                     name=f"pih-play-{self.client.client_id}")
+                self._play_thread.start()
+            self.g_play.label = "⏸ Pause" if on else "▶ Play"
+
+    def _play_loop(self, stop: threading.Event) -> None:
+        period = 1.0 / PLAY_HZ
+        next_t = time.monotonic()
+        try:
+            while not stop.is_set() and not self.closed:
+                with self.lock:
+                    last = self.base.num_timesteps - 1 if self.base is not None else 0
+                    frame = self.frame
+                if frame >= last:
+                    break
+                self.set_frame(frame + 1, _stop=stop)
+                next_t += period
+                stop.wait(max(0.0, next_t - time.monotonic()))
+        except Exception:  # noqa: BLE001 - a tab that went away while playing
+            pass
+        finally:
+            with self.lock:
+                mine = self._play_stop is stop
+                if mine:
+                    self.playing = False
+            if mine and not self.closed:
+                try:
+                    self.g_play.label = "▶ Play"
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def predict_from_here(self, t0: float | None = None) -> bool:
+        """Re-run the model with the current step moved to the drawn frame; refused (one-line
+        note under the button) without the model's obs_steps of history or a valid target."""
+        with self.lock:
+            if self.base is None:
+                return False
+            frame, need = self.frame, self.app.obs_steps
+            if frame == self.pred_step:
+                self._time_refuse(f"the prediction is already from step {frame}")
+                return False
+            if frame + 1 < need:
+                self._time_refuse(f"frame {frame} has {frame + 1} steps of history; predicting needs {need} "
+                                  f"({need / 10:.0f} s): use frame {need - 1} or later")
+                return False
+            why = self._target_problem(self.target, frame)
+            scene = None
+            if why is None:
+                try:
+                    scene = self.base.replace(focal_index=self.target, num_observed=frame + 1)
+                except PiHError as e:
+                    why = str(e)
+            if why is not None:
+                self._time_refuse(f"{why}; pick another target or frame")
+                return False
+            self.pred_step, self.scene = frame, scene
+            self.protocol_dropped = self._protocol_ids()
+            self.manual_restored &= self.protocol_dropped
+            self.time_note = ""
+            self._refresh_time_gui()
+        self.update(t0, f"predict from step {frame}")
+        return True
+
+    def back_to_own_step(self, t0: float | None = None) -> None:
+        """The scene's own current step again (drawn and predicted); a target that cannot be
+        predicted there falls back to the scene's focal agent."""
+        with self.lock:
+            if self.base is None:
+                return
+            own = self.base.current_step
+            self.time_note = ""
+            target = self.target
+            if self._target_problem(target, own) is not None:
+                self.time_note = (f"target {md_code(self.base.agents.track_id[target])} cannot be predicted at step "
+                                  f"{own}: back to the scene's focal agent")
+                target = self.base.focal_index
+            self.target, self.pred_step, self.frame = target, own, own
+            self.scene = self.base.replace(focal_index=target) if target != self.base.focal_index else self.base
+            self.protocol_dropped = self._protocol_ids()
+            self.manual_restored &= self.protocol_dropped
+            self._refresh_time_gui()
+        self.update(t0, "back to the scene's own current step")
+
     # ------------------------------------------------------------------ the update (predict + redraw)
 
     def edited_scene(self) -> Scene | None:
+        """The scene the model sees: the target and current step applied, edited lanes removed."""
         with self.lock:
-            base, dropped = self.base, self.dropped
+            base, dropped = self.scene, self.dropped
         if base is None:
             return None
         return without_lanes(base, sorted(dropped)) if dropped else base
 
     def _snapshot(self) -> dict:
-        return dict(index=self.index, base=self.base, drawing=self.drawing, dropped=self.dropped, sel=self.sel,
-                    compare=self.compare, layers=dict(self.layers))
+        return dict(index=self.index, base=self.base, scene=self.scene, drawing=self.drawing, dropped=self.dropped,
+                    sel=self.sel, compare=self.compare, layers=dict(self.layers), target=self.target,
+                    step=self.pred_step, frame=self.frame)
 
     def update(self, t0: float | None = None, reason: str = "") -> UpdateTiming | None:
         """Re-predict (if inputs changed) and redraw. Bursts coalesce (slider drags): an update
@@ -1007,6 +1313,7 @@ class ClientSession:
                 if not self._view:
                     return
                 self._view["layers"] = dict(self.layers)
+                self._view["frame"] = self.frame
             with self.client.atomic():
                 self._draw_layers()
             self.client.flush()
@@ -1021,8 +1328,9 @@ class ClientSession:
         fresh = False  # a prediction of this update was computed now (not from the cache)
         base, dropped, sel = view["base"], view["dropped"], view["sel"]
         if base is not None:
-            scene = without_lanes(base, sorted(dropped)) if dropped else base
-            key = (view["index"], dropped)
+            target_scene = view["scene"] if view["scene"] is not None else base
+            scene = without_lanes(target_scene, sorted(dropped)) if dropped else target_scene
+            key = (view["index"], dropped, view["target"], view["step"])
             try:
                 pred, hit = app.predict(app.predictor, key, scene, sel)
                 tm.cached = hit
@@ -1088,6 +1396,8 @@ class ClientSession:
     def _layer_key(self, layer: str, v: dict) -> Any:
         if layer in ("lanes", "lane_ids"):
             return (v["index"], v["dropped"])
+        if layer in ("agents", "history", "future_gt"):
+            return (v["index"], v.get("frame"), v.get("target"))
         if layer in MAP_LAYERS:
             return (v["index"],)
         if layer == "final":
@@ -1107,11 +1417,11 @@ class ClientSession:
         if layer == "crosswalks":
             return d.crosswalk_nodes()
         if layer == "agents":
-            return d.agent_nodes()
+            return d.agent_nodes(v.get("frame"), v.get("target"))
         if layer == "history":
-            return d.history_nodes()
+            return d.history_nodes(v.get("frame"), v.get("target"))
         if layer == "future_gt":
-            return d.future_nodes()
+            return d.future_nodes(v.get("frame"), v.get("target"))
         g, gc, o = v.get("stages"), v.get("cmp_stages"), d.origin
         if g is None:
             return []
@@ -1203,7 +1513,11 @@ class ClientSession:
         d = self.drawing
         if d is None:
             return
-        centre, half = d.view_box()
+        own = self.base is not None and (self.target, self.pred_step) == (self.base.focal_index, self.base.current_step)
+        if self.target is None or own:
+            centre, half = d.view_box()
+        else:
+            centre, half = d.view_box(self.target, self.pred_step)
         cam = self.client.camera
         try:
             aspect = float(cam.aspect) if cam.aspect and np.isfinite(cam.aspect) else 16 / 9
@@ -1240,6 +1554,10 @@ class ClientSession:
             n = len(self.dropped)
             pred = "PiH (green)" + (" vs road-following only (orange)" if self.compare_prediction is not None else "")
             parts.append(f"{md_code(self.base.scenario_id)} · {pred} · {n} lane{'s' if n != 1 else ''} dropped")
+            if self.scene is not None:
+                parts.append(f"Target {self._target_desc()} · current step {self.scene.current_step}"
+                             + ("" if self.scene.current_step == self.base.current_step else
+                                f" (the scene's own: {self.base.current_step})"))
         return "  \n".join(parts) if parts else "**PiH viewer**"
 
     def _edits_md(self) -> str:
@@ -1267,6 +1585,10 @@ class ClientSession:
                 scores.append(f"{name} scores: " + ", ".join(f"{v:.2f}" for v in np.sort(sc)[::-1]))
         tail = "\n\n" + "  \n".join(scores)
         if metrics is None:
+            sc = pred.scene
+            if sc.current_step + self.app.future_steps < sc.num_timesteps:
+                return (f"No ground truth: target {md_code(sc.focal_track_id)} has no ground-truth future over the "
+                        f"{self.app.future_steps} steps after step {sc.current_step}: no metrics." + tail)
             return "This scene has no ground-truth future: no metrics." + tail
         cols = [("PiH", metrics)]
         if cmp_metrics is not None and self.app.compare_predictor is not None:
@@ -1439,7 +1761,8 @@ class ClientSession:
         from pih.scene import drop_map
 
         with self.lock:
-            base, seed, sel, index = self.base, self.seed, self.sel, self.index
+            base, seed, sel, index = self.scene, self.seed, self.sel, self.index
+            target, step = self.target, self.pred_step
         if base is None:
             return None
         self.g_robust_btn.disabled = True
@@ -1454,7 +1777,7 @@ class ClientSession:
                 for r in ROBUSTNESS_RATES:
                     sc = drop_map(base, r, seed, future_len=self.app.future_steps)
                     dropped = frozenset(int(x) for x in set(base.lanes.lane_id.tolist()) - set(sc.lanes.lane_id.tolist()))
-                    p, _ = self.app.predict(predictor, (index, dropped), sc, sel)
+                    p, _ = self.app.predict(predictor, (index, dropped, target, step), sc, sel)
                     m = scene_metrics(p)
                     if m is None:
                         self.g_robust_md.content = "This scene has no ground-truth future: no robustness curve."
@@ -1536,6 +1859,11 @@ class ClientSession:
             parts.append("restored lanes " + ",".join(map(str, sorted(self.manual_restored))))
         if not self.dropped:
             parts.append("map unedited")
+        if self.scene is not None and self.base is not None:
+            if self.scene.focal_index != self.base.focal_index:
+                parts.append(f"target {self.scene.focal_track_id}")
+            if self.scene.current_step != self.base.current_step:
+                parts.append(f"current step {self.scene.current_step}")
         return "; ".join(parts)
 
 

@@ -237,6 +237,7 @@ class SceneDrawing:
 
     def __init__(self, scene: Scene, obs_steps: int = 20, future_steps: int = 30) -> None:
         self.scene = scene
+        self.obs_steps, self.future_steps = int(obs_steps), int(future_steps)
         foc = scene.agents
         self.origin = foc.position_m[scene.focal_index, scene.current_step].astype(np.float64).copy()
         self.heading_rad = float(foc.heading_rad[scene.focal_index, scene.current_step])
@@ -298,16 +299,25 @@ class SceneDrawing:
         k = int(np.flatnonzero(self.lane_id == lane_id)[0])
         return self.lane_mid[k]
 
-    def view_box(self) -> tuple[np.ndarray, np.ndarray]:
+    def view_box(self, focal: int | None = None, step: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(centre [2], half extent [2]) of what the camera should show: focal history,
-        ground-truth future and 60 m ahead of the agent, with a margin."""
-        ahead = np.array([np.cos(self.heading_rad), np.sin(self.heading_rad)])
-        pts = [np.zeros((1, 2)), ahead[None] * 60.0, ahead[None] * -15.0]
-        if len(self.future):
-            pts.append(self.future)
-        for _, xy, focal in self.histories:
-            if focal:
-                pts.append(xy)
+        ground-truth future and 60 m ahead of the agent, with a margin. ``focal`` / ``step``:
+        another target agent (row) / current step than the scene's own."""
+        if focal is None and step is None:
+            here, heading, future = np.zeros(2), self.heading_rad, self.future
+            hist = [xy for _, xy, f in self.histories if f]
+        else:
+            focal, step = self._who_when(focal, step)
+            ag = self.scene.agents
+            here = ag.position_m[focal, step] - self.origin
+            heading = float(ag.heading_rad[focal, step])
+            future = self.future_at(step, focal)
+            hist = [xy for _, xy, f in self.histories_at(step, focal) if f]
+        ahead = np.array([np.cos(heading), np.sin(heading)])
+        pts = [here[None], here + ahead[None] * 60.0, here + ahead[None] * -15.0]
+        if len(future):
+            pts.append(future)
+        pts += hist
         pts = np.concatenate(pts)
         lo, hi = pts.min(0), pts.max(0)
         centre = (lo + hi) / 2
@@ -363,44 +373,102 @@ class SceneDrawing:
         n = mesh_node("/map/crosswalks", v, f, Z["crosswalks"], CROSSWALK)
         return [n] if n else []
 
-    def agent_nodes(self) -> list[NodeSpec]:
-        c = self.box_corners
+    # -------------------------------------------------------------- time: any frame, any target
+
+    def _who_when(self, focal: int | None, step: int | None) -> tuple[int, int]:
+        t = self.scene.current_step if step is None else int(np.clip(step, 0, self.scene.num_timesteps - 1))
+        return (self.scene.focal_index if focal is None else int(focal)), t
+
+    def boxes_at(self, step: int | None = None, focal: int | None = None):
+        """(agent rows [A'], corners [A', 4, 2], centres [A', 2], is_focal [A']) of the agents
+        valid at ``step`` (re-centred; default: the scene's current step and focal agent)."""
+        focal, step = self._who_when(focal, step)
+        rows = np.flatnonzero(self.scene.agents.valid[:, step])
+        b = agent_boxes(self.scene, step)  # the same rows, in the same order
+        return rows, b.corners_m() - self.origin, b.center_m - self.origin, rows == focal
+
+    def histories_at(self, step: int | None = None, focal: int | None = None) -> list[tuple[str, np.ndarray, bool]]:
+        """(track id, re-centred positions, is_focal) over the ``obs_steps`` steps up to ``step``
+        (agents with >= 2 valid points)."""
+        if step is None and focal is None:
+            return self.histories
+        focal, step = self._who_when(focal, step)
+        ag = self.scene.agents
+        lo = max(0, step + 1 - self.obs_steps)
+        v = ag.valid[:, lo : step + 1]
+        return [(str(ag.track_id[a]), ag.position_m[a, lo : step + 1][v[a]] - self.origin, a == focal)
+                for a in np.flatnonzero(v.sum(1) >= 2)]
+
+    def future_at(self, step: int | None = None, focal: int | None = None) -> np.ndarray:
+        """[F', 2] re-centred ground-truth future of ``focal`` after ``step`` (valid steps only)."""
+        if step is None and focal is None:
+            return self.future
+        focal, step = self._who_when(focal, step)
+        ag = self.scene.agents
+        steps = np.arange(step + 1, min(step + 1 + self.future_steps, self.scene.num_timesteps))
+        v = ag.valid[focal, steps]
+        return ag.position_m[focal, steps][v] - self.origin
+
+    def agent_at(self, xy: np.ndarray, step: int | None = None) -> int | None:
+        """Row of the agent whose box at ``step`` contains the re-centred point ``xy`` (the
+        smallest such box), or None."""
+        rows, c, _, _ = self.boxes_at(step)
+        if len(rows) == 0:
+            return None
+        p = np.asarray(xy, dtype=np.float64)[:2]
+        e = np.roll(c, -1, axis=1) - c  # [A, 4, 2] edges of each convex box
+        w = p - c
+        cross = e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0]
+        inside = (cross >= 0).all(-1) | (cross <= 0).all(-1)
+        if not inside.any():
+            return None
+        u, v = c[:, 1] - c[:, 0], c[:, 3] - c[:, 0]
+        area = np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+        k = np.flatnonzero(inside)
+        return int(rows[k[np.argmin(area[k])]])
+
+    def agent_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:
+        """Boxes (with a heading tick) of the agents valid at ``step``; the target ``focal`` is
+        blue and filled."""
+        _, c, centre, is_focal = self.boxes_at(step, focal)
         if len(c) == 0:
             return []
         edges = np.stack([c, np.roll(c, -1, axis=1)], 2).reshape(-1, 2, 2)  # [A*4, 2, 2]
         front_mid = (c[:, 0] + c[:, 1]) / 2
-        ticks = np.stack([self.box_center, front_mid], 1)  # heading: centre -> front
+        ticks = np.stack([centre, front_mid], 1)  # heading: centre -> front
         segs = np.concatenate([edges, ticks])
         pts = np.empty((len(segs), 2, 3), np.float32)
         pts[..., :2] = segs
         pts[..., 2] = Z["agents"]
-        focal = np.concatenate([np.repeat(self.box_is_focal, 4), self.box_is_focal])
+        focal = np.concatenate([np.repeat(is_focal, 4), is_focal])
         cols = np.where(focal[:, None], FOCAL, AGENT).astype(np.uint8)
         out = [segments_node("/agents/boxes", pts, cols, 2.2)]
-        fc = c[self.box_is_focal]
+        fc = c[is_focal]
         if len(fc):
             faces = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * k for k in range(len(fc))])
             out.append(mesh_node("/agents/focal", fc.reshape(-1, 2), faces, Z["agents"] - 0.01, FOCAL))
         return [n for n in out if n is not None]
 
-    def history_nodes(self) -> list[NodeSpec]:
-        lines = [xy for _, xy, _ in self.histories]
+    def history_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:
+        hist = self.histories_at(step, focal)
+        lines = [xy for _, xy, _ in hist]
         segs, own = polyline_segments(lines, Z["history"])
         if len(segs) == 0:
             return []
-        focal = np.array([f for _, _, f in self.histories])[own]
+        focal = np.array([f for _, _, f in hist])[own]
         cols = np.where(focal[:, None], FOCAL, HISTORY).astype(np.uint8)
         n = segments_node("/agents/history", segs, cols, 2.0)
         return [n] if n else []
 
-    def future_nodes(self) -> list[NodeSpec]:
-        """Ground-truth future of the focal agent: dashed (so predictions below stay visible),
-        drawn on top, with its end point."""
-        segs, _ = polyline_segments([self.future], Z["future_gt"])
+    def future_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:
+        """Ground-truth future of the focal agent (after ``step``): dashed (so predictions below
+        stay visible), drawn on top, with its end point."""
+        future = self.future_at(step, focal)
+        segs, _ = polyline_segments([future], Z["future_gt"])
         if len(segs) == 0:
             return []
         out = [segments_node("/agents/future_gt", segs[::2], FUTURE_GT, 3.0),
-               points_node("/agents/future_gt_end", self.future[-1:], Z["future_gt"], FUTURE_GT, 0.6)]
+               points_node("/agents/future_gt_end", future[-1:], Z["future_gt"], FUTURE_GT, 0.6)]
         return [n for n in out if n is not None]
 
 

@@ -1,6 +1,7 @@
 """Screenshots of the viewer in headless Chromium (the README image and the browser test).
 
     python -m viewer.screenshot --out docs/screenshot.png [--scene synth_113_000000] [--checkpoint PATH]
+        [--target TRACK_ID] [--frame STEP [--predict-here]]
 
 Starts the app in-process on a free port, opens it in Debian's Chromium through Playwright
 (software WebGL), waits until the canvas has settled and saves a PNG.
@@ -125,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--compare-checkpoint", type=Path, default=None)
     ap.add_argument("--compare", action="store_true", help="overlay the road-following-only model")
+    ap.add_argument("--target", default=None, help="track id of the agent to predict (default: the scene's focal)")
+    ap.add_argument("--frame", type=int, default=None, help="draw the agents at this step (time scrubbing)")
+    ap.add_argument("--predict-here", action="store_true", help="with --frame: predict from that step")
     ap.add_argument("--width", type=int, default=1600)
     ap.add_argument("--height", type=int, default=900)
     args = ap.parse_args(argv)
@@ -135,9 +139,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with browser_page(app.url, args.width, args.height) as page:
             try:
-                open_scene(app, args.scene, args.compare)
+                s = open_scene(app, args.scene, args.compare)
             except ValueError as e:
                 ap.error(str(e))
+            if args.target is not None and not s.set_target(s.base.agents.index_of(args.target)):
+                ap.error(f"track {args.target} cannot be the target: {s.g_status.content}")
+            if args.frame is not None:
+                s.set_frame(args.frame)
+                if args.predict_here and not s.predict_from_here():
+                    ap.error(f"cannot predict from frame {args.frame}: {s.g_time_note.content}")
             wait_settled(page)
             time.sleep(1.0)
             img = wait_settled(page)

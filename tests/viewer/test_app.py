@@ -594,7 +594,11 @@ def test_record_names_from_data_stay_in_the_folder(app, tab, sid):
     assert path.resolve().parent == rec_dir and path.is_file() and path.stat().st_size > 0
     assert "\x00" not in path.name and ".." not in path.name and path.name.endswith(".rrd")
     assert not list(rec_dir.glob(".*.partial"))  # written under a temp name, then renamed
-    new = {p for p in rec_dir.parent.parent.rglob("*")} - outside
+    import os
+
+    # The Scenes table fills its results cache in the background: that folder is not the recorder's.
+    results = Path(os.environ.get("PIH_RESULTS_CACHE", "/nonexistent")).resolve()
+    new = {p for p in rec_dir.parent.parent.rglob("*") if not p.resolve().is_relative_to(results)} - outside
     assert new == {path.resolve()} or new == {path}
 
 

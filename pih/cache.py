@@ -151,3 +151,29 @@ def load_cache(path: Path | str, in_memory: bool = False) -> FeatureCache:
         arrays[name] = np.load(f, mmap_mode=None if in_memory else "r")
     return FeatureCache(path=path, arrays=arrays, feature_config=from_dict(FeatureConfig, meta["feature_config"]),
                         scenario_ids=meta["scenario_ids"], behaviours=meta["behaviours"])
+
+
+def upgrade_kinematics(path: Path | str) -> int:
+    """Rebuild the velocity and acceleration channels of a cache's agent features from its stored
+    positions by the current rule (pih.features.recompute_kinematics), in place; returns the scene
+    count. Equal, up to float32 rounding, to building the cache again from the scenes."""
+    from pih.features import recompute_kinematics
+
+    path = Path(path)
+    meta_path = path / META_FILE
+    if not meta_path.is_file():
+        raise DataFormatError(path, "not a feature cache (no meta.json)")
+    n = 0
+    for name, valid_name in (("x_tar", "x_tar_valid"), ("x_obs", "x_obs_valid")):
+        arr = np.load(path / f"{name}.npy", mmap_mode="r+")
+        valid = np.load(path / f"{valid_name}.npy", mmap_mode="r")
+        n = len(arr)
+        for start in range(0, n, 2048):
+            sl = slice(start, min(n, start + 2048))
+            arr[sl] = recompute_kinematics(np.asarray(arr[sl]), np.asarray(valid[sl]))
+        arr.flush()
+        del arr
+    meta = json.loads(meta_path.read_text())
+    meta["kinematics"] = "smoothed-0.3s"
+    meta_path.write_text(json.dumps(meta))
+    return n

@@ -19,7 +19,7 @@ import torch
 from pih.anchors import AnchorConfig, RoadFollowingCandidates, road_following_candidates
 from pih.errors import SceneError
 from pih.geometry import Frame2D, batched_interp_polylines, sample_at_arc_lengths, wrap_angle
-from pih.kinematics import window_velocity
+from pih.kinematics import smoothed_kinematics
 from pih.scene import LANE_TYPES, LaneGraph, Scene
 
 AGENT_TYPE_GROUPS: dict[str, int] = {
@@ -111,13 +111,10 @@ def agent_features(scene: Scene, agent_rows: np.ndarray, frame: Frame2D, steps: 
     valid = ag.valid[agent_rows][:, st] & steps_ok[None]  # [A, T]
     world_pos = ag.position_m[agent_rows][:, st]  # [A, T, 2]
     pos = frame.agent_from_world(world_pos)
-    # Velocity from the observed positions themselves (never the stored velocity, which a source
-    # may have computed with later samples): backward differences inside the window.
-    vel = frame.vectors_agent_from_world(window_velocity(world_pos, valid, scene.timestamps_ns[st]))  # [A, T, 2]
+    # Velocity and acceleration from the observed positions themselves (never the stored velocity,
+    # which a source may have computed with later samples), smoothed over 0.3 s of the past.
+    vel, acc = smoothed_kinematics(pos, valid, DT_S)  # [A, T, 2] each
     yaw = ag.heading_rad[agent_rows][:, st] - frame.yaw_rad
-    acc = np.zeros_like(vel)
-    both = valid[:, 1:] & valid[:, :-1]
-    acc[:, 1:] = np.where(both[..., None], np.diff(vel, axis=1) / DT_S, 0.0)
     types = np.array([AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows]], dtype=np.int64)
     one_hot = np.eye(NUM_TYPE_GROUPS)[types]  # [A, 5]
     feats = np.concatenate([
@@ -347,3 +344,15 @@ def collate(items: list[SceneFeatures]) -> PiHBatch:
 def batch_from_arrays(arrays: dict[str, np.ndarray], index: np.ndarray | slice) -> PiHBatch:
     """A PiHBatch from a feature cache (dict of stacked arrays) at ``index``."""
     return PiHBatch(**{n: torch.from_numpy(np.array(arrays[n][index])) for n in BATCH_FIELDS})  # copies: writable
+
+
+def recompute_kinematics(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Agent features [..., T, I_A] with vx, vy, ax, ay rebuilt from their x, y channels by the
+    current rule (:func:`pih.kinematics.smoothed_kinematics`): upgrades a cache in place of
+    re-reading every scene (positions, not kinematics, are what a cache stores faithfully)."""
+    xi, yi = AGENT_INDEX["x"], AGENT_INDEX["y"]
+    vel, acc = smoothed_kinematics(x[..., [xi, yi]].astype(np.float64), valid, DT_S)
+    out = np.array(x, copy=True)
+    out[..., AGENT_INDEX["vx"]], out[..., AGENT_INDEX["vy"]] = vel[..., 0], vel[..., 1]
+    out[..., AGENT_INDEX["ax"]], out[..., AGENT_INDEX["ay"]] = acc[..., 0], acc[..., 1]
+    return np.where(valid[..., None], out, 0.0).astype(x.dtype)

@@ -39,3 +39,57 @@ def _backward(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndarray, fil
         take = first & ok
         vel[:, :-1] = np.where(take[..., None], back, vel[:, :-1])
     return np.where(valid[..., None], vel, 0.0)
+
+
+#: Steps of history a smoothed velocity (and acceleration) spans: 0.3 s at 10 Hz. A one-step
+#: difference carries the whole position noise (0.1 m of noise is 1.4 m/s of velocity noise).
+SMOOTH_STEPS = 3
+
+
+def _run_lengths(valid: np.ndarray) -> np.ndarray:
+    """[A, T] how many valid steps directly precede each step in an unbroken run (0 at a run's start)."""
+    run = np.zeros(valid.shape, dtype=np.int64)
+    for t in range(1, valid.shape[1]):
+        run[:, t] = np.where(valid[:, t] & valid[:, t - 1], run[:, t - 1] + 1, 0)
+    return run
+
+
+def smoothed_kinematics(pos: np.ndarray, valid: np.ndarray, dt_s: float,
+                        steps: int = SMOOTH_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration [..., T, 2] of an observed window of positions [..., T, 2].
+
+    v_t = (p_t - p_{t-k}) / (k dt) with k = min(steps, length of the unbroken run before t); a
+    run's first step takes the next step's one-step difference (still inside the window, so never
+    after its last step). a_t = (v_t - v_{t-j}) / (j dt) likewise (0 at a run's start). Applied to
+    the window that ends at the current step, no value reads a later sample. Works on any frame:
+    agent-frame positions give agent-frame velocities.
+    """
+    shape = pos.shape
+    p = np.asarray(pos, dtype=np.float64).reshape(-1, shape[-2], 2)
+    v_ok = np.asarray(valid, dtype=bool).reshape(-1, shape[-2])
+    run = _run_lengths(v_ok)
+    vel = np.zeros_like(p)
+    k_used = np.minimum(run, steps)
+    for k in range(1, steps + 1):
+        sel = v_ok & (k_used == k)
+        if not sel.any():
+            continue
+        prev = np.roll(p, k, axis=1)
+        vel = np.where(sel[..., None], (p - prev) / (k * dt_s), vel)
+    # A run's first step: the next step's one-step difference (when the run goes on).
+    start = v_ok & (run == 0)
+    nxt = np.zeros(v_ok.shape, dtype=bool)
+    nxt[:, :-1] = start[:, :-1] & v_ok[:, 1:]
+    fwd = np.zeros_like(p)
+    fwd[:, :-1] = (p[:, 1:] - p[:, :-1]) / dt_s
+    vel = np.where(nxt[..., None], fwd, vel)
+    acc = np.zeros_like(p)
+    for k in range(1, steps + 1):
+        sel = v_ok & (k_used == k)
+        if not sel.any():
+            continue
+        prev = np.roll(vel, k, axis=1)
+        acc = np.where(sel[..., None], (vel - prev) / (k * dt_s), acc)
+    vel = np.where(v_ok[..., None], vel, 0.0)
+    acc = np.where(v_ok[..., None], acc, 0.0)
+    return vel.reshape(shape), acc.reshape(shape)

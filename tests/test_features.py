@@ -106,3 +106,45 @@ def test_real_scene_features(real_scene):
     assert f.has_future and f.x_obs_valid.any(-1).sum() == min(32, present)
     assert f.x_road_valid.any(-1).sum() > 20
     assert f.road_paths_valid.sum() >= 1
+
+
+def test_smoothed_kinematics_hand_worked():
+    from pih.kinematics import smoothed_kinematics
+
+    t = np.arange(6) * 0.1
+    pos = np.stack([2.0 * t ** 2 * 5, np.zeros(6)], -1)[None]  # x = 10 t^2: v = 20 t, a = 20
+    valid = np.ones((1, 6), dtype=bool)
+    vel, acc = smoothed_kinematics(pos, valid, 0.1)
+    # Step 4 (t = 0.4): k = 3, v = (x(0.4) - x(0.1)) / 0.3 = (1.6 - 0.1) / 0.3 = 5.0 (the 0.25 s mean).
+    np.testing.assert_allclose(vel[0, 4, 0], 5.0)
+    np.testing.assert_allclose(vel[0, 1, 0], 1.0)  # k = 1: (0.1 - 0) / 0.1
+    np.testing.assert_allclose(vel[0, 0, 0], 1.0)  # run start: the next step's difference
+    np.testing.assert_allclose(acc[0, 5, 0], 50.0 / 3.0)  # (v5 - v2) / 0.3 with v5 = 7, v2 = 0.4 / 0.2 = 2
+    # A gap restarts the run; invalid steps are zero.
+    valid[0, 2] = False
+    vel, acc = smoothed_kinematics(pos, valid, 0.1)
+    assert vel[0, 2].tolist() == [0.0, 0.0] and acc[0, 3].tolist() == [0.0, 0.0]
+    np.testing.assert_allclose(vel[0, 3, 0], (pos[0, 4, 0] - pos[0, 3, 0]) / 0.1)
+
+
+def test_upgraded_cache_equals_a_fresh_build(tmp_path):
+    from pih.cache import build_cache, load_cache, upgrade_kinematics
+    from pih.data import synth
+    from pih.data.av2 import write_scenario
+    from pih.features import AGENT_INDEX
+
+    for i in range(3):
+        write_scenario(synth.generate_scene(i, 4), tmp_path / "data")
+    build_cache(tmp_path / "data", tmp_path / "c", workers=1, progress=False)
+    fresh = {n: np.array(load_cache(tmp_path / "c").arrays[n]) for n in ("x_tar", "x_obs")}
+    # Spoil the kinematics channels the way an old cache holds them, then upgrade.
+    for n in ("x_tar", "x_obs"):
+        a = np.load(tmp_path / "c" / f"{n}.npy", mmap_mode="r+")
+        a[..., AGENT_INDEX["vx"]] += 3.0
+        a[..., AGENT_INDEX["ay"]] -= 1.0
+        a.flush()
+        del a
+    assert upgrade_kinematics(tmp_path / "c") == 3
+    up = load_cache(tmp_path / "c")
+    for n in ("x_tar", "x_obs"):
+        np.testing.assert_allclose(np.array(up.arrays[n]), fresh[n], atol=2e-3)

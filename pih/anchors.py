@@ -65,7 +65,7 @@ def straight_path(cfg: AnchorConfig) -> np.ndarray:
 
 def road_following_candidates(lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfig,
                               centerlines_agent: np.ndarray | None = None) -> RoadFollowingCandidates:
-    """Depth-first search along successors from the lanes under the agent (DESIGN: anchors).
+    """Depth-first search along successors from the lanes under the agent (docs/design.md: anchors).
 
     ``centerlines_agent`` [N, C, 2] may be passed when the caller already moved the
     centrelines into the agent frame.

@@ -1,4 +1,4 @@
-"""Scene -> model inputs and ground truth, in the focal agent's frame (DESIGN: Inputs, Labels).
+"""Scene -> model inputs and ground truth, in the focal agent's frame (docs/design.md: Inputs, Labels).
 
 Pure functions of a Scene: no model code, no I/O. Dimension legend: B batch, A agents,
 T observed steps, F future steps, P neighbours (P_obs), R road segments (P_road), D points per

@@ -47,7 +47,7 @@ def cumulative_arc_length(points: np.ndarray) -> np.ndarray:
 def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points of a [P, 2] polyline at arc lengths ``s_query`` [Q].
 
-    Beyond the polyline's end the last segment is extended straight (the DESIGN rule for
+    Beyond the polyline's end the last segment is extended straight (the docs/design.md rule for
     short paths). Returns (points [Q, 2], real [Q]) where real marks s <= polyline length.
     """
     pts = np.asarray(points, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Evaluation metrics (DESIGN: Evaluation): minADE / minFDE / MR at K and K=1, brier-minFDE,
+"""Evaluation metrics (docs/design.md: Evaluation): minADE / minFDE / MR at K and K=1, brier-minFDE,
 and the paper's lateral displacement error at fixed arc lengths.
 
 The best mode is the one with the least endpoint error; minADE is that mode's ADE (the
@@ -72,7 +72,7 @@ def lateral_de(top1_traj: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray,
                arc_lengths_m: tuple[int, ...] = LATERAL_ARC_LENGTHS_M) -> tuple[np.ndarray, np.ndarray]:
     """Lateral DE [B, S] between the top-1 trajectory's path and the ground-truth path at each arc
     length, and counted [B, S]: only where the ground truth reaches that length. A predicted
-    path shorter than s is extended straight (the DESIGN path rule)."""
+    path shorter than s is extended straight (the path rule of docs/design.md)."""
     s = np.asarray(arc_lengths_m, dtype=np.float64)
     b = len(gt)
     de = np.zeros((b, len(s)))

@@ -1,4 +1,4 @@
-"""PiH composed from its stages (DESIGN: Network): encoders -> lateral -> longitudinal ->
+"""PiH composed from its stages (docs/design.md: Network): encoders -> lateral -> longitudinal ->
 decoder -> selector, and its loss with teacher forcing.
 
 ``PiH.forward`` (inference) returns a :class:`PiHOutput` holding every intermediate the viewer,

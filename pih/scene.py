@@ -465,7 +465,7 @@ def lanes_near_points(lanes: LaneGraph, points_m: np.ndarray, radius_m: float) -
     return (d.min(axis=(0, 2)) <= radius_m)
 
 
-#: Map-drop protocol constants (DESIGN: Evaluation): radius around the ground-truth future and
+#: Map-drop protocol constants (docs/design.md: Evaluation): radius around the ground-truth future and
 #: the rates of the robustness sweep.
 DROP_RADIUS_M = 5.0
 ROBUSTNESS_RATES: tuple[float, ...] = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)

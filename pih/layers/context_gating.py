@@ -1,4 +1,4 @@
-"""Context gating (CG) and the multi-context-gating stack MCG_N of MultiPath++ (DESIGN: Network).
+"""Context gating (CG) and the multi-context-gating stack MCG_N of MultiPath++ (docs/design.md: Network).
 
 CG(s, c): s'_i = MLP_s(s_i) * MLP_c(c); c' = masked max over i of s'_i.
 MCG_N: N CG blocks; the input of block k is the running MEAN of the original input and the

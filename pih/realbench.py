@@ -216,9 +216,13 @@ def fine_tune(base_checkpoint: Path, train_caches: list[Path], synthetic_caches:
         map_drop_augment=0.0, init_checkpoint=str(base_checkpoint), val_every=10**9, checkpoint_every=10**9)
     if (out_dir / "model.pt").is_file():
         return out_dir / "model.pt"
+    import time
+
+    t = time.perf_counter()
     res = train(cfg, list(train_caches), out_dir, progress=progress, threads=recipe.threads,
                 mix_cache_path=list(synthetic_caches) if recipe.synthetic_share > 0 else None)
     (out_dir / "last.pt").unlink(missing_ok=True)
+    (out_dir / "run.json").write_text(json.dumps({"wall_s": time.perf_counter() - t, "recipe": asdict(recipe)}))
     assert res.checkpoint is not None
     return res.checkpoint
 

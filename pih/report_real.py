@@ -157,8 +157,19 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         log(f"real set built in {time.perf_counter() - t:.0f} s -> {real_dir}")
     real_set = json.loads((real_dir / SET_FILE).read_text())
     lolo_work = work / "lolo"
-    log_caches(real_dir, lolo_work / "caches", Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
-               progress=progress)
+    caches = log_caches(real_dir, lolo_work / "caches",
+                        Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config, progress=progress)
+    # The bundle candidates first: the product needs them whether or not the study runs to its end.
+
+    log(f"bundle candidates: every variant fine-tuned on all real logs with {cfg.bundle_recipe}")
+    bundle = {}
+    for v in cfg.variants:
+        t = time.perf_counter()
+        ck = fine_tune(Path(pre[v]["checkpoint"]), list(caches.values()), [train_cache], work / "bundle" / v,
+                       cfg.recipe(cfg.bundle_recipe), progress=progress)
+        info = ck.parent / "run.json"
+        wall = json.loads(info.read_text())["wall_s"] if info.is_file() else time.perf_counter() - t
+        bundle[v] = {"checkpoint": str(ck), "wall_s": wall}
 
     lolo: dict[str, list] = {}
     walls: dict[str, float] = {}
@@ -187,16 +198,6 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
             **{r: Predictor.from_checkpoint(lolo_work / r / f.log / "model.pt") for r in cfg.recipes},
             "cv": "cv"}
     bins = _speed_bins(real_dir, merged, per_fold_models)
-
-    log(f"bundle candidates: every variant fine-tuned on all real logs with {cfg.bundle_recipe}")
-    caches = log_caches(real_dir, lolo_work / "caches", Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
-                        progress=False)
-    bundle = {}
-    for v in cfg.variants:
-        t = time.perf_counter()
-        ck = fine_tune(Path(pre[v]["checkpoint"]), list(caches.values()), [train_cache], work / "bundle" / v,
-                       cfg.recipe(cfg.bundle_recipe), progress=progress)
-        bundle[v] = {"checkpoint": str(ck), "wall_s": time.perf_counter() - t}
 
     log("synthetic test set and map-drop robustness")
     ss = load_scenes(test_dir, cfg.eval_limit or None, progress=progress)

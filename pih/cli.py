@@ -446,7 +446,9 @@ def real_lolo_cmd(
 
     recipe = FineTuneRecipe(name=name, steps=steps, lr=lr, synthetic_share=synthetic_share, mirror_prob=mirror)
     folds = run_lolo(real, base, list(synthetic_cache), work, recipe, folds=fold)
-    models = [name, "synthetic-only", "cv", "cv-k6"]
+    from pih.baselines import BASELINES
+
+    models = [name, "synthetic-only", *BASELINES]
     table = lolo_table(folds, models)
     out.mkdir(parents=True, exist_ok=True)
     (out / "lolo.json").write_text(json.dumps({

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from pih.baselines import BASELINES
 from pih.errors import PiHError
 from pih.scene import Scene
 
@@ -266,7 +267,7 @@ def run_lolo(real_dir: Path, base_checkpoint: Path, synthetic_caches: list[Path]
         tuned = Predictor.from_checkpoint(ckpt)
         models: dict[str, object] = {recipe.name: tuned}
         if with_base:
-            models.update({"synthetic-only": base, "cv": "cv", "cv-k6": "cv-k6"})
+            models.update({"synthetic-only": base, **{b: b for b in BASELINES}})
         metrics = score_folder(real_dir / held, models)
         n = next(iter(metrics.values()))["num_scenes"]
         results.append(FoldResult(held, n, metrics))

@@ -23,6 +23,7 @@ import torch
 
 from pih.checkpoint import TrainConfig, read_checkpoint, variant_config
 from pih.config import from_dict, to_dict
+from pih.baselines import BASELINES
 from pih.errors import DataFormatError, PiHError
 
 #: Rows of the paper's tables, as variant names of model.VARIANTS.
@@ -288,7 +289,7 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
         m.name = v
     feats = featurise(ss.scenes, models[cfg.variants[0]].feature_config)
     results = {v: score(m, feats) for v, m in models.items()}
-    for b in ("cv", "cv-k6"):
+    for b in BASELINES:
         results[b] = score(b, feats)
     aug_names = [v + AUG for v in cfg.augment_variants]
     rob_models = [models[v] for v in ROBUST if v in models] + [models[v] for v in aug_names] + ["cv-k6"]
@@ -314,7 +315,7 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
             real["bundled full"] = score(Predictor.from_checkpoint(None, "full"), rf)
         except PiHError as e:
             log(f"bundled checkpoint not scored: {e}")
-        for b in ("cv", "cv-k6"):
+        for b in BASELINES:
             real[b] = score(b, rf)
         real["_num_scenes"] = len(rs.scenes)
     plot_training(runs, out / "training.png")
@@ -370,7 +371,7 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     L.append("## Table 1 — benchmark (K=6 unless noted)\n")
     L.append("| method | minADE | minFDE | MR | brier-minFDE | minADE K=1 | minFDE K=1 | MR K=1 |")
     L.append("|---|---|---|---|---|---|---|---|")
-    for v in [x for x in TABLE1 if x in res] + ["cv", "cv-k6"]:
+    for v in [x for x in TABLE1 if x in res] + list(BASELINES):
         r = res[v]
         L.append(f"| {LABELS.get(v, v)} | {fmt(r['K6']['minADE'])} | {fmt(r['K6']['minFDE'])} | {fmt(r['K6']['MR'])} | "
                  f"{fmt(r['K6']['brier_minFDE'])} | {fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} | {fmt(r['K1']['MR'])} |")

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pih.config import from_dict, to_dict
+from pih.baselines import BASELINES
 from pih.errors import PiHError
 from pih.report import DataSpec, ReportConfig, _Log, ensure_cache, ensure_data, ensure_trained, machine_description
 
@@ -187,7 +188,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         for name in cfg.recipes[1:]:
             metrics[name] = lolo[name][i].metrics[name]
         merged.append(dataclasses.replace(f, metrics=metrics))
-    model_names = ["synthetic-only", *cfg.recipes, "cv", "cv-k6"]
+    model_names = ["synthetic-only", *cfg.recipes, *BASELINES]
     pooled_all = {m: pooled(merged, m) for m in model_names}
 
     log("speed bins of K=1 minFDE")
@@ -209,7 +210,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         m.name = n
     feats = featurise(ss.scenes, next(iter(models.values())).feature_config)
     synthetic = {n: score(m, feats) for n, m in models.items()}
-    for b in ("cv", "cv-k6"):
+    for b in BASELINES:
         synthetic[b] = score(b, feats)
     sweeps = {mode: robustness_sweep(ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False,
                                      drop_mode=mode) for mode in ("near-future", "off-route")}
@@ -261,7 +262,7 @@ def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
     L += ["", "### What each step bought (pooled)", "",
           "| model | K1 minFDE / cv | K6 minFDE / cv-k6 | K6 MR |", "|---|---|---|---|"]
     for name, m in p.items():
-        if name in ("cv", "cv-k6"):
+        if name in BASELINES:
             continue
         L.append(f"| {name} | {m['K1']['minFDE'] / cv['K1']['minFDE']:.2f} | "
                  f"{m['K6']['minFDE'] / cvk['K6']['minFDE']:.2f} | {m['K6']['MR']:.2f} |")
@@ -273,7 +274,7 @@ def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
     for name, vals in b["K1_minFDE"].items():
         L.append(f"| {name} | " + " | ".join("–" if v is None else f"{v:.2f}" for v in vals) + " |")
     folds = [FoldResult(**f) for f in raw["lolo"]["folds"]]
-    L += ["", "## Per fold", "", lolo_table(folds, ["synthetic-only", *cfg.recipes, "cv", "cv-k6"]), "",
+    L += ["", "## Per fold", "", lolo_table(folds, ["synthetic-only", *cfg.recipes, *BASELINES]), "",
           "## Synthetic test set and map-drop robustness", "",
           f"{raw['num_test_scenes']} held-out synthetic scenes (seed {cfg.test.seed}).", "",
           "| model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |", "|---|---|---|---|---|---|---|"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pih.baselines import BASELINES
 from pih.errors import PiHError
 from pih.evaluate import (ROBUSTNESS_RATES, load_scenes, model_name, relative_increase, resolve_model,
                           robustness_sweep, write_json)
@@ -25,7 +26,7 @@ def resolve_spec(spec: str) -> Predictor | str:
             raise PiHError(f"model spec {spec!r}: baselines keep their own names ({rest})")
         model.name = label
         return model
-    if spec in ("cv", "cv-k6"):
+    if spec in BASELINES:
         return spec
     if spec in ("full", "road_only"):
         return resolve_model(None, spec, None)

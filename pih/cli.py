@@ -41,7 +41,7 @@ def _fail(msg: str) -> None:
 
 @scenes_app.command("info")
 def scenes_info(
-    path: Annotated[Path, typer.Argument(help="A scene (AV2 scenario folder, ScenarioNet .pkl), or a folder holding many.")],
+    path: Annotated[Path, typer.Argument(help="A scene (AV2 scenario folder, ScenarioNet .pkl, Argoverse 1 .csv), or a folder holding many.")],
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per scenario, one per line.")] = False,
 ) -> None:
     """Summarise scenes of any format: id, format, agents, lanes, timesteps, focal track, city."""

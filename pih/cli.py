@@ -32,6 +32,11 @@ app.add_typer(real_app, name="real")
 VariantOpt = Annotated[Optional[str], typer.Option(
     help="Model variant: full, road_only, free_only, no_temporal, goal_only, goal_only_temporal, fm28, fm38, fm48.")]
 CheckpointOpt = Annotated[Optional[Path], typer.Option(help="A PiH checkpoint (default: the bundled one).")]
+# Window cutting, shared by every command that cuts logs into forecasting windows.
+NumObservedOpt = Annotated[int, typer.Option(help="Observed steps per window.")]
+NumFutureOpt = Annotated[int, typer.Option(help="Future steps per window.")]
+StrideOpt = Annotated[int, typer.Option(help="Steps between window starts (nuScenes: rounded to keyframes).")]
+MinTravelOpt = Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")]
 
 
 def _fail(msg: str) -> None:
@@ -114,10 +119,10 @@ def samples_cmd(
 def convert_sensor_cmd(
     log_dir: Annotated[Path, typer.Argument(help="An AV2 sensor log folder (annotations.feather, poses, map/).")],
     out: Annotated[Path, typer.Option(help="Folder to write the windows into, as AV2 scenario folders.")],
-    num_observed: Annotated[int, typer.Option(help="Observed steps per window.")] = 20,
-    num_future: Annotated[int, typer.Option(help="Future steps per window.")] = 30,
-    stride: Annotated[int, typer.Option(help="Steps between window starts.")] = 10,
-    min_travel_m: Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")] = 5.0,
+    num_observed: NumObservedOpt = 20,
+    num_future: NumFutureOpt = 30,
+    stride: StrideOpt = 10,
+    min_travel_m: MinTravelOpt = 5.0,
 ) -> None:
     """Cut an AV2 sensor log into forecasting windows, one per moving vehicle and start."""
     from pih.data.av2 import WindowConfig, convert_sensor_log
@@ -131,10 +136,10 @@ def convert_sensor_cmd(
 def convert_scenarionet_cmd(
     src: Annotated[Path, typer.Argument(help="A ScenarioNet .pkl file, or a folder holding some (searched recursively).")],
     out: Annotated[Path, typer.Option(help="Folder to write the windows into, as AV2 scenario folders.")],
-    num_observed: Annotated[int, typer.Option(help="Observed steps per window.")] = 20,
-    num_future: Annotated[int, typer.Option(help="Future steps per window.")] = 30,
-    stride: Annotated[int, typer.Option(help="Steps between window starts (nuScenes: rounded to keyframes).")] = 10,
-    min_travel_m: Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")] = 5.0,
+    num_observed: NumObservedOpt = 20,
+    num_future: NumFutureOpt = 30,
+    stride: StrideOpt = 10,
+    min_travel_m: MinTravelOpt = 5.0,
 ) -> None:
     """Cut ScenarioNet scenarios (nuScenes, Waymo, ...) into forecasting windows, one per moving vehicle and start."""
     from pih.data.av2 import WindowConfig
@@ -408,10 +413,10 @@ def sample_scenes_dir() -> Path:
 def real_build_cmd(
     data: Annotated[Path, typer.Option(help="Data root: AV2 sensor logs, AV2 scenarios, ScenarioNet files (any depth).")],
     out: Annotated[Path, typer.Option(help="Folder for the windows, one sub-folder per log, and real_set.json.")],
-    num_observed: Annotated[int, typer.Option(help="Observed steps per window.")] = 20,
-    num_future: Annotated[int, typer.Option(help="Future steps per window.")] = 30,
-    stride: Annotated[int, typer.Option(help="Steps between window starts.")] = 10,
-    min_travel_m: Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")] = 5.0,
+    num_observed: NumObservedOpt = 20,
+    num_future: NumFutureOpt = 30,
+    stride: StrideOpt = 10,
+    min_travel_m: MinTravelOpt = 5.0,
 ) -> None:
     """Cut every real log under DATA into windows (every moving vehicle a target), grouped by log."""
     from pih.data.av2 import WindowConfig

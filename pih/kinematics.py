@@ -13,17 +13,6 @@ def backward_velocity(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndar
     """[A, T, 2] velocity at each valid step from that step and the previous one (0 where the
     previous step is not valid). No step reads a later sample: safe on a whole log before it is
     cut into windows. ``pos`` [A, T, 2], ``valid`` [A, T], ``timestamps_ns`` [T]."""
-    return _backward(pos, valid, timestamps_ns, fill_first=False)
-
-
-def window_velocity(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndarray) -> np.ndarray:
-    """Like :func:`backward_velocity` over an observed window that ends at the current step: the
-    first step of each run borrows the next step's backward difference, which still lies inside
-    the window (never after its last step)."""
-    return _backward(pos, valid, timestamps_ns, fill_first=True)
-
-
-def _backward(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndarray, fill_first: bool) -> np.ndarray:
     pos = np.asarray(pos, dtype=np.float64)
     vel = np.zeros_like(pos)
     if pos.shape[1] < 2:
@@ -33,11 +22,6 @@ def _backward(pos: np.ndarray, valid: np.ndarray, timestamps_ns: np.ndarray, fil
     back = np.diff(pos, axis=1) / dt[None, :, None]  # [A, T-1, 2]: velocity at steps 1..T-1
     ok = valid[:, 1:] & valid[:, :-1] & np.isfinite(back).all(-1)
     vel[:, 1:] = np.where(ok[..., None], back, 0.0)
-    if fill_first:
-        # A run's first step (valid, previous invalid) borrows the next step's backward difference.
-        first = valid[:, :-1] & ~np.concatenate([np.zeros((len(valid), 1), bool), valid[:, :-2]], axis=1)
-        take = first & ok
-        vel[:, :-1] = np.where(take[..., None], back, vel[:, :-1])
     return np.where(valid[..., None], vel, 0.0)
 
 
@@ -54,6 +38,15 @@ def _run_lengths(valid: np.ndarray) -> np.ndarray:
     return run
 
 
+def _difference_over(x: np.ndarray, k: np.ndarray, dt_s: float) -> np.ndarray:
+    """(x_t - x_{t-k_t}) / (k_t dt) for [N, T, 2] ``x`` and [N, T] step counts ``k`` (0 -> 0)."""
+    out = np.zeros_like(x)
+    for kk in np.unique(k[k > 0]):
+        sel = (k == kk)[..., None]
+        out = np.where(sel, (x - np.roll(x, int(kk), axis=1)) / (kk * dt_s), out)
+    return out
+
+
 def smoothed_kinematics(pos: np.ndarray, valid: np.ndarray, dt_s: float,
                         steps: int = SMOOTH_STEPS) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration [..., T, 2] of an observed window of positions [..., T, 2].
@@ -68,14 +61,8 @@ def smoothed_kinematics(pos: np.ndarray, valid: np.ndarray, dt_s: float,
     p = np.asarray(pos, dtype=np.float64).reshape(-1, shape[-2], 2)
     v_ok = np.asarray(valid, dtype=bool).reshape(-1, shape[-2])
     run = _run_lengths(v_ok)
-    vel = np.zeros_like(p)
-    k_used = np.minimum(run, steps)
-    for k in range(1, steps + 1):
-        sel = v_ok & (k_used == k)
-        if not sel.any():
-            continue
-        prev = np.roll(p, k, axis=1)
-        vel = np.where(sel[..., None], (p - prev) / (k * dt_s), vel)
+    k_used = np.where(v_ok, np.minimum(run, steps), 0)
+    vel = _difference_over(p, k_used, dt_s)
     # A run's first step: the next step's one-step difference (when the run goes on).
     start = v_ok & (run == 0)
     nxt = np.zeros(v_ok.shape, dtype=bool)
@@ -83,13 +70,7 @@ def smoothed_kinematics(pos: np.ndarray, valid: np.ndarray, dt_s: float,
     fwd = np.zeros_like(p)
     fwd[:, :-1] = (p[:, 1:] - p[:, :-1]) / dt_s
     vel = np.where(nxt[..., None], fwd, vel)
-    acc = np.zeros_like(p)
-    for k in range(1, steps + 1):
-        sel = v_ok & (k_used == k)
-        if not sel.any():
-            continue
-        prev = np.roll(vel, k, axis=1)
-        acc = np.where(sel[..., None], (vel - prev) / (k * dt_s), acc)
+    acc = _difference_over(vel, k_used, dt_s)
     vel = np.where(v_ok[..., None], vel, 0.0)
     acc = np.where(v_ok[..., None], acc, 0.0)
     return vel.reshape(shape), acc.reshape(shape)

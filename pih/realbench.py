@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from pih.baselines import BASELINES
 from pih.errors import PiHError
+from pih.paths import safe_name
 from pih.scene import Scene
 
 SET_FILE = "real_set.json"
@@ -75,7 +76,8 @@ def discover_real_logs(root: Path | str) -> list[RealLog]:
         else:
             continue
         logs.setdefault(name, []).append(str(p))
-    return [RealLog(n, source[n], tuple(sorted(v))) for n, v in sorted(logs.items())]
+    # Log names come from file and folder names and become folders of the real set: made safe.
+    return [RealLog(safe_name(n), source[n], tuple(sorted(v))) for n, v in sorted(logs.items())]
 
 
 def _dedupe_key(s: Scene) -> tuple:
@@ -234,7 +236,10 @@ def score_folder(folder: Path, models: dict[str, object]) -> dict:
     from pih.features import FeatureConfig
 
     ss = load_scenes(folder, progress=False)
-    feats = featurise(ss.scenes, FeatureConfig())
+    cfgs = {m.feature_config for m in models.values() if not isinstance(m, str)} or {FeatureConfig()}
+    if len(cfgs) > 1:
+        raise PiHError("the models to compare were trained on different feature configs")
+    feats = featurise(ss.scenes, cfgs.pop())
     return {name: score(m, feats) for name, m in models.items()}
 
 

@@ -115,7 +115,8 @@ def _speed_bins(real_dir: Path, folds: list, models: dict[str, dict[str, object]
     speeds: list[float] = []
     for f in folds:
         ss = load_scenes(real_dir / f.log, progress=False)
-        feats = featurise(ss.scenes, FeatureConfig())
+        cfg = next((m.feature_config for m in models[f.log].values() if not isinstance(m, str)), FeatureConfig())
+        feats = featurise(ss.scenes, cfg)
         speeds += [focal_speed_mps(s) for s in ss.scenes]
         for name, m in models[f.log].items():
             acc: MetricAccumulator = score_rows(m, feats)

@@ -86,3 +86,9 @@ def test_lolo_end_to_end_on_a_tiny_set(tmp_path):
     assert p["num_scenes"] == 12 and p["K6"]["minFDE"] == pytest.approx(expect)
     table = lolo_table(folds, ["ft", "cv"])
     assert table.count("| log-b |") == 2 and "**pooled**" in table
+
+
+def test_log_names_from_file_names_are_safe_folder_names(tmp_path):
+    (tmp_path / "sd_odd name;rm -rf.pkl").write_bytes(b"")  # a name, never opened here
+    names = [l.name for l in discover_real_logs(tmp_path)]
+    assert names and all(n and "/" not in n and " " not in n and ";" not in n and ".." not in n for n in names)

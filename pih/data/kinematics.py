@@ -1,5 +1,5 @@
 """Past-only kinematics for readers (the implementation lives in :mod:`pih.kinematics`)."""
 
-from pih.kinematics import backward_velocity, window_velocity
+from pih.kinematics import backward_velocity
 
-__all__ = ["backward_velocity", "window_velocity"]
+__all__ = ["backward_velocity"]

@@ -621,6 +621,7 @@ class ClientSession:
         self.table_page = None  # the TablePage shown (its rows back the open buttons)
         self._table_lock = threading.Lock()
         self._table_shown_at = 0.0
+        self._hist_lock = threading.Lock()
         self._table_hist_done = -1
         self._build_gui()
         self._bind_clicks()
@@ -1724,9 +1725,12 @@ class ClientSession:
                     b.visible = False
         with self._table_lock:
             self.table_page = page
-        if done != self._table_hist_done and (table.finished or done - self._table_hist_done >= 16):
-            self._table_hist_done = done
-            self._draw_histogram(rows)
+        # Decide and draw under one lock: a concurrent refresh must not see the histogram as drawn
+        # while another thread is still drawing it.
+        with self._hist_lock:
+            if done != self._table_hist_done and (table.finished or done - self._table_hist_done >= 16):
+                self._draw_histogram(rows)
+                self._table_hist_done = done
         self.client.flush()
 
     def _draw_histogram(self, rows: list[dict]) -> None:

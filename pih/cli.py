@@ -14,6 +14,7 @@ from typing import Annotated, Optional
 import typer
 
 from pih.errors import PiHError
+from pih.paths import sample_scenes_dir
 
 app = typer.Typer(
     help="PiH: planning-inspired hierarchical trajectory prediction, and its visual debugger.",
@@ -394,19 +395,6 @@ def record_cmd(
 
     path = record_scenes(scene_dirs, out, checkpoint=checkpoint, drop_sweep=drop_sweep)
     print(f"wrote {path}")
-
-
-def sample_scenes_dir() -> Path:
-    """The bundled sample scenes: ./sample_scenes of a checkout (or $PIH_SAMPLE_SCENES)."""
-    import os
-
-    env = os.environ.get("PIH_SAMPLE_SCENES")
-    if env:
-        return Path(env)
-    here = Path(__file__).resolve().parent.parent / "sample_scenes"
-    if here.is_dir():
-        return here
-    return Path("sample_scenes")
 
 
 @real_app.command("build")

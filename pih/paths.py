@@ -1,4 +1,4 @@
-"""Names read from data (scenario ids, labels) never choose where a file goes.
+"""Where files come from and go: names read from data never choose where a file goes.
 
 :func:`safe_name` turns any text into one harmless path component; :func:`inside` checks that a
 path that is about to be written lies under its folder. Use both for every name that comes from
@@ -59,3 +59,16 @@ def inside(root: Path | str, path: Path | str) -> Path:
     if resolved != r and not resolved.is_relative_to(r):
         raise PiHError(f"{path}: refused, it lies outside {r}")
     return resolved
+
+
+def sample_scenes_dir() -> Path:
+    """The bundled sample scenes: ./sample_scenes of a checkout (or $PIH_SAMPLE_SCENES)."""
+    import os
+
+    env = os.environ.get("PIH_SAMPLE_SCENES")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent.parent / "sample_scenes"
+    if here.is_dir():
+        return here
+    return Path("sample_scenes")

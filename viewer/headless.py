@@ -77,7 +77,7 @@ def start_tool_app(scenes, checkpoint, compare_checkpoint, **kwargs):
     import tempfile
     from pathlib import Path
 
-    from pih.cli import sample_scenes_dir
+    from pih.paths import sample_scenes_dir
     from viewer.app import ViewerApp
 
     return ViewerApp(scenes or sample_scenes_dir(), checkpoint=checkpoint, compare_checkpoint=compare_checkpoint,

@@ -189,43 +189,58 @@ class FoldResult:
     metrics: dict = field(default_factory=dict)  # model name -> pih eval summary
 
 
-def log_caches(real_dir: Path, cache_root: Path, cfg, progress: bool = True) -> dict[str, Path]:
-    """One feature cache per log of a real set (built once, reused by every fold)."""
+def log_caches(real_dir: Path, cache_root: Path, cfg, progress: bool = True, max_drop_rate: float = 0.0,
+               drop_seed: int = 0) -> dict[str, Path]:
+    """One feature cache per log of a real set (built once, reused by every fold); with
+    ``max_drop_rate`` > 0, the future-blind map-drop augmentation caches of the same windows."""
     from pih.cache import build_cache
 
     out = {}
+    suffix = f"_mapdrop{max_drop_rate:g}_seed{drop_seed}" if max_drop_rate > 0 else ""
     for entry in read_real_set(real_dir)["logs"]:
         if entry["windows"] == 0:
             continue
-        c = cache_root / entry["name"]
+        c = cache_root / (entry["name"] + suffix)
         if not (c / "meta.json").is_file():
-            build_cache(real_dir / entry["name"], c, cfg, workers=2, progress=progress)
+            build_cache(real_dir / entry["name"], c, cfg, workers=2, progress=progress,
+                        max_drop_rate=max_drop_rate, drop_seed=drop_seed)
         out[entry["name"]] = c
     return out
 
 
 def fine_tune(base_checkpoint: Path, train_caches: list[Path], synthetic_caches: list[Path], out_dir: Path,
-              recipe: FineTuneRecipe, progress: bool = True, augment_cache: Path | None = None) -> Path:
-    """Fine-tune ``base_checkpoint`` on real caches mixed with synthetic ones; returns model.pt."""
+              recipe: FineTuneRecipe, progress: bool = True, augment_caches: list[Path] | None = None) -> Path:
+    """Fine-tune ``base_checkpoint`` on real caches mixed with synthetic ones; returns model.pt.
+
+    With ``recipe.map_drop_augment`` > 0, that share of the real samples is read from
+    ``augment_caches`` (future-blind map-drop caches of the same windows, one per train cache)."""
     import dataclasses
 
     from pih.checkpoint import load_model
     from pih.train import train
 
+    if recipe.map_drop_augment > 0 and (augment_caches is None or len(augment_caches) != len(train_caches)):
+        raise PiHError(f"recipe {recipe.name}: map_drop_augment needs one augmentation cache per training cache")
     _, base_cfg, _ = load_model(base_checkpoint)
     cfg = dataclasses.replace(
         base_cfg, steps=recipe.steps, batch_size=recipe.batch_size, lr=recipe.lr, min_lr=recipe.min_lr,
         seed=recipe.seed, mix_share=recipe.synthetic_share, mirror_prob=recipe.mirror_prob,
-        map_drop_augment=0.0, init_checkpoint=str(base_checkpoint), val_every=10**9, checkpoint_every=10**9)
-    if (out_dir / "model.pt").is_file():
-        return out_dir / "model.pt"
+        map_drop_augment=recipe.map_drop_augment, init_checkpoint=str(base_checkpoint), val_every=10**9,
+        checkpoint_every=10**9)
+    stamp = {"base": str(base_checkpoint), "recipe": asdict(recipe)}
+    info = out_dir / "run.json"
+    if (out_dir / "model.pt").is_file() and info.is_file():
+        done = json.loads(info.read_text())
+        if {k: done.get(k) for k in stamp} == stamp:
+            return out_dir / "model.pt"
     import time
 
     t = time.perf_counter()
     res = train(cfg, list(train_caches), out_dir, progress=progress, threads=recipe.threads,
-                mix_cache_path=list(synthetic_caches) if recipe.synthetic_share > 0 else None)
+                mix_cache_path=list(synthetic_caches) if recipe.synthetic_share > 0 else None,
+                augment_cache_path=list(augment_caches) if recipe.map_drop_augment > 0 and augment_caches else None)
     (out_dir / "last.pt").unlink(missing_ok=True)
-    (out_dir / "run.json").write_text(json.dumps({"wall_s": time.perf_counter() - t, "recipe": asdict(recipe)}))
+    info.write_text(json.dumps({"wall_s": time.perf_counter() - t, **stamp}))
     assert res.checkpoint is not None
     return res.checkpoint
 
@@ -255,20 +270,25 @@ def pooled(folds: list[FoldResult], model: str) -> dict:
 
 def run_lolo(real_dir: Path, base_checkpoint: Path, synthetic_caches: list[Path], work: Path,
              recipe: FineTuneRecipe, folds: list[str] | None = None, progress: bool = True,
-             with_base: bool = True) -> list[FoldResult]:
+             with_base: bool = True, max_drop_rate: float = 0.1, drop_seed: int = 1) -> list[FoldResult]:
     """Leave-one-log-out: per log, fine-tune on the others (plus synthetic) and score the held-out
-    log; the synthetic-only base model and the constant-velocity baselines are scored beside it."""
+    log; the synthetic-only base model and the constant-velocity baselines are scored beside it.
+    A recipe with map-drop augmentation reads future-blind map-drop caches of the real windows
+    (``max_drop_rate``, ``drop_seed``); ``synthetic_caches`` should then hold dropped ones too."""
     from pih.checkpoint import load_model
     from pih.predictor import Predictor
 
     _, base_cfg, _ = load_model(base_checkpoint)
     caches = log_caches(real_dir, work / "caches", base_cfg.model.features, progress=progress)
+    aug = (log_caches(real_dir, work / "caches", base_cfg.model.features, progress, max_drop_rate, drop_seed)
+           if recipe.map_drop_augment > 0 else None)
     names = [n for n in caches if folds is None or n in folds]
     base = Predictor.from_checkpoint(base_checkpoint)
     results = []
     for held in names:
         others = [caches[n] for n in caches if n != held]
-        ckpt = fine_tune(base_checkpoint, others, synthetic_caches, work / recipe.name / held, recipe, progress)
+        ckpt = fine_tune(base_checkpoint, others, synthetic_caches, work / recipe.name / held, recipe, progress,
+                         augment_caches=[aug[n] for n in caches if n != held] if aug else None)
         tuned = Predictor.from_checkpoint(ckpt)
         models: dict[str, object] = {recipe.name: tuned}
         if with_base:

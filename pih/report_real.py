@@ -29,6 +29,9 @@ RECIPES: dict[str, dict] = {
     "ft": {},  # real windows + synthetic scenes, half and half
     "ft_mirror": {"mirror_prob": 0.5},  # ... and half of all samples mirrored (the driving side flips)
     "ft_real_only": {"synthetic_share": 0.0},
+    # ... with the pretraining's future-blind map-drop augmentation kept: half of the real samples
+    # and half of the synthetic ones have lanes dropped (random lanes near the agent, never by the future)
+    "ft_drop": {"map_drop_augment": 0.5},
 }
 
 
@@ -161,25 +164,53 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     lolo_work = work / "lolo"
     caches = log_caches(real_dir, lolo_work / "caches",
                         Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config, progress=progress)
-    # The bundle candidates first: the product needs them whether or not the study runs to its end.
+    aug_caches = log_caches(real_dir, lolo_work / "caches",
+                            Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
+                            progress=progress, max_drop_rate=cfg.augment_max_drop_rate, drop_seed=cfg.augment_drop_seed)
 
+    def synthetic_mix(recipe) -> list[Path]:
+        """Synthetic scenes a fine-tune mixes in: with map-drop augmentation, plain and dropped alike."""
+        return [train_cache, aug_cache] if recipe.map_drop_augment > 0 else [train_cache]
+
+    # The bundle candidates first: the product needs them whether or not the study runs to its end.
     log(f"bundle candidates: every variant fine-tuned on all real logs with {cfg.bundle_recipe}")
     bundle = {}
+    bundle_recipe = cfg.recipe(cfg.bundle_recipe)
     for v in cfg.variants:
         t = time.perf_counter()
-        ck = fine_tune(Path(pre[v]["checkpoint"]), list(caches.values()), [train_cache], work / "bundle" / v,
-                       cfg.recipe(cfg.bundle_recipe), progress=progress)
+        ck = fine_tune(Path(pre[v]["checkpoint"]), list(caches.values()), synthetic_mix(bundle_recipe),
+                       work / "bundle" / v, bundle_recipe, progress=progress,
+                       augment_caches=[aug_caches[n] for n in caches])
         info = ck.parent / "run.json"
         wall = json.loads(info.read_text())["wall_s"] if info.is_file() else time.perf_counter() - t
         bundle[v] = {"checkpoint": str(ck), "wall_s": wall}
+
+    log("synthetic test set and map-drop robustness")
+    ss = load_scenes(test_dir, cfg.eval_limit or None, progress=progress)
+    models = {}
+    for v in cfg.variants:
+        models[f"{v} (synthetic)"] = Predictor.from_checkpoint(pre[v]["checkpoint"])
+        models[f"{v} (+real {cfg.bundle_recipe})"] = Predictor.from_checkpoint(bundle[v]["checkpoint"])
+    for n, m in models.items():
+        m.name = n
+    feats = featurise(ss.scenes, next(iter(models.values())).feature_config)
+    synthetic = {n: score(m, feats) for n, m in models.items()}
+    for b in BASELINES:
+        synthetic[b] = score(b, feats)
+    sweeps = {mode: robustness_sweep(ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False,
+                                     drop_mode=mode) for mode in ("near-future", "off-route")}
+    rel = {mode: relative_increase(sw) for mode, sw in sweeps.items()}
+    pull = {n: route_pull(ss.scenes[:500], m, seed=cfg.drop_seed) for n, m in models.items()}
 
     lolo: dict[str, list] = {}
     walls: dict[str, float] = {}
     for name in cfg.recipes:
         t = time.perf_counter()
         log(f"leave-one-log-out with recipe {name}")
-        lolo[name] = run_lolo(real_dir, Path(pre[cfg.lolo_variant]["checkpoint"]), [train_cache], lolo_work,
-                              cfg.recipe(name), progress=progress, with_base=True)
+        recipe = cfg.recipe(name)
+        lolo[name] = run_lolo(real_dir, Path(pre[cfg.lolo_variant]["checkpoint"]), synthetic_mix(recipe), lolo_work,
+                              recipe, progress=progress, with_base=True, max_drop_rate=cfg.augment_max_drop_rate,
+                              drop_seed=cfg.augment_drop_seed)
         walls[name] = time.perf_counter() - t
     first = cfg.recipes[0]
     folds = lolo[first]
@@ -200,23 +231,6 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
             **{r: Predictor.from_checkpoint(lolo_work / r / f.log / "model.pt") for r in cfg.recipes},
             "cv": "cv"}
     bins = _speed_bins(real_dir, merged, per_fold_models)
-
-    log("synthetic test set and map-drop robustness")
-    ss = load_scenes(test_dir, cfg.eval_limit or None, progress=progress)
-    models = {}
-    for v in cfg.variants:
-        models[f"{v} (synthetic)"] = Predictor.from_checkpoint(pre[v]["checkpoint"])
-        models[f"{v} (+real {cfg.bundle_recipe})"] = Predictor.from_checkpoint(bundle[v]["checkpoint"])
-    for n, m in models.items():
-        m.name = n
-    feats = featurise(ss.scenes, next(iter(models.values())).feature_config)
-    synthetic = {n: score(m, feats) for n, m in models.items()}
-    for b in BASELINES:
-        synthetic[b] = score(b, feats)
-    sweeps = {mode: robustness_sweep(ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False,
-                                     drop_mode=mode) for mode in ("near-future", "off-route")}
-    rel = {mode: relative_increase(sw) for mode, sw in sweeps.items()}
-    pull = {n: route_pull(ss.scenes[:500], m, seed=cfg.drop_seed) for n, m in models.items()}
 
     raw = {"config": to_dict(cfg), "machine": machine_description(), "real_set": real_set,
            "lolo": {"folds": [asdict(f) for f in merged], "pooled": pooled_all, "wall_s": walls},
@@ -256,7 +270,9 @@ def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
           f"Each fold fine-tunes the synthetic-pretrained `{cfg.lolo_variant}` model on the other logs' windows "
           f"({cfg.ft_steps} steps x {cfg.batch_size}, lr {cfg.ft_lr}, a {cfg.ft_synthetic_share:.0%} share of each batch "
           "from the synthetic training set) and scores the held-out log. `synthetic-only` is the pretrained model "
-          "itself (it has seen no real data).", "",
+          "itself (it has seen no real data). Recipes: " + "; ".join(
+              f"`{r}` " + (", ".join(f"{k}={v}" for k, v in RECIPES[r].items()) or "as described")
+              for r in cfg.recipes) + ".", "",
           "| model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |", "|---|---|---|---|---|---|---|"]
     for name, m in p.items():
         L.append(_row(name, m))

@@ -174,14 +174,14 @@ def load_caches(paths: list[Path]) -> FeatureCache:
 
 def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, val_cache_path: Path | None = None,
           resume: bool = False, progress: bool = True, threads: int | None = None,
-          stop_at: int | None = None, augment_cache_path: Path | None = None,
+          stop_at: int | None = None, augment_cache_path: Path | list[Path] | None = None,
           mix_cache_path: Path | list[Path] | None = None) -> TrainResult:
     """Train a model; the final weights-only checkpoint is ``out_dir/model.pt``.
 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
     ``stop_at`` ends this run early at that step (after saving last.pt), to be resumed later.
-    ``augment_cache_path``: a map-dropped cache of the same scenes (``pih cache --max-drop-rate``),
-    read for a ``cfg.map_drop_augment`` share of the samples. Several training caches are read as
+    ``augment_cache_path``: a map-dropped cache of the same scenes (``pih cache --max-drop-rate``;
+    one per training cache, in the same order), read for a ``cfg.map_drop_augment`` share of the samples. Several training caches are read as
     one. ``mix_cache_path``: cache(s) drawn at random for a ``cfg.mix_share`` of the samples (e.g.
     synthetic scenes beside real ones). ``cfg.init_checkpoint`` starts from trained weights and keeps
     their free-move anchors (fine-tuning).
@@ -216,7 +216,7 @@ def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, 
     if cfg.map_drop_augment > 0:
         if augment_cache_path is None:
             raise PiHError("map_drop_augment > 0 needs an augmentation cache (--augment-cache)")
-        augment = load_cache(augment_cache_path)
+        augment = load_caches(augment_cache_path if isinstance(augment_cache_path, list) else [augment_cache_path])
         if augment.scenario_ids != cache.scenario_ids:
             raise PiHError(f"{augment_cache_path}: augmentation cache does not hold the training cache's scenes")
     out_dir = Path(out_dir)

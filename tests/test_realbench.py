@@ -92,3 +92,37 @@ def test_log_names_from_file_names_are_safe_folder_names(tmp_path):
     (tmp_path / "sd_odd name;rm -rf.pkl").write_bytes(b"")  # a name, never opened here
     names = [l.name for l in discover_real_logs(tmp_path)]
     assert names and all(n and "/" not in n and " " not in n and ";" not in n and ".." not in n for n in names)
+
+def test_fine_tune_with_map_drop_reads_dropped_real_windows_and_reruns_on_a_new_base(tmp_path):
+    from pih.cache import build_cache, load_cache
+    from pih.checkpoint import TrainConfig, read_checkpoint, variant_config
+    from pih.errors import PiHError
+    from pih.realbench import fine_tune, log_caches
+    from pih.train import train
+
+    real = _tiny_real_set(tmp_path)
+    syn = tmp_path / "syn_cache"
+    build_cache(real / "log-a", syn, workers=1, progress=False)
+    model = dataclasses.replace(variant_config("full"), num_free_move=3)
+    cfg = TrainConfig(model=model, steps=2, batch_size=2, val_every=10**6)
+    base = train(cfg, syn, tmp_path / "base", progress=False, threads=1).checkpoint
+    plain = log_caches(real, tmp_path / "caches", model.features, progress=False)
+    dropped = log_caches(real, tmp_path / "caches", model.features, progress=False, max_drop_rate=0.3, drop_seed=1)
+    assert set(plain) == set(dropped) and all(plain[n] != dropped[n] for n in plain)
+    a, b = load_cache(plain["log-a"]), load_cache(dropped["log-a"])
+    assert a.scenario_ids == b.scenario_ids  # the same windows ...
+    assert not np.array_equal(np.asarray(a.arrays["x_road_valid"]), np.asarray(b.arrays["x_road_valid"]))  # ... holed
+    recipe = FineTuneRecipe(name="ft_drop", steps=2, batch_size=2, synthetic_share=0.5, map_drop_augment=0.5,
+                            threads=1)
+    with pytest.raises(PiHError, match="one augmentation cache per training cache"):
+        fine_tune(base, [plain["log-a"], plain["log-b"]], [syn], tmp_path / "ft", recipe, progress=False)
+    ck = fine_tune(base, [plain["log-a"], plain["log-b"]], [syn], tmp_path / "ft", recipe, progress=False,
+                   augment_caches=[dropped["log-a"], dropped["log-b"]])
+    assert read_checkpoint(ck)["train_config"]["map_drop_augment"] == 0.5
+    first = ck.stat().st_mtime_ns
+    assert fine_tune(base, [plain["log-a"]], [syn], tmp_path / "ft", dataclasses.replace(recipe, map_drop_augment=0.0),
+                     progress=False) == ck and ck.stat().st_mtime_ns != first  # another recipe: trained again
+    second = ck.stat().st_mtime_ns
+    fine_tune(base, [plain["log-a"]], [syn], tmp_path / "ft", dataclasses.replace(recipe, map_drop_augment=0.0),
+              progress=False)
+    assert ck.stat().st_mtime_ns == second  # same base and recipe: reused

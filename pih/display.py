@@ -1,8 +1,17 @@
-"""World-frame geometry of a scene and of every stage of a prediction, for drawing.
+"""World-frame geometry of a scene and of every stage of a prediction, for drawing, and what
+the viewer (viser) and the recorder (rerun) share about drawing it.
 
-The viewer (viser) and the recorder (rerun) both draw from these plain numpy structures, so
-neither knows the network's internals nor re-runs a stage: they read a Scene and a
-Prediction (features + PiHOutput) only.
+Both draw from these plain numpy structures, so neither knows the network's internals nor
+re-runs a stage: they read a Scene and a Prediction (features + PiHOutput) only. Shared here, so
+that the two never disagree:
+
+* :data:`LAYERS`, the registry of layers (key, checkbox label, default, model stage, viewer
+  node, recorder entity). The viewer attaches a drawer to each key (``viewer/layers.py``), the
+  recorder a logger (``pih/record.py``); a test checks that every layer has both.
+* the palette (one colour per thing) and :data:`Z`, the draw order (bottom to top).
+
+Adding a layer: one :class:`Layer` entry here, one ``@drawer`` in viewer/layers.py, one
+``@logger`` in pih/record.py (and a colour and a :data:`Z` slot here if it needs new ones).
 """
 
 from __future__ import annotations
@@ -14,6 +23,80 @@ import numpy as np
 from pih.metrics import MetricAccumulator
 from pih.predictor import Prediction
 from pih.scene import Scene, unpad
+
+# ------------------------------------------------------------------------------ palette (uint8 RGB)
+# One palette for the viewer and the recorder: the same thing has the same colour in both.
+
+BACKGROUND = (250, 250, 250)
+DRIVABLE = (226, 228, 233)
+CROSSWALK = (196, 200, 216)
+LANE_BOUNDARY = (168, 172, 182)
+LANE_CENTRE = (120, 126, 140)
+LANE_CENTRE_INTERSECTION = (150, 138, 118)
+LANE_DROPPED = (226, 74, 74)
+AGENT = (92, 96, 110)
+FOCAL = (24, 96, 226)  # the target agent (its box, history): blue
+HISTORY = (150, 154, 166)
+FUTURE_GT = (210, 36, 150)  # the target's ground-truth future: pink
+FUTURE_OTHER = (120, 124, 136)  # other agents' ground-truth futures (recorder only)
+ROAD_ANCHOR = (126, 82, 196)
+FREE_ANCHOR = (150, 176, 208)
+FULL = (22, 160, 72)  # full PiH final trajectories: green
+COMPARE = (255, 130, 14)  # road-following-only model: orange
+#: Categorical palette (tab10 without green/orange, which belong to the two models).
+CLUSTER_PALETTE = np.array([
+    (31, 119, 180), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194),
+    (127, 127, 127), (188, 189, 34), (23, 190, 207), (57, 59, 121), (132, 60, 57),
+    (99, 121, 57), (123, 65, 115),
+], dtype=np.uint8)
+#: Sequential map for probabilities on a light background (YlOrRd-like: pale -> dark red).
+_PROB_STOPS = np.array([(254, 217, 118), (253, 141, 60), (240, 59, 32), (189, 0, 38), (110, 0, 50)], dtype=np.float64)
+
+#: Draw order, bottom to top, as the viewer's z (m) of each thing: a few cm apart so that
+#: overlapping flat layers never z-fight. The recorder logs the rank (:func:`draw_order`).
+Z: dict[str, float] = {
+    "drivable": -0.06, "crosswalks": -0.04, "lane_boundaries": 0.0, "lanes": 0.01, "lanes_dropped": 0.02,
+    "history": 0.05, "agents_fill": 0.07, "agents": 0.08, "free_anchors": 0.10, "road_anchors": 0.12,
+    "paths": 0.16, "decoded": 0.20, "clusters": 0.22, "goals": 0.24, "compare": 0.30, "final": 0.32,
+    "future_gt": 0.36, "lane_ids": 0.4, "labels": 0.5,
+}
+_RANK = {k: float(i) for i, k in enumerate(sorted(Z, key=Z.__getitem__))}
+
+
+def draw_order(name: str) -> float:
+    """Rerun ``draw_order`` of a thing of :data:`Z` (higher on top, the viewer's order)."""
+    return _RANK[name]
+
+
+def prob_colors(p: np.ndarray, vmax: float | None = None) -> np.ndarray:
+    """[N] probabilities -> [N, 3] uint8, scaled by ``vmax`` (default: the largest value)."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    if len(p) == 0:
+        return np.zeros((0, 3), np.uint8)
+    top = float(vmax if vmax is not None else p.max())
+    t = np.clip(np.nan_to_num(p) / top, 0.0, 1.0) if top > 0 else np.zeros_like(p)
+    x = t * (len(_PROB_STOPS) - 1)
+    lo = np.clip(np.floor(x).astype(int), 0, len(_PROB_STOPS) - 2)
+    f = (x - lo)[:, None]
+    return np.round(_PROB_STOPS[lo] * (1 - f) + _PROB_STOPS[lo + 1] * f).astype(np.uint8)
+
+
+def cluster_colors(cluster: np.ndarray) -> np.ndarray:
+    """[N] selector cluster ids -> [N, 3] uint8 (categorical)."""
+    c = np.asarray(cluster, dtype=np.int64).reshape(-1)
+    return CLUSTER_PALETTE[np.mod(np.maximum(c, 0), len(CLUSTER_PALETTE))]
+
+
+def pick(is_focal: np.ndarray, focal: tuple[int, int, int], other: tuple[int, int, int]) -> np.ndarray:
+    """[N] booleans -> [N, 3] uint8: ``focal`` where True, else ``other`` (boxes, histories)."""
+    f = np.asarray(is_focal, dtype=bool).reshape(-1)
+    return np.where(f[:, None], np.asarray(focal, np.uint8), np.asarray(other, np.uint8)).astype(np.uint8)
+
+
+def lane_colors(is_intersection: np.ndarray) -> np.ndarray:
+    """[N] -> [N, 3] uint8 centreline colours (lanes in intersections tinted)."""
+    return pick(is_intersection, LANE_CENTRE_INTERSECTION, LANE_CENTRE)
+
 
 #: Box size (length, width) of agents whose size the data does not give, by object type.
 DEFAULT_SIZE_M: dict[str, tuple[float, float]] = {
@@ -159,6 +242,93 @@ def stage_geometry(pred: Prediction) -> StageGeometry:
         decoded_cluster=o["assignment"][mv],
         trajectories=w(o["trajectories"][tv]), scores=o["scores"][tv],
     )
+
+
+def goal_joint(g: StageGeometry) -> np.ndarray:
+    """[Lb' * G] p(g|P)·p(P) of the goal candidates, in ``g.goal_points.reshape(-1, 2)`` order."""
+    return (g.goal_prob * g.path_prob[:, None]).reshape(-1) if len(g.path_prob) else np.zeros(0)
+
+
+def path_colors(g: StageGeometry) -> np.ndarray:
+    """[Lb', 3] lateral-path colours: p(P) relative to the most likely shown path."""
+    return prob_colors(g.path_prob)
+
+
+def goal_colors(g: StageGeometry) -> np.ndarray:
+    """[Lb' * G, 3] goal colours: p(g|P)·p(P) relative to the largest."""
+    return prob_colors(goal_joint(g))
+
+
+def lane_label_rows(mid: np.ndarray, centre: np.ndarray, radius_m: float = 45.0, limit: int = 50,
+                    min_gap_m: float = 7.0) -> list[int]:
+    """Rows of the lanes whose id label to show (midpoints ``mid`` [N, 2]): within ``radius_m``
+    of ``centre``, nearest first, none closer than ``min_gap_m`` to one already kept (no clutter)."""
+    if len(mid) == 0:
+        return []
+    d = np.linalg.norm(mid - centre, axis=-1)
+    placed: list[np.ndarray] = []
+    out = []
+    for r in np.argsort(d):
+        if d[r] > radius_m or len(out) >= limit:
+            break
+        if placed and np.min(np.linalg.norm(np.asarray(placed) - mid[r], axis=-1)) < min_gap_m:
+            continue
+        placed.append(mid[r])
+        out.append(int(r))
+    return out
+
+
+# ------------------------------------------------------------------------------ the layer registry
+
+#: What a layer shows: a part of the scene, or a stage of the model (in pipeline order).
+SCENE_STAGES = ("map", "agents", "ground_truth")
+PREDICTION_STAGES = ("anchors", "lateral", "longitudinal", "decoder", "selector")
+STAGES = SCENE_STAGES + PREDICTION_STAGES
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One layer, the same in the viewer (a checkbox, nodes under ``node``) and the recorder
+    (entities at ``entity`` under the scene root; ``{track}`` stands for an agent's track id)."""
+
+    key: str
+    label: str
+    stage: str
+    default: bool
+    node: str
+    entity: str
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise ValueError(f"layer {self.key}: unknown stage {self.stage!r}")
+
+    @property
+    def from_prediction(self) -> bool:
+        """True if the layer draws a stage of the model (it needs a prediction)."""
+        return self.stage in PREDICTION_STAGES
+
+
+#: Every layer, in the order of the viewer's checkboxes.
+LAYERS: tuple[Layer, ...] = (
+    Layer("lanes", "Lanes (dropped: dashed red)", "map", True, "/map/lanes", "map/lanes"),
+    Layer("lane_ids", "Lane ids", "map", True, "/map/lane_ids", "map/lane_ids"),
+    Layer("drivable", "Drivable area", "map", True, "/map/drivable", "map/drivable_areas"),
+    Layer("crosswalks", "Crosswalks", "map", True, "/map/crosswalks", "map/crosswalks"),
+    Layer("agents", "Agents (target: blue)", "agents", True, "/agents/boxes", "agents/boxes"),
+    Layer("history", "Observed history", "agents", True, "/agents/history", "agents/{track}/history"),
+    Layer("future_gt", "Ground-truth future (pink)", "ground_truth", True, "/agents/future_gt",
+          "agents/{track}/future_gt"),
+    Layer("road_anchors", "Road-following candidates", "anchors", True, "/pih/anchors/road_following",
+          "pih/anchors/road_following"),
+    Layer("free_anchors", "Free-move anchors", "anchors", False, "/pih/anchors/free_move", "pih/anchors/free_move"),
+    Layer("paths", "Top-L̄ lateral paths (p)", "lateral", True, "/pih/lateral/paths", "pih/lateral/paths"),
+    Layer("goals", "Goal heatmap p(g|P)·p(P)", "longitudinal", True, "/pih/longitudinal/goals",
+          "pih/longitudinal/goals"),
+    Layer("decoded", "All L̄·M̄ decoded (by cluster)", "decoder", False, "/pih/decoder/trajectories",
+          "pih/decoder/trajectories"),
+    Layer("final", "Final K trajectories + scores", "selector", True, "/pih/prediction", "pih/prediction"),
+)
+LAYER: dict[str, Layer] = {lay.key: lay for lay in LAYERS}
 
 
 def scene_metrics(pred: Prediction) -> dict | None:

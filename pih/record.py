@@ -15,25 +15,30 @@ of one prediction; :func:`log_map` / :func:`log_tracks` / :func:`log_boxes` the 
 Entity tree of one scene (``R = scenes/<scenario_id>``)::
 
     R/map/lanes              centrelines (label: lane id; intersections tinted)
+    R/map/lane_ids           lane-id labels at the midpoints of the lanes near the focal agent
     R/map/lane_boundaries    left and right boundaries
     R/map/drivable_areas     closed polygons
     R/map/crosswalks         closed polygons
     R/map/dropped_lanes      lanes the map-drop protocol removed (drop_rate timeline)
-    R/agents/<id>/history    observed track (focal: orange)
-    R/agents/<id>/future_gt  ground-truth future
+    R/agents/<id>/history    observed track (focal: blue)
+    R/agents/<id>/future_gt  ground-truth future (focal: pink)
     R/agents/boxes           oriented boxes (frame timeline: one per frame)
     R/pih/anchors/road_following, R/pih/anchors/free_move   anchor paths, coloured by probability
-    R/pih/lateral/paths      top-L̄ lateral paths (label: probability)
+    R/pih/lateral/paths      top-L̄ lateral paths, coloured by probability (label: probability)
     R/pih/lateral/probabilities   bar chart of the path probabilities
     R/pih/longitudinal/goals goal points, coloured by p(P)·p(g|P) (heatmap)
     R/pih/decoder/trajectories    all decoded trajectories, coloured by joint probability
     R/pih/selector/clusters  the same trajectories coloured by selector cluster
-    R/pih/prediction         final K trajectories (label: rank and score)
+    R/pih/prediction         final K trajectories (label: rank and score; green, compare: orange)
     R/pih/prediction/endpoints
     R/metrics/K6/..., R/metrics/K1/..., R/metrics/lateral_DE/<s>m, R/metrics/displacement_m/...
     R/timings_ms/<stage>
     R/description            markdown text: scene, model, timings, metrics
     R/compare/pih/..., R/compare/metrics/...  (SceneRecorder only: the second model)
+
+Every map, agent and stage entity but the dropped lanes is logged by the logger of a layer of
+the registry :data:`pih.display.LAYERS` (``@logger(key)`` below), with the colours and
+draw order of pih.display, so a recording looks like the viewer.
 
 Coordinates are re-centred on the focal agent's position at the current step
 (:func:`scene_origin`, subtracted in float64 before the float32 cast): city coordinates are in
@@ -47,12 +52,18 @@ import os
 import sys
 import threading
 import uuid
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from pih.display import agent_boxes, map_geometry, scene_metrics, stage_geometry
+from pih.display import (
+    AGENT, COMPARE, CROSSWALK, DRIVABLE, FOCAL, FREE_ANCHOR, FULL, FUTURE_GT, FUTURE_OTHER, HISTORY, LANE_BOUNDARY,
+    LANE_CENTRE, LANE_DROPPED, LAYER, LAYERS, PREDICTION_STAGES, ROAD_ANCHOR, SCENE_STAGES, Layer, MapGeometry,
+    StageGeometry, agent_boxes, cluster_colors, draw_order, goal_colors, lane_colors, lane_label_rows, map_geometry,
+    path_colors, pick, prob_colors, scene_metrics, stage_geometry,
+)
 from pih.errors import DataFormatError, PiHError
 from pih.predictor import Prediction
 from pih.scene import Scene
@@ -61,20 +72,6 @@ FRAME_TIMELINE = "frame"
 DROP_TIMELINE = "drop_rate"
 EDIT_TIMELINE = "edit"
 FPS = 10.0
-
-_FOCAL = (255, 140, 0)
-_TYPE_COLOURS: dict[str, tuple[int, int, int]] = {
-    "vehicle": (80, 150, 230), "bus": (40, 90, 200), "pedestrian": (230, 80, 180), "cyclist": (60, 190, 120),
-    "motorcyclist": (60, 160, 160), "riderless_bicycle": (120, 200, 120),
-}
-_OTHER = (150, 150, 150)
-_MODE_COLOURS = np.array([(228, 26, 28), (55, 126, 184), (77, 175, 74), (152, 78, 163), (255, 127, 0),
-                          (166, 86, 40), (247, 129, 191), (153, 153, 153)], dtype=np.uint8)
-
-#: Draw order (higher on top).
-_Z = {"area": 0.0, "crosswalk": 1.0, "boundary": 2.0, "lane": 3.0, "dropped": 4.0, "history": 10.0, "future": 11.0,
-      "box": 12.0, "anchor": 20.0, "decoded": 21.0, "cluster": 22.0, "path": 23.0, "goal": 24.0, "prediction": 30.0}
-
 
 def drop_rate_sequence(rate: float) -> int:
     """Sequence value of a drop rate on the ``drop_rate`` timeline (per cent: 0.04 -> 4)."""
@@ -104,22 +101,18 @@ def scene_root(scenario_id: str) -> str:
     return f"scenes/{_rr().escape_entity_path_part(str(scenario_id))}"
 
 
-def _colormap(values: np.ndarray, vmax: float | None = None) -> np.ndarray:
-    """[N] values -> [N, 4] uint8 viridis colours (0 .. vmax, default the max)."""
-    from matplotlib import colormaps
-
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if len(v) == 0:
-        return np.zeros((0, 4), np.uint8)
-    top = float(np.nanmax(v)) if vmax is None else vmax
-    t = np.clip(v / top, 0.0, 1.0) if top > 0 else np.zeros_like(v)
-    return (colormaps["viridis"](np.nan_to_num(t)) * 255).astype(np.uint8)
+def _rgba(rgb: np.ndarray | tuple[int, int, int], alpha: np.ndarray) -> np.ndarray:
+    """Colours [N, 3] (or one colour) with per-item opacity ``alpha`` [N] in 0..1 -> [N, 4] uint8."""
+    alpha = np.asarray(alpha, dtype=np.float64).reshape(-1)
+    rgb = np.broadcast_to(np.asarray(rgb, dtype=np.uint8).reshape(-1, 3), (len(alpha), 3))
+    a = (np.clip(np.nan_to_num(alpha), 0.0, 1.0) * 255).astype(np.uint8)
+    return np.concatenate([rgb, a[:, None]], 1)
 
 
-def _with_alpha(rgba: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    out = rgba.copy()
-    out[:, 3] = (np.clip(alpha, 0.0, 1.0) * 255).astype(np.uint8)
-    return out
+def _relative(p: np.ndarray) -> np.ndarray:
+    """[N] values divided by their largest (0 .. 1)."""
+    p = np.asarray(p, dtype=np.float64)
+    return p / max(float(p.max(initial=0)), 1e-12)
 
 
 def _closed(poly: np.ndarray) -> np.ndarray:
@@ -140,26 +133,239 @@ def _skipped(path: Path | str, err: Exception) -> str:
     return f"pih: warning: skipped {msg}" if msg.startswith(str(path)) else f"pih: warning: skipped {path}: {msg}"
 
 
+# ------------------------------------------------------------------------------- the layer loggers
+
+
+@dataclass
+class LogContext:
+    """What a layer's logger reads: the stream, the scene root, the scene and the origin; for a
+    prediction's layers its ``stages``, the subtree ``base`` (root, or root/compare) and whether
+    it is the compared model's. ``logged`` collects the agents' track ids that were logged."""
+
+    rec: Any
+    root: str
+    scene: Scene
+    origin: np.ndarray
+    static: bool = False
+    step: int | None = None
+    future_len: int = 60
+    base: str = ""
+    stages: StageGeometry | None = None
+    compare: bool = False
+    logged: set[str] = field(default_factory=set)
+    _map: MapGeometry | None = None
+
+    @property
+    def map(self) -> MapGeometry:
+        if self._map is None:
+            self._map = map_geometry(self.scene)
+        return self._map
+
+    def entity(self, key: str, **parts: str) -> str:
+        """Entity path of layer ``key`` (pih.display.LAYERS) under this scene (or prediction) root."""
+        lay = LAYER[key]
+        path = lay.entity.format(**{k: _rr().escape_entity_path_part(v) for k, v in parts.items()})
+        if lay.from_prediction:  # the registry names prediction entities from the scene root
+            return f"{self.base or self.root}/{path}"
+        return f"{self.root}/{path}"
+
+
+@dataclass(frozen=True)
+class Logger:
+    """How the recorder logs one layer: ``log(ctx)``; ``per_frame`` ones at each frame's time
+    (agents' boxes), the others once per scene or prediction."""
+
+    layer: Layer
+    log: Callable[[LogContext], None]
+    per_frame: bool = False
+
+
+LOGGERS: dict[str, Logger] = {}
+
+
+def logger(key: str, *, per_frame: bool = False) -> Callable:
+    """Register the decorated ``fn(ctx)`` as the recorder's logger of layer ``key``."""
+
+    def register(fn: Callable[[LogContext], None]) -> Callable[[LogContext], None]:
+        if key not in LAYER:
+            raise KeyError(f"logger for {key!r}, which is not a layer of pih.display.LAYERS")
+        if key in LOGGERS:
+            raise KeyError(f"layer {key!r} has two loggers")
+        LOGGERS[key] = Logger(LAYER[key], fn, per_frame)
+        return fn
+
+    return register
+
+
+def _log_layers(ctx: LogContext, stages: tuple[str, ...], *, per_frame: bool = False) -> None:
+    """Log every registered layer of ``stages`` (in registry order) with its logger."""
+    for lay in LAYERS:
+        lg = LOGGERS[lay.key]
+        if lay.stage in stages and lg.per_frame == per_frame:
+            lg.log(ctx)
+
+
+@logger("lanes")
+def _log_lanes(ctx: LogContext) -> None:
+    rr, g = _rr(), ctx.map
+    ctx.rec.log(ctx.entity("lanes"), rr.LineStrips2D(
+        _strips(g.centerline_m, ctx.origin), radii=0.12, colors=lane_colors(g.is_intersection),
+        labels=[f"lane {int(i)}" for i in g.lane_id], show_labels=False, draw_order=draw_order("lanes")),
+        static=ctx.static)
+    ctx.rec.log(f"{ctx.root}/map/lane_boundaries", rr.LineStrips2D(
+        _strips(g.left_boundaries + g.right_boundaries, ctx.origin), radii=0.06, colors=LANE_BOUNDARY,
+        draw_order=draw_order("lane_boundaries")), static=ctx.static)
+
+
+@logger("lane_ids")
+def _log_lane_ids(ctx: LogContext) -> None:
+    """Lane-id labels at lane midpoints near the focal agent (the viewer's choice of lanes)."""
+    rr, g = _rr(), ctx.map
+    n = len(g.lane_id)
+    mid = local_xy(g.centerline_m[:, g.centerline_m.shape[1] // 2], ctx.origin) if n else np.zeros((0, 2), np.float32)
+    rows = lane_label_rows(mid.astype(np.float64), np.zeros(2))
+    ctx.rec.log(ctx.entity("lane_ids"), rr.Points2D(
+        mid[rows].reshape(-1, 2), radii=0.15, colors=LANE_CENTRE, labels=[str(int(g.lane_id[r])) for r in rows],
+        show_labels=True, draw_order=draw_order("lane_ids")), static=ctx.static)
+
+
+@logger("drivable")
+def _log_drivable(ctx: LogContext) -> None:
+    ctx.rec.log(ctx.entity("drivable"), _rr().LineStrips2D(
+        _strips([_closed(p) for p in ctx.map.drivable_areas], ctx.origin), radii=0.08, colors=DRIVABLE,
+        draw_order=draw_order("drivable")), static=ctx.static)
+
+
+@logger("crosswalks")
+def _log_crosswalks(ctx: LogContext) -> None:
+    ctx.rec.log(ctx.entity("crosswalks"), _rr().LineStrips2D(
+        _strips([_closed(p) for p in ctx.map.crosswalks], ctx.origin), radii=0.1, colors=CROSSWALK,
+        draw_order=draw_order("crosswalks")), static=ctx.static)
+
+
+@logger("agents", per_frame=True)
+def _log_boxes(ctx: LogContext) -> None:
+    """Oriented boxes of the agents valid at ``ctx.step`` (the target filled in the viewer: blue)."""
+    b = agent_boxes(ctx.scene, ctx.step)
+    corners = local_xy(b.corners_m(), ctx.origin)
+    ctx.rec.log(ctx.entity("agents"), _rr().LineStrips2D(
+        [np.concatenate([c, c[:1]]) for c in corners], radii=0.1, colors=pick(b.is_focal, FOCAL, AGENT),
+        labels=[f"{t} {tid}" + (" (focal)" if f else "") for t, tid, f in zip(b.object_type, b.track_id, b.is_focal)],
+        show_labels=False, draw_order=draw_order("agents")))
+
+
+def _log_track_part(ctx: LogContext, key: str, steps: np.ndarray, radius: tuple[float, float],
+                    colour: tuple[tuple[int, int, int], tuple[int, int, int]]) -> None:
+    """``agents/<id>/<key>`` of every agent with >= 2 valid points at ``steps`` (focal: first
+    radius and colour)."""
+    rr, ag = _rr(), ctx.scene.agents
+    for a in range(ag.num_agents):
+        v = ag.valid[a, steps]
+        if v.sum() < 2:
+            continue
+        tid = str(ag.track_id[a])
+        focal = a == ctx.scene.focal_index
+        ctx.rec.log(ctx.entity(key, track=tid), rr.LineStrips2D(
+            [local_xy(ag.position_m[a, steps][v], ctx.origin)], radii=radius[0] if focal else radius[1],
+            colors=colour[0] if focal else colour[1], labels=[f"{tid} {key}"], show_labels=False,
+            draw_order=draw_order(key)), static=ctx.static)
+        ctx.logged.add(tid)
+
+
+@logger("history")
+def _log_history(ctx: LogContext) -> None:
+    _log_track_part(ctx, "history", np.arange(ctx.scene.num_observed), (0.25, 0.12), (FOCAL, HISTORY))
+
+
+@logger("future_gt")
+def _log_future(ctx: LogContext) -> None:
+    _log_track_part(ctx, "future_gt", ctx.scene.future_steps(ctx.future_len), (0.2, 0.08), (FUTURE_GT, FUTURE_OTHER))
+
+
+def _lanes_label(row: np.ndarray) -> str:
+    return "lanes " + ",".join(str(int(x)) for x in row if x >= 0)
+
+
+@logger("road_anchors")
+def _log_road_anchors(ctx: LogContext) -> None:
+    g = ctx.stages
+    ctx.rec.log(ctx.entity("road_anchors"), _rr().LineStrips2D(
+        _strips(g.road_anchors, ctx.origin), radii=0.15,
+        colors=_rgba(ROAD_ANCHOR, 0.35 + 0.65 * _relative(g.road_anchor_prob)),
+        labels=[f"road anchor p={pr:.3f} {_lanes_label(ln)}" for pr, ln in zip(g.road_anchor_prob, g.road_anchor_lanes)],
+        show_labels=False, draw_order=draw_order("road_anchors")))
+
+
+@logger("free_anchors")
+def _log_free_anchors(ctx: LogContext) -> None:
+    g = ctx.stages
+    ctx.rec.log(ctx.entity("free_anchors"), _rr().LineStrips2D(
+        _strips(g.free_anchors, ctx.origin), radii=0.06,
+        colors=_rgba(FREE_ANCHOR, 0.25 + 0.75 * _relative(g.free_anchor_prob)),
+        labels=[f"free-move anchor {i} p={pr:.3f}" for i, pr in enumerate(g.free_anchor_prob)],
+        show_labels=False, draw_order=draw_order("free_anchors")))
+
+
+@logger("paths")
+def _log_paths(ctx: LogContext) -> None:
+    """The top-L̄ lateral paths (coloured by p(P)) and their probabilities as a bar chart."""
+    rr, g = _rr(), ctx.stages
+    path = ctx.entity("paths")
+    ctx.rec.log(path, rr.LineStrips2D(
+        _strips(g.paths, ctx.origin), radii=0.3, colors=path_colors(g),
+        labels=[f"P{i} {'road' if r else 'free'} p={pr:.2f}" for i, (pr, r) in enumerate(zip(g.path_prob, g.path_is_road))],
+        draw_order=draw_order("paths")))
+    ctx.rec.log(path.rsplit("/", 1)[0] + "/probabilities", rr.BarChart(np.asarray(g.path_prob, dtype=np.float32)))
+
+
+@logger("goals")
+def _log_goals(ctx: LogContext) -> None:
+    g = ctx.stages
+    ctx.rec.log(ctx.entity("goals"), _rr().Points2D(
+        local_xy(g.goal_points.reshape(-1, 2), ctx.origin), radii=0.35, colors=goal_colors(g),
+        labels=[f"P{i} goal {j}: p(g|P)={gp:.3f} joint={gp * pp:.4f}"
+                for i, (pp, row) in enumerate(zip(g.path_prob, g.goal_prob)) for j, gp in enumerate(row)],
+        show_labels=False, draw_order=draw_order("goals")))
+
+
+@logger("decoded")
+def _log_decoded(ctx: LogContext) -> None:
+    """All decoded trajectories coloured by joint probability, and again by selector cluster
+    (``pih/selector/clusters``: the viewer's colours of this layer)."""
+    rr, g = _rr(), ctx.stages
+    dp = np.asarray(g.decoded_prob, dtype=np.float64)
+    strips = _strips(g.decoded, ctx.origin)
+    ctx.rec.log(ctx.entity("decoded"), rr.LineStrips2D(
+        strips, radii=0.08, colors=_rgba(prob_colors(dp), 0.3 + 0.7 * _relative(dp)),
+        labels=[f"decoded {i} p={x:.4f} cluster {c}" for i, (x, c) in enumerate(zip(dp, g.decoded_cluster))],
+        show_labels=False, draw_order=draw_order("decoded")))
+    ctx.rec.log(f"{ctx.base or ctx.root}/pih/selector/clusters", rr.LineStrips2D(
+        strips, radii=0.1, colors=cluster_colors(g.decoded_cluster),
+        class_ids=np.asarray(g.decoded_cluster, dtype=np.uint16), labels=[f"cluster {c}" for c in g.decoded_cluster],
+        show_labels=False, draw_order=draw_order("clusters")))
+
+
+@logger("final")
+def _log_final(ctx: LogContext) -> None:
+    """The K final trajectories and their end points (labels: rank and score); full PiH green,
+    the compared model orange, as in the viewer."""
+    rr, g = _rr(), ctx.stages
+    traj = _strips(g.trajectories, ctx.origin)
+    colour, order = (COMPARE, draw_order("compare")) if ctx.compare else (FULL, draw_order("final"))
+    labels = [f"#{k + 1} score {s:.3f}" for k, s in enumerate(g.scores)]
+    path = ctx.entity("final")
+    ctx.rec.log(path, rr.LineStrips2D(traj, radii=0.35, colors=colour, labels=labels, draw_order=order))
+    ctx.rec.log(f"{path}/endpoints", rr.Points2D(
+        np.array([t[-1] for t in traj], np.float32).reshape(-1, 2), radii=0.6, colors=colour, labels=labels,
+        show_labels=False, draw_order=order))
+
+
 # ------------------------------------------------------------------------------------ scene logging
 
 
 def log_map(rec, root: str, scene: Scene, origin: np.ndarray, *, static: bool) -> None:
-    """``root/map/*``: lanes (centrelines), lane boundaries, drivable areas, crosswalks."""
-    rr = _rr()
-    g = map_geometry(scene)
-    lane_colours = np.where(g.is_intersection[:, None], np.array([[200, 170, 90]]), np.array([[120, 120, 120]]))
-    rec.log(f"{root}/map/lanes", rr.LineStrips2D(
-        _strips(g.centerline_m, origin), radii=0.12, colors=lane_colours.astype(np.uint8),
-        labels=[f"lane {int(i)}" for i in g.lane_id], show_labels=False, draw_order=_Z["lane"]), static=static)
-    rec.log(f"{root}/map/lane_boundaries", rr.LineStrips2D(
-        _strips(g.left_boundaries + g.right_boundaries, origin), radii=0.06, colors=(70, 70, 70),
-        draw_order=_Z["boundary"]), static=static)
-    rec.log(f"{root}/map/drivable_areas", rr.LineStrips2D(
-        _strips([_closed(p) for p in g.drivable_areas], origin), radii=0.08, colors=(60, 90, 60),
-        draw_order=_Z["area"]), static=static)
-    rec.log(f"{root}/map/crosswalks", rr.LineStrips2D(
-        _strips([_closed(p) for p in g.crosswalks], origin), radii=0.1, colors=(200, 200, 255),
-        draw_order=_Z["crosswalk"]), static=static)
+    """``root/map/*``: every layer of the ``map`` stage (lanes, lane ids, drivable areas, crosswalks)."""
+    _log_layers(LogContext(rec, root, scene, origin, static=static), ("map",))
 
 
 def log_dropped_lanes(rec, root: str, full: Scene, dropped: Scene, origin: np.ndarray) -> np.ndarray:
@@ -167,50 +373,22 @@ def log_dropped_lanes(rec, root: str, full: Scene, dropped: Scene, origin: np.nd
     rr = _rr()
     gone = ~np.isin(full.lanes.lane_id, dropped.lanes.lane_id)
     rec.log(f"{root}/map/dropped_lanes", rr.LineStrips2D(
-        _strips(full.lanes.centerline_m[gone], origin), radii=0.5, colors=(230, 30, 30),
-        labels=[f"dropped lane {int(i)}" for i in full.lanes.lane_id[gone]], draw_order=_Z["dropped"]))
+        _strips(full.lanes.centerline_m[gone], origin), radii=0.5, colors=LANE_DROPPED,
+        labels=[f"dropped lane {int(i)}" for i in full.lanes.lane_id[gone]], draw_order=draw_order("lanes_dropped")))
     return full.lanes.lane_id[gone]
 
 
-def _agent_colour(obj_type: str, is_focal: bool) -> tuple[int, int, int]:
-    return _FOCAL if is_focal else _TYPE_COLOURS.get(obj_type, _OTHER)
-
-
 def log_tracks(rec, root: str, scene: Scene, origin: np.ndarray, *, static: bool, future_len: int = 60) -> set[str]:
-    """``root/agents/<id>/history`` (observed) and ``.../future_gt`` (ground truth). Returns the ids logged."""
-    rr = _rr()
-    ag = scene.agents
-    logged: set[str] = set()
-    obs = np.arange(scene.num_observed)
-    fut = scene.future_steps(future_len)
-    for a in range(ag.num_agents):
-        tid = str(ag.track_id[a])
-        focal = a == scene.focal_index
-        colour = _agent_colour(str(ag.object_type[a]), focal)
-        base = f"{root}/agents/{rr.escape_entity_path_part(tid)}"
-        for name, steps, radius in (("history", obs, 0.25 if focal else 0.12), ("future_gt", fut, 0.2 if focal else 0.08)):
-            v = ag.valid[a, steps]
-            if v.sum() < 2:
-                continue
-            rec.log(f"{base}/{name}", rr.LineStrips2D(
-                [local_xy(ag.position_m[a, steps][v], origin)], radii=radius,
-                colors=colour if name == "history" else tuple(int(c * 0.6) for c in colour),
-                labels=[f"{tid} {name}"], show_labels=False,
-                draw_order=_Z["history" if name == "history" else "future"]), static=static)
-            logged.add(tid)
-    return logged
+    """``root/agents/<id>/history`` (observed) and ``.../future_gt`` (ground truth): the layers of
+    the ``agents`` and ``ground_truth`` stages logged once per scene. Returns the ids logged."""
+    ctx = LogContext(rec, root, scene, origin, static=static, future_len=future_len)
+    _log_layers(ctx, ("agents", "ground_truth"))
+    return ctx.logged
 
 
 def log_boxes(rec, root: str, scene: Scene, step: int, origin: np.ndarray) -> None:
-    """``root/agents/boxes``: oriented boxes of the agents valid at ``step`` (at the current time)."""
-    rr = _rr()
-    b = agent_boxes(scene, step)
-    corners = local_xy(b.corners_m(), origin)
-    colours = np.array([_agent_colour(str(t), bool(f)) for t, f in zip(b.object_type, b.is_focal)], np.uint8).reshape(-1, 3)
-    rec.log(f"{root}/agents/boxes", rr.LineStrips2D(
-        [np.concatenate([c, c[:1]]) for c in corners], radii=0.1, colors=colours,
-        labels=[f"{t} {tid}" + (" (focal)" if f else "") for t, tid, f in zip(b.object_type, b.track_id, b.is_focal)],
-        show_labels=False, draw_order=_Z["box"]))
+    """``root/agents/boxes``: the per-frame layers (agents' boxes at ``step``, at the current time)."""
+    _log_layers(LogContext(rec, root, scene, origin, step=step), SCENE_STAGES, per_frame=True)
 
 
 # ------------------------------------------------------------------------------- prediction logging
@@ -247,57 +425,15 @@ def log_metrics(rec, base: str, prediction: Prediction, styles: set[str] | None 
     return m
 
 
-def log_prediction_stages(rec, base: str, prediction: Prediction, origin: np.ndarray) -> None:
-    """Every stage of ``prediction`` under ``base/pih/...`` at the stream's current time.
+def log_prediction_stages(rec, base: str, prediction: Prediction, origin: np.ndarray, *, compare: bool = False) -> None:
+    """Every stage of ``prediction`` under ``base/pih/...`` at the stream's current time: the
+    loggers of the registry's layers of the model stages (``compare``: the compared model's colours).
 
     The one function that draws a prediction: ``pih record``, the drop sweep, the viewer's
     session recording (and its compare model) and the Record button all call it.
     """
-    rr = _rr()
-    g = stage_geometry(prediction)
-    p = f"{base}/pih"
-
-    def lanes_label(row: np.ndarray) -> str:
-        return "lanes " + ",".join(str(int(x)) for x in row if x >= 0)
-
-    rec.log(f"{p}/anchors/road_following", rr.LineStrips2D(
-        _strips(g.road_anchors, origin), radii=0.15,
-        colors=_with_alpha(_colormap(g.road_anchor_prob), 0.35 + 0.65 * g.road_anchor_prob / max(float(g.road_anchor_prob.max(initial=0)), 1e-9)),
-        labels=[f"road anchor p={pr:.3f} {lanes_label(ln)}" for pr, ln in zip(g.road_anchor_prob, g.road_anchor_lanes)],
-        show_labels=False, draw_order=_Z["anchor"]))
-    rec.log(f"{p}/anchors/free_move", rr.LineStrips2D(
-        _strips(g.free_anchors, origin), radii=0.06,
-        colors=_with_alpha(_colormap(g.free_anchor_prob), 0.25 + 0.75 * g.free_anchor_prob / max(float(g.free_anchor_prob.max(initial=0)), 1e-9)),
-        labels=[f"free-move anchor {i} p={pr:.3f}" for i, pr in enumerate(g.free_anchor_prob)],
-        show_labels=False, draw_order=_Z["anchor"]))
-    rec.log(f"{p}/lateral/paths", rr.LineStrips2D(
-        _strips(g.paths, origin), radii=0.3, colors=_colormap(g.path_prob, 1.0),
-        labels=[f"P{i} {'road' if r else 'free'} p={pr:.2f}" for i, (pr, r) in enumerate(zip(g.path_prob, g.path_is_road))],
-        draw_order=_Z["path"]))
-    rec.log(f"{p}/lateral/probabilities", rr.BarChart(np.asarray(g.path_prob, dtype=np.float32)))
-    joint = (g.path_prob[:, None] * g.goal_prob).reshape(-1) if len(g.path_prob) else np.zeros(0)
-    rec.log(f"{p}/longitudinal/goals", rr.Points2D(
-        local_xy(g.goal_points.reshape(-1, 2), origin), radii=0.35, colors=_colormap(joint),
-        labels=[f"P{i} goal {j}: p(g|P)={gp:.3f} joint={gp * pp:.4f}"
-                for i, (pp, row) in enumerate(zip(g.path_prob, g.goal_prob)) for j, gp in enumerate(row)],
-        show_labels=False, draw_order=_Z["goal"]))
-    dp = np.asarray(g.decoded_prob, dtype=np.float64)
-    rel = dp / max(float(dp.max(initial=0)), 1e-12)
-    rec.log(f"{p}/decoder/trajectories", rr.LineStrips2D(
-        _strips(g.decoded, origin), radii=0.08, colors=_with_alpha(_colormap(dp), 0.3 + 0.7 * rel),
-        labels=[f"decoded {i} p={x:.4f} cluster {c}" for i, (x, c) in enumerate(zip(dp, g.decoded_cluster))],
-        show_labels=False, draw_order=_Z["decoded"]))
-    rec.log(f"{p}/selector/clusters", rr.LineStrips2D(
-        _strips(g.decoded, origin), radii=0.1, colors=_MODE_COLOURS[np.asarray(g.decoded_cluster) % len(_MODE_COLOURS)],
-        class_ids=np.asarray(g.decoded_cluster, dtype=np.uint16), labels=[f"cluster {c}" for c in g.decoded_cluster],
-        show_labels=False, draw_order=_Z["cluster"]))
-    traj = _strips(g.trajectories, origin)
-    mode_colours = _MODE_COLOURS[np.arange(len(traj)) % len(_MODE_COLOURS)]
-    labels = [f"#{k + 1} score {s:.3f}" for k, s in enumerate(g.scores)]
-    rec.log(f"{p}/prediction", rr.LineStrips2D(traj, radii=0.35, colors=mode_colours, labels=labels, draw_order=_Z["prediction"]))
-    rec.log(f"{p}/prediction/endpoints", rr.Points2D(
-        np.array([t[-1] for t in traj], np.float32).reshape(-1, 2), radii=0.6, colors=mode_colours, labels=labels,
-        show_labels=False, draw_order=_Z["prediction"]))
+    ctx = LogContext(rec, base, prediction.scene, origin, base=base, stages=stage_geometry(prediction), compare=compare)
+    _log_layers(ctx, PREDICTION_STAGES)
 
 
 def log_timings(rec, base: str, prediction: Prediction, styles: set[str] | None = None) -> None:
@@ -634,7 +770,7 @@ class SceneRecorder:
             metrics = log_metrics(rec, root, prediction, self._styles)
             log_timings(rec, root, prediction, self._styles)
             if compare is not None:
-                log_prediction_stages(rec, f"{root}/compare", compare, origin)
+                log_prediction_stages(rec, f"{root}/compare", compare, origin, compare=True)
                 log_metrics(rec, f"{root}/compare", compare, self._styles, series_prefix="compare ")
             elif self._had_compare.get(root):
                 rec.log(f"{root}/compare", rr.Clear(recursive=True))

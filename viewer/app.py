@@ -31,6 +31,7 @@ from pih.paths import inside, safe_name
 from pih.predictor import Prediction, Predictor, SelectorSettings
 from pih.scene import CATEGORY_SCORED, Scene, map_drop_lane_ids, without_lanes
 from viewer import draw
+from viewer.layers import LAYERS, layer_key, layer_specs
 from viewer.catalog import SceneCatalog, one_line
 from viewer.guard import WILDCARD_HOSTS, ConnectionGuard, guarded
 from viewer.mdsafe import md_code, md_text, safe_markdown
@@ -38,25 +39,6 @@ from viewer.scenes_table import ALL, SORTS, THRESHOLDS, ScenesTable, TableQuery,
 from viewer.scenes_table import pooled, step_series, summary_markdown
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
-
-#: (key, checkbox label, default on). Node names per layer are in ClientSession._layer_nodes.
-LAYERS: tuple[tuple[str, str, bool], ...] = (
-    ("lanes", "Lanes (dropped: dashed red)", True),
-    ("lane_ids", "Lane ids", True),
-    ("drivable", "Drivable area", True),
-    ("crosswalks", "Crosswalks", True),
-    ("agents", "Agents (target: blue)", True),
-    ("history", "Observed history", True),
-    ("future_gt", "Ground-truth future (pink)", True),
-    ("road_anchors", "Road-following candidates", True),
-    ("free_anchors", "Free-move anchors", False),
-    ("paths", "Top-L̄ lateral paths (p)", True),
-    ("goals", "Goal heatmap p(g|P)·p(P)", True),
-    ("decoded", "All L̄·M̄ decoded (by cluster)", False),
-    ("final", "Final K trajectories + scores", True),
-)
-MAP_LAYERS = {"lanes", "lane_ids", "drivable", "crosswalks", "agents", "history", "future_gt"}
-STAGE_LAYERS = {"road_anchors", "free_anchors", "paths", "goals", "decoded", "final"}
 
 PREDICTION_CACHE = 128
 SESSION_RECORDING_MAX_MB = 200  # default cap of one session recording (--session-recording-max-mb)
@@ -588,7 +570,7 @@ class ClientSession:
         self.protocol_dropped: set[int] = set()
         self.drop_rate_pct = 0
         self.seed = 0
-        self.layers = {k: v for k, _, v in LAYERS}
+        self.layers = {lay.key: lay.default for lay in LAYERS}
         # Target and time: ``target`` (agent row) and ``pred_step`` (current step) say what the model
         # predicts; ``frame`` is the step drawn (agents, history, future) and scrubs freely.
         self.scene: Scene | None = None  # base with the target and current step applied
@@ -687,8 +669,8 @@ class ClientSession:
             self.g_metrics = gui.add_markdown("")
         with gui.add_folder("Layers", order=5):
             self.g_layers = {}
-            for key, label, default in LAYERS:
-                self.g_layers[key] = gui.add_checkbox(label, default)
+            for lay in LAYERS:  # one checkbox per layer of the registry
+                self.g_layers[lay.key] = gui.add_checkbox(lay.label, lay.default)
         with gui.add_folder("Robustness", order=6, expand_by_default=False):
             self.g_robust_btn = gui.add_button("Compute minADE/minFDE vs drop rate")
             self.g_robust_md = gui.add_markdown("This scene, both models, drop rates 0–10 % (current seed).")
@@ -1394,68 +1376,18 @@ class ClientSession:
 
     # ------------------------------------------------------------------ drawing
 
-    def _layer_key(self, layer: str, v: dict) -> Any:
-        if layer in ("lanes", "lane_ids"):
-            return (v["index"], v["dropped"])
-        if layer in ("agents", "history", "future_gt"):
-            return (v["index"], v.get("frame"), v.get("target"))
-        if layer in MAP_LAYERS:
-            return (v["index"],)
-        if layer == "final":
-            return (id(v.get("prediction")), id(v.get("compare_prediction")))
-        return (id(v.get("prediction")),)
-
-    def _layer_specs(self, layer: str, v: dict) -> list[draw.NodeSpec]:
-        d: draw.SceneDrawing | None = v.get("drawing")
-        if d is None:
-            return []
-        if layer == "lanes":
-            return d.lanes(v["dropped"])
-        if layer == "lane_ids":
-            return d.lane_ids(v["dropped"], d.view_box()[0])
-        if layer == "drivable":
-            return d.drivable_nodes()
-        if layer == "crosswalks":
-            return d.crosswalk_nodes()
-        if layer == "agents":
-            return d.agent_nodes(v.get("frame"), v.get("target"))
-        if layer == "history":
-            return d.history_nodes(v.get("frame"), v.get("target"))
-        if layer == "future_gt":
-            return d.future_nodes(v.get("frame"), v.get("target"))
-        g, gc, o = v.get("stages"), v.get("cmp_stages"), d.origin
-        if g is None:
-            return []
-        if layer == "road_anchors":
-            return draw.road_anchor_nodes(g, o)
-        if layer == "free_anchors":
-            return draw.free_anchor_nodes(g, o)
-        if layer == "paths":
-            return draw.path_nodes(g, o)
-        if layer == "goals":
-            return draw.goal_nodes(g, o)
-        if layer == "decoded":
-            return draw.decoded_nodes(g, o)
-        if layer == "final":
-            out = draw.final_nodes(g, o, tag="PiH " if gc is not None else "")
-            if gc is not None:
-                out += draw.final_nodes(gc, o, root="/compare/prediction", color=draw.COMPARE, tag="road ",
-                                        z=draw.Z["compare"])
-            return out
-        return []
-
     def _draw_layers(self) -> None:
         """Redraw each layer whose inputs changed; remove the nodes of layers switched off.
         Called with ``_draw_lock`` held, inside ``client.atomic()``."""
         v = self._view
-        for layer, _, _ in LAYERS:
+        for layer in (lay.key for lay in LAYERS):
             if not v["layers"][layer]:
                 self._remove_layer(layer)
                 continue
-            key = self._layer_key(layer, v)
+            key = layer_key(layer, v)
             if self._layer_keys.get(layer) == key and layer in self._layer_nodes:
                 continue
-            specs = self._layer_specs(layer, v)
+            specs = layer_specs(layer, v)
             names = [sp.name for sp in specs]
             for old in self._layer_nodes.get(layer, []):
                 if old not in names:

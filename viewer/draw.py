@@ -1,5 +1,8 @@
 """Scene and prediction geometry -> viser node specifications (pure numpy, no viser calls).
 
+Which function draws which layer is said in ``viewer/layers.py``; colours, draw order and node
+names come from ``pih.display`` (shared with the Rerun recorder).
+
 Everything is re-centred on the focal agent's current position (``origin``) and cast to
 float32 (city coordinates are in the thousands). Colours are uint8. A layer becomes few nodes:
 all lanes are ONE line-segments node, all goals ONE point cloud, and so on. The app turns each
@@ -16,56 +19,19 @@ import numpy as np
 from pih.display import MapGeometry, StageGeometry, agent_boxes, agent_histories, focal_future, map_geometry
 from pih.scene import Scene
 
-# ------------------------------------------------------------------------------ colours (uint8 RGB)
-
-BACKGROUND = (250, 250, 250)
-DRIVABLE = (226, 228, 233)
-CROSSWALK = (196, 200, 216)
-LANE_BOUNDARY = (168, 172, 182)
-LANE_CENTRE = (120, 126, 140)
-LANE_CENTRE_INTERSECTION = (150, 138, 118)
-LANE_DROPPED = (226, 74, 74)
-AGENT = (92, 96, 110)
-FOCAL = (24, 96, 226)
-HISTORY = (150, 154, 166)
-FUTURE_GT = (210, 36, 150)
-ROAD_ANCHOR = (126, 82, 196)
-FREE_ANCHOR = (150, 176, 208)
-FULL = (22, 160, 72)  # full PiH final trajectories: green
-COMPARE = (255, 130, 14)  # road-following-only model: orange
-#: Categorical palette (tab10 without green/orange, which belong to the two models).
-CLUSTER_PALETTE = np.array([
-    (31, 119, 180), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194),
-    (127, 127, 127), (188, 189, 34), (23, 190, 207), (57, 59, 121), (132, 60, 57),
-    (99, 121, 57), (123, 65, 115),
-], dtype=np.uint8)
-#: Sequential map for probabilities on a light background (YlOrRd-like: pale -> dark red).
-_PROB_STOPS = np.array([(254, 217, 118), (253, 141, 60), (240, 59, 32), (189, 0, 38), (110, 0, 50)], dtype=np.float64)
-
-#: z of each layer: a few cm apart so that overlapping flat layers never z-fight.
-Z = {
-    "drivable": -0.06, "crosswalks": -0.04, "lanes": 0.0, "lanes_dropped": 0.02, "history": 0.05,
-    "agents": 0.08, "free_anchors": 0.10, "road_anchors": 0.12, "paths": 0.16, "decoded": 0.20,
-    "goals": 0.24, "compare": 0.30, "final": 0.32, "future_gt": 0.36, "labels": 0.5,
-}
+# Colours, the draw order (Z) and the layers' node names are pih.display's: the recorder uses the
+# same ones. Re-exported here for the drawing code and the tests.
+from pih.display import (  # noqa: E402, F401
+    AGENT, BACKGROUND, CLUSTER_PALETTE, COMPARE, CROSSWALK, DRIVABLE, FOCAL, FREE_ANCHOR, FULL, FUTURE_GT, HISTORY,
+    LANE_BOUNDARY, LANE_DROPPED, LAYER, ROAD_ANCHOR, Z, cluster_colors, goal_colors, goal_joint, lane_colors,
+    lane_label_rows, path_colors, pick, prob_colors,
+)
 
 
-def prob_colors(p: np.ndarray, vmax: float | None = None) -> np.ndarray:
-    """[N] probabilities -> [N, 3] uint8, scaled by ``vmax`` (default: the largest value)."""
-    p = np.asarray(p, dtype=np.float64).reshape(-1)
-    if len(p) == 0:
-        return np.zeros((0, 3), np.uint8)
-    top = float(vmax if vmax is not None else p.max())
-    t = np.clip(p / top, 0.0, 1.0) if top > 0 else np.zeros_like(p)
-    x = t * (len(_PROB_STOPS) - 1)
-    lo = np.clip(np.floor(x).astype(int), 0, len(_PROB_STOPS) - 2)
-    f = (x - lo)[:, None]
-    return np.round(_PROB_STOPS[lo] * (1 - f) + _PROB_STOPS[lo + 1] * f).astype(np.uint8)
-
-
-def cluster_colors(cluster: np.ndarray) -> np.ndarray:
-    c = np.asarray(cluster, dtype=np.int64).reshape(-1)
-    return CLUSTER_PALETTE[np.mod(np.maximum(c, 0), len(CLUSTER_PALETTE))]
+def node(layer: str, child: str = "") -> str:
+    """Viewer node name of ``layer`` (of pih.display.LAYERS), or of ``child`` under it."""
+    base = LAYER[layer].node
+    return f"{base}/{child}" if child else base
 
 
 # ------------------------------------------------------------------------------ node specs
@@ -262,11 +228,11 @@ class SceneDrawing:
         left = [thin(b, MAX_POLYLINE_POINTS) for b in left]
         right = [thin(b, MAX_POLYLINE_POINTS) for b in right]
         # Boundaries of every lane as segments, with their owner lane row, so a drop is a mask.
-        bsegs, bown = polyline_segments([b - o for b in left] + [b - o for b in right], Z["lanes"])
+        bsegs, bown = polyline_segments([b - o for b in left] + [b - o for b in right], Z["lane_boundaries"])
         n = len(self.lane_id)
         self.boundary_segments = bsegs
         self.boundary_owner = np.where(bown >= n, bown - n, bown)
-        self.centre_segments = array_segments(self.centerline, Z["lanes"] + 0.01)
+        self.centre_segments = array_segments(self.centerline, Z["lanes"])
         per = max(self.centerline.shape[1] - 1, 0) if n else 0
         self.centre_owner = np.repeat(np.arange(n), per)
         self.drivable = fill_polygons(bound_polygons([p - o for p in g.drivable_areas], "drivable-area", self.notes))
@@ -331,46 +297,36 @@ class SceneDrawing:
         keep_b = ~drop_rows[self.boundary_owner] if len(self.boundary_owner) else np.zeros(0, bool)
         keep_c = ~drop_rows[self.centre_owner] if len(self.centre_owner) else np.zeros(0, bool)
         pts = np.concatenate([self.boundary_segments[keep_b], self.centre_segments[keep_c]])
-        cc = np.where(self.is_intersection[self.centre_owner[keep_c]][:, None], LANE_CENTRE_INTERSECTION, LANE_CENTRE)
-        cols = np.concatenate([np.tile(np.asarray(LANE_BOUNDARY, np.uint8), (int(keep_b.sum()), 1)), cc.astype(np.uint8)])
-        out = [segments_node("/map/lanes", pts, cols, 1.6)]
+        cc = lane_colors(self.is_intersection[self.centre_owner[keep_c]])
+        cols = np.concatenate([np.tile(np.asarray(LANE_BOUNDARY, np.uint8), (int(keep_b.sum()), 1)), cc])
+        out = [segments_node(node("lanes"), pts, cols, 1.6)]
         if drop_rows.any():
             rows = np.flatnonzero(drop_rows)
             dash = array_segments(self.centerline[rows], Z["lanes_dropped"])
             per = self.centerline.shape[1] - 1
             dash = dash[np.tile(np.arange(per) % 2 == 0, len(rows))]
-            out.append(segments_node("/map/lanes_dropped", dash, LANE_DROPPED, 2.5))
+            out.append(segments_node(node("lanes") + "_dropped", dash, LANE_DROPPED, 2.5))
         return [n for n in out if n is not None]
 
     def lane_ids(self, dropped: set[int] | frozenset[int], centre: np.ndarray, radius_m: float = 45.0,
                  limit: int = 50, min_gap_m: float = 7.0) -> list[NodeSpec]:
         """Lane-id labels at lane midpoints within ``radius_m`` of ``centre``, nearest first,
         skipping any label closer than ``min_gap_m`` to one already placed (no clutter)."""
-        if len(self.lane_id) == 0:
-            return []
-        d = np.linalg.norm(self.lane_mid - centre, axis=-1)
-        placed: list[np.ndarray] = []
         out = []
-        for r in np.argsort(d):
-            if d[r] > radius_m or len(out) >= limit:
-                break
-            p = self.lane_mid[r]
-            if placed and np.min(np.linalg.norm(np.asarray(placed) - p, axis=-1)) < min_gap_m:
-                continue
-            placed.append(p)
+        for r in lane_label_rows(self.lane_mid, centre, radius_m, limit, min_gap_m):
             lid = int(self.lane_id[r])
-            out.append(label_node(f"/map/lane_ids/{lid}", f"{lid}{' ✕' if lid in dropped else ''}", p,
-                                  z=Z["labels"] - 0.1, scale=0.55, anchor="center-center"))
+            out.append(label_node(node("lane_ids", str(lid)), f"{lid}{' ✕' if lid in dropped else ''}",
+                                  self.lane_mid[r], z=Z["lane_ids"], scale=0.55, anchor="center-center"))
         return out
 
     def drivable_nodes(self) -> list[NodeSpec]:
         v, f = self.drivable
-        n = mesh_node("/map/drivable", v, f, Z["drivable"], DRIVABLE)
+        n = mesh_node(node("drivable"), v, f, Z["drivable"], DRIVABLE)
         return [n] if n else []
 
     def crosswalk_nodes(self) -> list[NodeSpec]:
         v, f = self.crosswalks
-        n = mesh_node("/map/crosswalks", v, f, Z["crosswalks"], CROSSWALK)
+        n = mesh_node(node("crosswalks"), v, f, Z["crosswalks"], CROSSWALK)
         return [n] if n else []
 
     # -------------------------------------------------------------- time: any frame, any target
@@ -441,12 +397,11 @@ class SceneDrawing:
         pts[..., :2] = segs
         pts[..., 2] = Z["agents"]
         focal = np.concatenate([np.repeat(is_focal, 4), is_focal])
-        cols = np.where(focal[:, None], FOCAL, AGENT).astype(np.uint8)
-        out = [segments_node("/agents/boxes", pts, cols, 2.2)]
+        out = [segments_node(node("agents"), pts, pick(focal, FOCAL, AGENT), 2.2)]
         fc = c[is_focal]
         if len(fc):
             faces = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * k for k in range(len(fc))])
-            out.append(mesh_node("/agents/focal", fc.reshape(-1, 2), faces, Z["agents"] - 0.01, FOCAL))
+            out.append(mesh_node("/agents/focal", fc.reshape(-1, 2), faces, Z["agents_fill"], FOCAL))
         return [n for n in out if n is not None]
 
     def history_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:
@@ -456,8 +411,7 @@ class SceneDrawing:
         if len(segs) == 0:
             return []
         focal = np.array([f for _, _, f in hist])[own]
-        cols = np.where(focal[:, None], FOCAL, HISTORY).astype(np.uint8)
-        n = segments_node("/agents/history", segs, cols, 2.0)
+        n = segments_node(node("history"), segs, pick(focal, FOCAL, HISTORY), 2.0)
         return [n] if n else []
 
     def future_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:
@@ -467,8 +421,8 @@ class SceneDrawing:
         segs, _ = polyline_segments([future], Z["future_gt"])
         if len(segs) == 0:
             return []
-        out = [segments_node("/agents/future_gt", segs[::2], FUTURE_GT, 3.0),
-               points_node("/agents/future_gt_end", future[-1:], Z["future_gt"], FUTURE_GT, 0.6)]
+        out = [segments_node(node("future_gt"), segs[::2], FUTURE_GT, 3.0),
+               points_node(node("future_gt") + "_end", future[-1:], Z["future_gt"], FUTURE_GT, 0.6)]
         return [n for n in out if n is not None]
 
 
@@ -481,13 +435,13 @@ def _xy(stage: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 def road_anchor_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     segs = array_segments(_xy(g.road_anchors, origin), Z["road_anchors"])
-    n = segments_node("/pih/anchors/road_following", segs, ROAD_ANCHOR, 2.0)
+    n = segments_node(node("road_anchors"), segs, ROAD_ANCHOR, 2.0)
     return [n] if n else []
 
 
 def free_anchor_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     segs = array_segments(_xy(g.free_anchors, origin), Z["free_anchors"])
-    n = segments_node("/pih/anchors/free_move", segs, FREE_ANCHOR, 1.0)
+    n = segments_node(node("free_anchors"), segs, FREE_ANCHOR, 1.0)
     return [n] if n else []
 
 
@@ -499,8 +453,8 @@ def path_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     order = np.argsort(g.path_prob)
     segs = array_segments(_xy(g.paths[order], origin), Z["paths"])
     per = g.paths.shape[1] - 1
-    cols = np.repeat(prob_colors(g.path_prob[order]), per, axis=0)
-    n = segments_node("/pih/lateral/paths", segs, cols, 3.0)
+    cols = np.repeat(path_colors(g)[order], per, axis=0)
+    n = segments_node(node("paths"), segs, cols, 3.0)
     return [n] if n else []
 
 
@@ -508,11 +462,9 @@ def goal_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     """Goal candidates of the shown paths, coloured by p(g|P)·p(P) (joint, relative to the max)."""
     if len(g.goal_points) == 0:
         return []
-    joint = g.goal_prob * g.path_prob[:, None]  # [Lb', G]
     xy = _xy(g.goal_points, origin).reshape(-1, 2)
-    p = joint.reshape(-1)
-    order = np.argsort(p)
-    n = points_node("/pih/longitudinal/goals", xy[order], Z["goals"], prob_colors(p[order]), 0.45)
+    order = np.argsort(goal_joint(g))  # the likely ones last: on top
+    n = points_node(node("goals"), xy[order], Z["goals"], goal_colors(g)[order], 0.45)
     return [n] if n else []
 
 
@@ -522,11 +474,11 @@ def decoded_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     segs = array_segments(_xy(g.decoded, origin), Z["decoded"])
     per = g.decoded.shape[1] - 1
     cols = np.repeat(cluster_colors(g.decoded_cluster), per, axis=0)
-    n = segments_node("/pih/decoder/trajectories", segs, cols, 1.3)
+    n = segments_node(node("decoded"), segs, cols, 1.3)
     return [n] if n else []
 
 
-def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = "/pih/prediction", color=FULL,
+def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = LAYER["final"].node, color=FULL,
                 tag: str = "", z: float = Z["final"], merge_m: float = 2.5) -> list[NodeSpec]:
     """The K final trajectories (thick), their end points, and their score labels."""
     if len(g.trajectories) == 0:

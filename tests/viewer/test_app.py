@@ -360,7 +360,7 @@ def test_first_scene_is_shown_on_connect(app, tab):
 
 def test_layer_toggles_remove_and_restore_nodes(tab):
     _, s = tab
-    assert {k for k, _, _ in LAYERS} == set(s.g_layers)
+    assert [lay.key for lay in LAYERS] == list(s.g_layers)
     s.g_layers["paths"].value = False
     assert "/pih/lateral/paths" not in s.nodes and s.client.scene.get_handle_by_name("/pih/lateral/paths") is None
     s.g_layers["lanes"].value = False

@@ -79,6 +79,39 @@ def centerline_from_boundaries(left: np.ndarray, right: np.ndarray, count: int =
     return 0.5 * (resample_polyline(left[:, :2], count) + resample_polyline(right[:, :2], count))
 
 
+def resample_polylines(points: np.ndarray, valid: np.ndarray, count: int) -> np.ndarray:
+    """:func:`resample_polyline` of N padded polylines at once: points [N, P, D] whose valid [N, P]
+    entries form a prefix of each row -> [N, count, D]. One searchsorted for the whole map (a per-lane
+    Python loop was most of the time spent reading a scene)."""
+    pts = np.asarray(points, dtype=np.float64)
+    n, p, d = pts.shape
+    if n == 0:
+        return np.zeros((0, count, d))
+    num = valid.sum(1)  # [N]
+    _check(bool((num >= 1).all()), "a polyline to resample has no valid point")
+    last = np.maximum(num - 1, 0)
+    seg = np.linalg.norm(np.diff(pts[..., :2], axis=1), axis=-1)  # [N, P-1]
+    seg = np.where(np.arange(p - 1)[None] < last[:, None], seg, 0.0)  # padding adds no length
+    s = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)  # [N, P]
+    total = s[:, -1]  # [N]
+    t = np.linspace(0.0, 1.0, count)[None] * total[:, None]  # [N, count]
+    # Row-offset both so that one sorted search serves every row.
+    offset = (np.arange(n) * (total.max() + 1.0))[:, None]
+    idx = np.searchsorted((s + offset).ravel(), (t + offset).ravel(), side="right").reshape(n, count)
+    idx = idx - 1 - (np.arange(n) * p)[:, None]
+    idx = np.clip(idx, 0, np.maximum(last - 1, 0)[:, None])  # [N, count] segment start
+    rows = np.arange(n)[:, None]
+    s0, s1 = s[rows, idx], s[rows, np.minimum(idx + 1, last[:, None])]
+    span = s1 - s0
+    frac = np.where(span > 0, (t - s0) / np.where(span > 0, span, 1.0), 0.0)[..., None]  # [N, count, 1]
+    a, b = pts[rows, idx], pts[rows, np.minimum(idx + 1, last[:, None])]
+    out = a + frac * (b - a)
+    degenerate = (total <= 1e-9) | (num == 1)
+    if degenerate.any():
+        out[degenerate] = pts[degenerate, :1]
+    return out
+
+
 def pad_polylines(lines: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Stack variable-length [P_i, dim] polylines into ([N, P, dim], valid [N, P])."""
     n = len(lines)
@@ -268,10 +301,8 @@ class LaneGraph:
             _check(bool(np.isfinite(lb).all() and np.isfinite(rb).all()), f"lane {lane_id[i]} boundary is not finite")
         lb, lbv = pad_polylines(left, 3)
         rb, rbv = pad_polylines(right, 3)
-        centre = (
-            np.stack([centerline_from_boundaries(a, b) for a, b in zip(left, right)])
-            if n else np.zeros((0, CENTERLINE_POINTS, 2))
-        )
+        centre = 0.5 * (resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
+                        + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS))  # [N, CENTERLINE_POINTS, 2]
 
         def pad_ids(rows: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
             s = max([len(r) for r in rows] + [1])

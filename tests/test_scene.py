@@ -152,3 +152,27 @@ def test_unknown_drop_mode_is_an_error():
 
     with pytest.raises(SceneError, match="unknown drop mode"):
         map_drop_lane_ids(straight_scene(), 0.1, 0, mode="nearby")
+
+
+def test_resample_polylines_matches_one_at_a_time_including_degenerate_lines():
+    from pih.scene import pad_polylines, resample_polyline, resample_polylines
+
+    rng = np.random.default_rng(0)
+    lines = []
+    for i in range(200):
+        k = int(rng.integers(2, 30))
+        x = np.cumsum(rng.normal(size=(k, 3)) * rng.uniform(0.0, 5.0), 0)
+        if i % 5 == 0:
+            x[k // 2] = x[k // 2 - 1]  # a zero-length segment
+        if i % 9 == 0:
+            x[:] = x[0]  # all points equal
+        lines.append(x)
+    lines.append(np.ones((1, 3)))  # a single point
+    pts, valid = pad_polylines(lines, 3)
+    batch = resample_polylines(pts[..., :2], valid, 10)
+    one = np.stack([resample_polyline(x[:, :2], 10) for x in lines])
+    assert batch.shape == (len(lines), 10, 2)
+    np.testing.assert_allclose(batch, one, atol=1e-9)
+    np.testing.assert_allclose(batch[:, 0], pts[:, 0, :2])  # starts at the first point ...
+    ends = pts[np.arange(len(lines)), valid.sum(1) - 1, :2]
+    np.testing.assert_allclose(batch[:, -1], ends, atol=1e-9)  # ... and ends at the last valid one

@@ -778,7 +778,7 @@ def test_session_queue_is_bounded(tmp_path, monkeypatch):
     """A recorder that falls behind drops (and counts) predictions instead of queueing without end."""
     import types
 
-    import viewer.app as va
+    import viewer.session.recording as va
 
     release = threading.Event()
     logged = []

@@ -16,16 +16,15 @@ from typing import Sequence
 
 import numpy as np
 
-from pih.display import MapGeometry, StageGeometry, agent_boxes, agent_histories, focal_future, map_geometry
-from pih.scene import Scene
-
 # Colours, the draw order (Z) and the layers' node names are pih.display's: the recorder uses the
 # same ones. Re-exported here for the drawing code and the tests.
-from pih.display import (  # noqa: E402, F401
+from pih.display import (  # noqa: F401
     AGENT, BACKGROUND, CLUSTER_PALETTE, COMPARE, CROSSWALK, DRIVABLE, FOCAL, FREE_ANCHOR, FULL, FUTURE_GT, HISTORY,
     LANE_BOUNDARY, LANE_DROPPED, LAYER, ROAD_ANCHOR, Z, cluster_colors, goal_colors, goal_joint, lane_colors,
     lane_label_rows, path_colors, pick, prob_colors,
 )
+from pih.display import MapGeometry, StageGeometry, agent_boxes, agent_histories, focal_future, map_geometry
+from pih.scene import Scene
 
 
 def node(layer: str, child: str = "") -> str:

@@ -360,7 +360,9 @@ def test_first_scene_is_shown_on_connect(app, tab):
 
 def test_layer_toggles_remove_and_restore_nodes(tab):
     _, s = tab
+    # One checkbox per layer of the registry (pih.display.LAYERS), in its order, with its label and default.
     assert [lay.key for lay in LAYERS] == list(s.g_layers)
+    assert all(s.g_layers[lay.key].label == lay.label and s.g_layers[lay.key].value == lay.default for lay in LAYERS)
     s.g_layers["paths"].value = False
     assert "/pih/lateral/paths" not in s.nodes and s.client.scene.get_handle_by_name("/pih/lateral/paths") is None
     s.g_layers["lanes"].value = False

@@ -1,4 +1,4 @@
-"""Tests of the synthetic traffic world (pih/data/synth.py): maps, kinematics, labels, files."""
+"""Tests of the synthetic traffic world (pih/data/synth/): maps, kinematics, labels, files."""
 
 from __future__ import annotations
 
@@ -12,6 +12,10 @@ import numpy as np
 import pytest
 
 from pih.data import synth
+from pih.data.synth.geometry import _resample, _wrap
+from pih.data.synth.maps import _generate_map
+from pih.data.synth.routing import _MapInfo
+from pih.data.synth.stats import _cv_endpoint_error, _real_scenes
 from pih.data.av2 import read_map, read_scenario, scenario_files, write_scenario
 from pih.errors import DataRepairWarning, PiHError
 from pih.scene import CATEGORY_FOCAL, LaneGraph, Scene
@@ -119,7 +123,7 @@ def mixed_scenes() -> list[Scene]:
     for k, b in enumerate(synth.BEHAVIOURS):
         rng = np.random.default_rng([77, k])
         kind = synth.BEHAVIOUR_MAPS[b][k % len(synth.BEHAVIOUR_MAPS[b])]
-        map_data = synth._generate_map(rng, kind, min_lanes=2 if b == "lane_change" else 1)
+        map_data = _generate_map(rng, kind, min_lanes=2 if b == "lane_change" else 1)
         scenes.append(synth.simulate_scene(rng, map_data, f"kin_{k}", b, observation_noise=False))
     return scenes
 
@@ -166,9 +170,9 @@ def test_generated_lane_graph_is_consistent(kind: str) -> None:
             for j in succ:
                 assert np.linalg.norm(cl[i, -1] - cl[j, 0]) < 0.5, (kind, seed, i, j)
         # Boundaries one lane width apart; lanes 10-60 m long (connectors and ramps may be shorter).
-        lb = np.stack([synth._resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in
+        lb = np.stack([_resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in
                        zip(lanes.left_boundary_m, lanes.left_boundary_valid)])
-        rb = np.stack([synth._resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in
+        rb = np.stack([_resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in
                        zip(lanes.right_boundary_m, lanes.right_boundary_valid)])
         width = np.linalg.norm(lb - rb, axis=-1)
         plain = ~lanes.is_intersection
@@ -195,7 +199,7 @@ def test_map_kinds_have_their_features() -> None:
     for seed in range(3):
         for kind in ("four_way", "t_junction"):
             lanes = synth.generate_map(np.random.default_rng([seed, 2]), kind).lanes
-            info = synth._MapInfo(lanes)
+            info = _MapInfo(lanes)
             turns = np.degrees(info.turn[lanes.is_intersection])
             assert (turns > 45).any() and (turns < -45).any() and (np.abs(turns) < 20).any(), kind
         lanes = synth.generate_map(np.random.default_rng([seed, 2]), "merge").lanes
@@ -238,7 +242,7 @@ def test_noise_free_kinematics_are_plausible(mixed_scenes: list[Scene]) -> None:
             # Heading is the direction of motion.
             moving = v & (speed > 0.5)
             vel_dir = np.arctan2(ag.velocity_mps[i, :, 1], ag.velocity_mps[i, :, 0])
-            assert np.all(np.abs(synth._wrap(vel_dir - ag.heading_rad[i])[moving]) < 1e-6)
+            assert np.all(np.abs(_wrap(vel_dir - ag.heading_rad[i])[moving]) < 1e-6)
 
 
 def test_written_tracks_carry_observation_noise_consistent_with_motion() -> None:
@@ -369,10 +373,10 @@ def test_dataset_stats_reports_mix_and_cv_error_against_real(tmp_path: Path) -> 
 @pytest.mark.skipif(not AV2.is_dir(), reason="shared AV2 samples are not present")
 def test_synthetic_world_is_not_easier_than_real_for_constant_velocity() -> None:
     scenes = [synth.generate_scene(71, i) for i in range(80)]
-    syn = [synth._cv_endpoint_error(s, 30) for s in scenes]
+    syn = [_cv_endpoint_error(s, 30) for s in scenes]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataRepairWarning)
-        real = [synth._cv_endpoint_error(s, 30) for s in synth._real_scenes([AV2 / "forecasting", AV2 / "sensor"])]
+        real = [_cv_endpoint_error(s, 30) for s in _real_scenes([AV2 / "forecasting", AV2 / "sensor"])]
     assert np.median(syn) >= np.median([e for e in real if e is not None])
 
 

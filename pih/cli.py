@@ -267,7 +267,7 @@ def eval_cmd(
         if per_scene.suffix != ".parquet":
             _fail(f"--per-scene {per_scene}: the file name must end in .parquet")
         rows, hit = per_scene_results(data, model, drop_rate=drop_rate, seed=seed, limit=limit,
-                                      cache=False if no_cache else cache_dir, progress=sys.stderr.isatty())
+                                      cache=False if no_cache else cache_dir, progress=sys.stderr.isatty(), workers=2)
         try:
             write_rows(rows, per_scene)
         except OSError as e:

@@ -114,17 +114,21 @@ def resolve_model(checkpoint: Path | None, variant: str | None, baseline: str | 
 
 
 def evaluate(data: Path, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0, limit: int | None = None,
-             sel: SelectorSettings = SelectorSettings(), progress: bool = True) -> dict:
-    """The `pih eval` JSON: metrics plus num_scenes, drop_rate, model, data, skipped."""
+             sel: SelectorSettings = SelectorSettings(), progress: bool = True, workers: int = 2) -> dict:
+    """The `pih eval` JSON: metrics plus num_scenes, drop_rate, model, data, skipped (every scene
+    that could not be read or scored, with its reason). Reading and features run in ``workers``
+    processes while the network scores full batches (pih.results.per_scene_results)."""
+    from pih.results import per_scene_results, summary_from_rows
+
     if not 0.0 <= drop_rate <= 1.0:
         raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
-    ss = load_scenes(data, limit, progress=progress)
-    if not ss.scenes:
-        raise DataFormatError(data, f"no readable scenes ({len(ss.skipped)} skipped)")
-    cfg = model.feature_config if isinstance(model, Predictor) else FeatureConfig()
-    feats = featurise(ss.scenes, cfg, drop_rate, seed, progress=progress)
-    result = score(model, feats, sel)
-    result.update({"drop_rate": drop_rate, "model": model_name(model), "data": str(data), "skipped": ss.skipped})
+    rows, _ = per_scene_results(data, model, drop_rate, seed, limit, sel, cache=False, progress=progress,
+                                workers=workers)
+    bad = [f"{r['path']}: {r['error']}" for r in rows if r["error"]]
+    if len(bad) == len(rows):
+        raise DataFormatError(data, f"no scene could be scored ({len(bad)} skipped; first: {bad[0]})")
+    result = summary_from_rows(rows)
+    result.update({"drop_rate": drop_rate, "model": model_name(model), "data": str(data), "skipped": bad})
     return result
 
 

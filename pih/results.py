@@ -124,6 +124,52 @@ def _fill(row: dict, acc: MetricAccumulator, k: int, top: float) -> None:
     row["top_score"] = float(top)
 
 
+def _prepare(path: str, scene: "Scene | str", cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, object]:
+    """(row, features or None) of one scene: its identity, the map-drop protocol at ``drop_rate``
+    and the model's features; a scene that cannot be featurised or has no future is an error row."""
+    from pih.features import scene_features
+    from pih.scene import drop_map
+
+    if isinstance(scene, str):
+        return empty_row(path, scene, name, drop_rate), None
+    try:
+        seen = drop_map(scene, drop_rate, seed, future_len=cfg.future_steps) if drop_rate > 0 else scene
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            f = scene_features(seen, cfg)
+    except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
+        return empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id), None
+    row = {**empty_row(path, "", name, drop_rate), **_scene_info(scene, path),
+           "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes)}
+    if not f.has_future:
+        row["error"] = f"no {cfg.future_steps}-step future to score"
+        return row, None
+    return row, f
+
+
+def _read_and_prepare(path: str, cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, object]:
+    """Worker side of :func:`per_scene_results`: read, drop, featurise (no network)."""
+    return _prepare(path, _read(path), cfg, name, drop_rate, seed)
+
+
+def _score_todo(rows: list[dict], todo: list[tuple[int, object]], model, sel, lock) -> None:
+    """Score (row index, features) pairs as one batch; a failing batch is scored scene by scene."""
+    try:
+        _score_chunk(rows, todo, model, sel, lock)
+    except Exception:  # noqa: BLE001 - a bad batch: score its scenes one by one
+        for item in todo:
+            try:
+                _score_chunk(rows, [item], model, sel, lock)
+            except Exception as e:  # noqa: BLE001
+                rows[item[0]]["error"] = f"scoring failed: {_one_line(e)}"
+
+
+def _feature_config(model: Predictor | str):
+    from pih.features import FeatureConfig
+
+    return model.feature_config if isinstance(model, Predictor) else FeatureConfig()
+
+
 def score_scenes(items: Sequence[tuple[str, "Scene | str"]], model: Predictor | str, drop_rate: float = 0.0,
                  seed: int = 0, sel: SelectorSettings = SelectorSettings(), batch_size: int = 32,
                  lock: threading.Lock | None = None) -> list[dict]:
@@ -132,42 +178,17 @@ def score_scenes(items: Sequence[tuple[str, "Scene | str"]], model: Predictor | 
     ``lock`` (if given) is held around each network call (the viewer shares its model). A scene
     without a future, or one that fails, is a row with its error."""
     from pih.evaluate import model_name
-    from pih.features import FeatureConfig, scene_features
-    from pih.scene import drop_map
 
-    name = model_name(model)
-    cfg = model.feature_config if isinstance(model, Predictor) else FeatureConfig()
+    name, cfg = model_name(model), _feature_config(model)
     rows: list[dict] = []
     todo: list[tuple[int, object]] = []  # (row index, features)
     for path, scene in items:
-        if isinstance(scene, str):
-            rows.append(empty_row(path, scene, name, drop_rate))
-            continue
-        try:
-            seen = drop_map(scene, drop_rate, seed, future_len=cfg.future_steps) if drop_rate > 0 else scene
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                f = scene_features(seen, cfg)
-        except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
-            rows.append(empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id))
-            continue
-        row = {**empty_row(path, "", name, drop_rate), **_scene_info(scene, path),
-               "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes)}
+        row, f = _prepare(path, scene, cfg, name, drop_rate, seed)
         rows.append(row)
-        if not f.has_future:
-            row["error"] = f"no {cfg.future_steps}-step future to score"
-            continue
-        todo.append((len(rows) - 1, f))
+        if f is not None:
+            todo.append((len(rows) - 1, f))
     for start in range(0, len(todo), batch_size):
-        chunk = todo[start : start + batch_size]
-        try:
-            _score_chunk(rows, chunk, model, sel, lock)
-        except Exception:  # noqa: BLE001 - a bad batch: score its scenes one by one
-            for item in chunk:
-                try:
-                    _score_chunk(rows, [item], model, sel, lock)
-                except Exception as e:  # noqa: BLE001
-                    rows[item[0]]["error"] = f"scoring failed: {_one_line(e)}"
+        _score_todo(rows, todo[start : start + batch_size], model, sel, lock)
     return rows
 
 
@@ -346,9 +367,12 @@ def _read(path: str) -> Scene | str:
 def per_scene_results(data: Path | str, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0,
                       limit: int | None = None, sel: SelectorSettings = SelectorSettings(),
                       cache: Path | str | None | bool = None, progress: bool = False,
-                      on_progress: Callable[[int, int], None] | None = None) -> tuple[list[dict], bool]:
+                      on_progress: Callable[[int, int], None] | None = None,
+                      workers: int = 0) -> tuple[list[dict], bool]:
     """(rows, from cache) of every scene source under ``data`` (sorted, the first ``limit``).
-    ``cache``: a folder, None for the default folder, False for no cache."""
+    ``cache``: a folder, None for the default folder, False for no cache. ``workers`` > 1 reads and
+    featurises in that many forked processes while this one runs the network (command-line use
+    only: never fork a process that runs threads, such as the viewer)."""
     from pih.data import find_scenes
 
     if not 0.0 <= drop_rate <= 1.0:
@@ -362,18 +386,57 @@ def per_scene_results(data: Path | str, model: Predictor | str, drop_rate: float
         rows = store.get(key)
         if rows is not None and [r["path"] for r in rows] == paths:
             return rows, True
-    rows = []
-    chunk = 64
     from tqdm import tqdm
 
     bar = tqdm(total=len(paths), desc="per-scene", unit="scene", disable=not progress)
-    for start in range(0, len(paths), chunk):
-        part = paths[start : start + chunk]
-        rows += score_scenes([(p, _read(p)) for p in part], model, drop_rate, seed, sel)
-        bar.update(len(part))
-        if on_progress is not None:
-            on_progress(len(rows), len(paths))
+    rows = _score_paths(paths, model, drop_rate, seed, sel, workers, bar, on_progress)
     bar.close()
     if store is not None:
         store.put(key, rows)
     return rows, False
+
+
+def _score_paths(paths: list[str], model: Predictor | str, drop_rate: float, seed: int, sel: SelectorSettings,
+                 workers: int, bar, on_progress: Callable[[int, int], None] | None, batch_size: int = 64) -> list[dict]:
+    """Rows of ``paths`` in order: reading and features stream from ``workers`` processes (or run
+    here), the network scores each full batch as it arrives."""
+    import functools
+    import multiprocessing as mp
+
+    import torch
+
+    from pih.evaluate import model_name
+
+    name, cfg = model_name(model), _feature_config(model)
+    rows: list[dict] = []
+    todo: list[tuple[int, object]] = []
+
+    def take(prepared) -> None:
+        for row, f in prepared:
+            rows.append(row)
+            if f is not None:
+                todo.append((len(rows) - 1, f))
+            if len(todo) >= batch_size:
+                _score_todo(rows, todo, model, sel, None)
+                todo.clear()
+            bar.update(1)
+            if on_progress is not None and len(rows) % batch_size == 0:
+                on_progress(len(rows), len(paths))
+
+    job = functools.partial(_read_and_prepare, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
+    if workers > 1 and len(paths) > 2 * batch_size and hasattr(os, "fork"):
+        threads = torch.get_num_threads()
+        # The workers keep every core busy: a multi-threaded network here would spin against them.
+        torch.set_num_threads(1)
+        try:
+            with mp.get_context("fork").Pool(workers) as pool:
+                take(pool.imap(job, paths, chunksize=8))
+        finally:
+            torch.set_num_threads(threads)
+    else:
+        take(job(p) for p in paths)
+    if todo:
+        _score_todo(rows, todo, model, sel, None)
+    if on_progress is not None:
+        on_progress(len(rows), len(paths))
+    return rows

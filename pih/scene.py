@@ -115,14 +115,13 @@ def resample_polylines(points: np.ndarray, valid: np.ndarray, count: int) -> np.
 def pad_polylines(lines: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Stack variable-length [P_i, dim] polylines into ([N, P, dim], valid [N, P])."""
     n = len(lines)
-    p = max((len(x) for x in lines), default=0)
-    p = max(p, 1)
+    parts = [np.asarray(x, dtype=np.float64).reshape(-1, dim) for x in lines]
+    counts = np.fromiter((len(x) for x in parts), dtype=np.int64, count=n)
+    p = max(int(counts.max()) if n else 0, 1)
+    valid = np.arange(p)[None] < counts[:, None]  # [N, P]
     out = np.zeros((n, p, dim), dtype=np.float64)
-    valid = np.zeros((n, p), dtype=bool)
-    for i, x in enumerate(lines):
-        x = np.asarray(x, dtype=np.float64).reshape(-1, dim)
-        out[i, : len(x)] = x
-        valid[i, : len(x)] = True
+    if n and counts.sum():
+        out[valid] = np.concatenate(parts)  # row-major order of valid matches the concatenation
     return out, valid
 
 

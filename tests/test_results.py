@@ -101,20 +101,20 @@ def test_second_run_reads_the_cache_and_changes_invalidate_it(few_scenes, tmp_pa
         raise AssertionError("scored again although the cache holds the result")
 
     with monkeypatch.context() as mp:
-        mp.setattr(results, "score_scenes", boom)
+        mp.setattr(results, "_score_paths", boom)
         again, hit = per_scene_results(few_scenes, Predictor.from_checkpoint(ck), cache=cache)
     assert hit and [r["minFDE_K6"] for r in again] == [r["minFDE_K6"] for r in first]
     # Other settings are another entry.
     with monkeypatch.context() as mp:
-        mp.setattr(results, "score_scenes", boom)
+        mp.setattr(results, "_score_paths", boom)
         with pytest.raises(AssertionError):
             per_scene_results(few_scenes, m, seed=3, drop_rate=0.05, cache=cache)
     # A copy of the same file is the same model; a checkpoint with other bytes misses.
     shutil.copy(ck, tmp_path / "c.pt")
     assert results.model_fingerprint(Predictor.from_checkpoint(tmp_path / "c.pt")) == results.model_fingerprint(m)
     calls = []
-    real = results.score_scenes
-    monkeypatch.setattr(results, "score_scenes", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = results._score_paths
+    monkeypatch.setattr(results, "_score_paths", lambda *a, **k: calls.append(1) or real(*a, **k))
     other = _other_checkpoint(ck, tmp_path / "d.pt")
     _, hit = per_scene_results(few_scenes, Predictor.from_checkpoint(other), cache=cache)
     assert not hit and calls

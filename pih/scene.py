@@ -286,20 +286,44 @@ class LaneGraph:
         right_mark_type: list[str] | None = None,
     ) -> "LaneGraph":
         """Build a graph from per-lane lists; boundaries are [P, 2] or [P, 3] (z = 0 if absent)."""
-        n = len(lane_id)
 
         def as3(b: np.ndarray) -> np.ndarray:
             b = np.asarray(b, dtype=np.float64)
             _check(b.ndim == 2 and b.shape[1] in (2, 3), f"a lane boundary has shape {b.shape}")
             return b if b.shape[1] == 3 else np.concatenate([b, np.zeros((len(b), 1))], axis=1)
 
-        left = [as3(b) for b in left_boundaries]
-        right = [as3(b) for b in right_boundaries]
-        for i, (lb, rb) in enumerate(zip(left, right)):
-            _check(len(lb) >= 2 and len(rb) >= 2, f"lane {lane_id[i]} has a boundary of < 2 points")
-            _check(bool(np.isfinite(lb).all() and np.isfinite(rb).all()), f"lane {lane_id[i]} boundary is not finite")
-        lb, lbv = pad_polylines(left, 3)
-        rb, rbv = pad_polylines(right, 3)
+        lb, lbv = pad_polylines([as3(b) for b in left_boundaries], 3)
+        rb, rbv = pad_polylines([as3(b) for b in right_boundaries], 3)
+        return LaneGraph.from_padded(lane_id, lb, lbv, rb, rbv, is_intersection, lane_type, successors, predecessors,
+                                     left_neighbor_id, right_neighbor_id, left_mark_type, right_mark_type)
+
+    @staticmethod
+    def from_padded(
+        lane_id: list[int] | np.ndarray,
+        left_boundary_m: np.ndarray,
+        left_boundary_valid: np.ndarray,
+        right_boundary_m: np.ndarray,
+        right_boundary_valid: np.ndarray,
+        is_intersection: list[bool],
+        lane_type: list[str],
+        successors: list[list[int]],
+        predecessors: list[list[int]],
+        left_neighbor_id: list[int | None],
+        right_neighbor_id: list[int | None],
+        left_mark_type: list[str] | None = None,
+        right_mark_type: list[str] | None = None,
+    ) -> "LaneGraph":
+        """:meth:`build` from boundaries already padded: [N, P, 3] with prefix masks [N, P] (a reader
+        that holds every point in one array skips a per-lane Python pass)."""
+        n = len(lane_id)
+        lb, lbv, rb, rbv = left_boundary_m, left_boundary_valid, right_boundary_m, right_boundary_valid
+        short = (lbv.sum(1) < 2) | (rbv.sum(1) < 2)  # [N]
+        finite = (np.where(lbv[..., None], np.isfinite(lb), True).all((1, 2))
+                  & np.where(rbv[..., None], np.isfinite(rb), True).all((1, 2)))  # [N]
+        for k in np.flatnonzero(short | ~finite)[:1]:
+            _check(not short[k], f"lane {lane_id[k]} has a boundary of < 2 points")
+            _check(False, f"lane {lane_id[k]} boundary is not finite")
+        lb, rb = np.where(lbv[..., None], lb, 0.0), np.where(rbv[..., None], rb, 0.0)
         centre = 0.5 * (resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
                         + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS))  # [N, CENTERLINE_POINTS, 2]
 

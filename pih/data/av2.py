@@ -139,7 +139,7 @@ def read_map(path: Path | str) -> MapData:
         return int(x)
 
     cols: dict[str, list] = {k: [] for k in (
-        "left", "right", "inter", "type", "succ", "pred", "ln", "rn", "lm", "rm")}
+        "inter", "type", "succ", "pred", "ln", "rn", "lm", "rm")}
     # Every boundary point of the map in one array (one numpy call, not one per boundary).
     flat: list[tuple] = []
     counts: list[int] = []
@@ -177,14 +177,24 @@ def read_map(path: Path | str) -> MapData:
         what = f"lane {ids[k // 2]} {('left', 'right')[k % 2]}_lane_boundary"
         raise DataFormatError(path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else
                               f"{what} has non-finite coordinates")
-    bounds = np.split(pts, start[1:-1])
-    cols["left"], cols["right"] = bounds[0::2], bounds[1::2]
+    # Scatter into padded [N, P, 3] boundaries: boundary b of lane b // 2, left when b is even.
+    owner = np.repeat(np.arange(len(counts)), n_pts)  # [sum P] boundary of each point
+    slot = np.arange(len(pts)) - start[owner]  # [sum P] index within its boundary
+    width = max(int(n_pts.max()), 1)
+    padded = {}
+    for side, parity in (("left", 0), ("right", 1)):
+        mine = owner % 2 == parity
+        b = np.zeros((len(ids), width, 3))
+        v = np.zeros((len(ids), width), dtype=bool)
+        b[owner[mine] // 2, slot[mine]] = pts[mine]
+        v[owner[mine] // 2, slot[mine]] = True
+        padded[side] = (b, v)
     if dangling:
         warnings.warn(f"{path}: dropped {dangling} lane references to lanes absent from the map",
                       DataRepairWarning, stacklevel=2)
     try:
-        lanes = LaneGraph.build(ids, cols["left"], cols["right"], cols["inter"], cols["type"],
-                                cols["succ"], cols["pred"], cols["ln"], cols["rn"], cols["lm"], cols["rm"])
+        lanes = LaneGraph.from_padded(ids, *padded["left"], *padded["right"], cols["inter"], cols["type"],
+                                      cols["succ"], cols["pred"], cols["ln"], cols["rn"], cols["lm"], cols["rm"])
     except SceneError as e:
         raise DataFormatError(path, str(e)) from None
 

@@ -33,10 +33,19 @@ class PolylineEncoder(nn.Module):
         self.out = MLP(hidden, hidden, hidden)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        h = torch.relu(self.conv(neighbourhood(x)))  # [..., S, H]
-        bias = torch.zeros(valid.shape + (1,), dtype=h.dtype, device=h.device).masked_fill(~valid.unsqueeze(-1), -1e9)
-        pooled = (h + bias).amax(dim=-2) * valid.any(-1, keepdim=True).to(h.dtype)  # [..., H]
-        return self.out(pooled)
+        # Only sequences with a valid point are encoded (about half the road segments and two
+        # thirds of the neighbour slots are padding); an empty one encodes a zero pool, as before.
+        lead = valid.shape[:-1]
+        xs, vs = x.reshape(-1, *x.shape[-2:]), valid.reshape(-1, valid.shape[-1])  # [N, S, I], [N, S]
+        rows = vs.any(-1)  # [N]
+        empty = self.out(x.new_zeros(1, self.conv.out_features))  # [1, H]
+        out = empty.expand(len(vs), -1)
+        if bool(rows.any()):
+            keep = torch.nonzero(rows).squeeze(-1)
+            h = torch.relu(self.conv(neighbourhood(xs[keep])))  # [N', S, H]
+            pooled = h.masked_fill(~vs[keep].unsqueeze(-1), -1e9).amax(dim=-2)  # [N', H]
+            out = out.index_put((keep,), self.out(pooled))
+        return out.reshape(*lead, -1)
 
 
 class PointSetEncoder(nn.Module):

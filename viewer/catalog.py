@@ -7,6 +7,7 @@ a path coming from the UI can only name a folder under the root.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import warnings
 from collections import OrderedDict
@@ -17,8 +18,10 @@ from pih.data import find_scenes, read_scene
 from pih.errors import DataFormatError, PiHError
 from pih.scene import Scene
 
-#: Folders read eagerly at start-up (so that broken ones are listed as broken at once).
-EAGER_LIMIT = 300
+#: A folder of at most this many scenes is read at start-up, so that broken ones are listed as
+#: broken at once; a larger one is read on demand (the scenes table finds its broken scenes in the
+#: background) so that the first scene shows within seconds even for 25,000 scenes.
+EAGER_LIMIT = 64
 CACHE_SIZE = 256
 LINKED_OUT = "refused: a symlink to somewhere outside the scenes folder"
 
@@ -47,6 +50,19 @@ class SceneEntry:
         return f"{self.title} — {self.name}" if self.title else self.name
 
 
+def _resolved_under(root: Path, path: Path) -> Path:
+    """``path.resolve()`` for a path found under the resolved ``root``, with one lstat per
+    component below the root instead of a full realpath (25,000 scenes list in a fraction of
+    the time); any symlink among those components falls back to the full resolve."""
+    base, full = str(root), str(path)
+    p = base
+    for part in full[len(base):].strip(os.sep).split(os.sep):
+        p = os.path.join(p, part)
+        if os.path.islink(p):
+            return path.resolve()
+    return path
+
+
 class SceneCatalog:
     """Scenario folders under ``root`` with their index.json metadata; ``scene(i)`` is cached."""
 
@@ -57,18 +73,23 @@ class SceneCatalog:
         if not self.root.is_dir():
             raise DataFormatError(root, "not a directory")
         found = find_scenes(self.root)
-        dirs = [d.resolve() for d in found if d.resolve().is_relative_to(self.root)]
+        real = {d: _resolved_under(self.root, d) for d in found}
+        root_s = str(self.root)
+        inside = {d: str(r) == root_s or str(r).startswith(root_s + os.sep) for d, r in real.items()}
+        dirs = [r for d, r in real.items() if inside[d]]
         # A scene that is a symlink to somewhere outside the root is listed, refused, never read.
-        linked_out = sorted({d for d in found if not d.resolve().is_relative_to(self.root)})
+        linked_out = sorted({d for d in real if not inside[d]})
         broken = self._broken_looking_dirs(set(dirs))
-        dirs = sorted(set(dirs) | set(broken))
+        if broken or len(set(dirs)) != len(dirs) or any(r != d for d, r in real.items()):
+            dirs = sorted(set(dirs) | set(broken))  # else: already sorted, as find_scenes returns them
         if not dirs and not linked_out:
             raise DataFormatError(root, "no scenario folders found")
         self.index_note = ""
         meta = self._read_index()
         self.entries: list[SceneEntry] = []
+        prefix = len(str(self.root)) + 1
         for d in dirs:
-            name = d.relative_to(self.root).as_posix() if d != self.root else d.name
+            name = str(d)[prefix:].replace(os.sep, "/") if d != self.root else d.name
             m = meta.get(d.name, {})
             self.entries.append(SceneEntry(d, name, str(m.get("title", "") or ""), str(m.get("description", "") or ""),
                                            str(m.get("behaviour", "") or "")))
@@ -76,8 +97,8 @@ class SceneCatalog:
             self.entries.append(SceneEntry(d, d.relative_to(self.root).as_posix(), error=LINKED_OUT))
         self._cache: OrderedDict[int, Scene] = OrderedDict()
         self._lock = threading.Lock()
-        if eager:
-            for i in range(min(len(self.entries), EAGER_LIMIT)):
+        if eager and len(self.entries) <= EAGER_LIMIT:
+            for i in range(len(self.entries)):
                 try:
                     self.scene(i)
                 except PiHError:
@@ -89,8 +110,12 @@ class SceneCatalog:
         out = []
         if self.root in known:
             return out
-        for child in sorted(self.root.iterdir()):
-            if not child.is_dir() or child.name.startswith("."):
+        known_s = {str(k) for k in known}
+        with os.scandir(self.root) as it:
+            children = sorted((e.name, e.path) for e in it if e.path not in known_s and not e.name.startswith("."))
+        for _, child_s in children:
+            child = Path(child_s)
+            if not child.is_dir():
                 continue
             c = child.resolve()
             if c in known or any(k.is_relative_to(c) for k in known):

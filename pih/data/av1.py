@@ -146,6 +146,11 @@ def find(root: Path | str) -> list[Path]:
     return sorted(p for p in root.rglob("*.csv") if is_sequence_csv(p))
 
 
+def select(files: list[str]) -> list[str]:
+    """The Argoverse 1 sequence CSVs among ``files`` (one walk of a tree, see pih.data.formats)."""
+    return [p for p in files if p.endswith(".csv") and is_sequence_csv(p)]
+
+
 # ------------------------------------------------------------------------------- city maps
 
 

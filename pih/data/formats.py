@@ -1,13 +1,15 @@
 """The registry of scene formats: one reader interface over every dataset PiH reads.
 
 A format is one module (or object) with ``name``, ``detect(path) -> bool`` (a file or folder),
-``find(root) -> list[Path]`` (its scene sources at or below ``root``) and
-``read(path) -> Scene``. Adding a dataset: write the module, add one line to :data:`FORMATS`,
+``find(root) -> list[Path]`` (its scene sources at or below ``root``), ``select(files) ->
+list[str]`` (its scene sources among the path strings of one walk of a tree, so that a folder of
+25,000 scenes is listed in one pass for every format) and ``read(path) -> Scene``. Adding a dataset: write the module, add one line to :data:`FORMATS`,
 add its tests (README, "Adding a dataset format").
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -25,11 +27,27 @@ class SceneFormat:
     detect: Callable[[Path], bool]
     find: Callable[[Path], list[Path]]
     read: Callable[[Path], Scene]
+    select: Callable[[list[str]], list[str]]
 
     @staticmethod
     def of(module) -> "SceneFormat":
-        """The entry of a format module (module-level ``name``, ``detect``, ``find``, ``read``)."""
-        return SceneFormat(module.name, module.detect, module.find, module.read)
+        """The entry of a format module (module-level ``name``, ``detect``, ``find``, ``read``, ``select``)."""
+        return SceneFormat(module.name, module.detect, module.find, module.read, module.select)
+
+
+def walk_files(root: Path | str) -> list[str]:
+    """Every file at or below the folder ``root`` as a path string, in one ``os.walk`` (symlinked
+    folders are listed, not entered, as ``Path.rglob`` does). Strings, not Paths: a tree of
+    50,000 files is listed in a fraction of the time."""
+    out: list[str] = []
+    for dirpath, _dirs, files in os.walk(root):
+        out += [os.path.join(dirpath, f) for f in files]
+    return out
+
+
+def sorted_paths(paths) -> list[Path]:
+    """Path strings as sorted Paths, in the order ``sorted(Path(p) for p in paths)`` gives."""
+    return [Path(p) for p in sorted(set(paths), key=lambda p: p.split(os.sep))]
 
 
 def _av2_find(root: Path) -> list[Path]:
@@ -37,9 +55,14 @@ def _av2_find(root: Path) -> list[Path]:
     return av2.find_scenario_dirs(root) if root.is_dir() else []
 
 
+def _av2_select(files: list[str]) -> list[str]:
+    return list({os.path.dirname(p) for p in files
+                 if os.path.basename(p).startswith("scenario_") and p.endswith(".parquet")})
+
+
 #: Every format PiH reads, tried in this order by :func:`detect_format`.
 FORMATS: tuple[SceneFormat, ...] = (
-    SceneFormat("av2", av2.is_scenario_dir, _av2_find, av2.read_scenario),
+    SceneFormat("av2", av2.is_scenario_dir, _av2_find, av2.read_scenario, _av2_select),
     SceneFormat.of(scenarionet),
     SceneFormat.of(av1),
 )
@@ -75,10 +98,11 @@ def find_scenes(root: Path | str) -> list[Path]:
         raise DataFormatError(root, "no such file or directory")
     if root.is_file() or av2.is_scenario_dir(root):
         return [root] if any(f.detect(root) for f in FORMATS) else []
-    found: set[Path] = set()
+    files = walk_files(root)
+    found: list[str] = []
     for f in FORMATS:
-        found.update(Path(p) for p in f.find(root))
-    return sorted(found)
+        found += f.select(files)
+    return sorted_paths(found)
 
 
 def read_scene(path: Path | str) -> Scene:

@@ -775,6 +775,11 @@ def find(root: Path | str) -> list[Path]:
     return sorted(p for p in root.rglob("*.pkl") if _is_scenario_file(p))
 
 
+def select(files: list[str]) -> list[str]:
+    """The ScenarioNet scenario files among ``files`` (one walk of a tree, see pih.data.formats)."""
+    return [p for p in files if p.endswith(".pkl") and _is_scenario_file(Path(p))]
+
+
 def read(path: Path | str) -> Scene:
     path = Path(path)
     if path.is_dir():

@@ -71,3 +71,18 @@ def test_scenes_info_json_reports_the_format(mixed_tree):
     assert r.returncode == 0, r.stderr
     rows = [json.loads(x) for x in r.stdout.strip().splitlines()]
     assert {(row["path"], row["format"]) for row in rows} == {(str(av2_dir), "av2"), (str(pkl), "scenarionet")}
+
+
+def test_one_walk_finds_what_each_formats_own_search_finds(mixed_tree, tmp_path):
+    """find_scenes walks the tree once for every format: the same scenes, in the same order, as
+    the union of each format's own ``find`` (rglob), including names that sort differently as
+    strings and as paths, and a symlinked folder (listed by neither: rglob does not enter it)."""
+    root, av2_dir, pkl = mixed_tree
+    dash = write_scenario(straight_scene().replace(scenario_id="x1"), root / "a-b")
+    slash = write_scenario(straight_scene().replace(scenario_id="x2"), root / "a")
+    outside = write_scenario(straight_scene().replace(scenario_id="x3"), tmp_path / "elsewhere")
+    (root / "linked").symlink_to(outside, target_is_directory=True)
+    by_format = sorted({p for f in FORMATS for p in f.find(root)})
+    got = find_scenes(root)
+    assert got == by_format and len(got) == 4
+    assert got.index(slash) < got.index(dash)  # path order ("a" < "a-b"), not string order ("/" > "-")

@@ -97,13 +97,13 @@ def road_following_candidates(lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfi
 
     # Depth-first search: each sequence is a list of lane rows starting at a start lane.
     sequences: list[tuple[int, list[int]]] = []
-    for st in starts:
-        stack = [(int(st), [int(st)], lengths[st] - s_foot[st])]
+    for start in starts:
+        stack = [(int(start), [int(start)], lengths[start] - s_foot[start])]
         while stack and len(sequences) < cfg.max_sequences:
             lane, seq, covered = stack.pop()
             nxt = [x for x in succ[lane] if x not in seq]
             if covered >= need or not nxt or len(seq) >= seq_len_max:
-                sequences.append((int(st), seq))
+                sequences.append((int(start), seq))
                 continue
             for x in reversed(nxt):
                 stack.append((x, seq + [x], covered + lengths[x]))

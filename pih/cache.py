@@ -77,14 +77,14 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
     rates = [float(np.random.default_rng([drop_seed, i]).uniform(min(0.02, max_drop_rate), max_drop_rate))
              if max_drop_rate > 0 else 0.0 for i in range(len(dirs))]
     jobs = [(d, cfg, r, drop_seed) for d, r in zip(dirs, rates)]
-    results: dict[str, np.ndarray] = {}
+    results: dict[str, np.memmap] = {}
     ids, behaviours, skipped = [], [], []
     n_ok = 0
     ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
     pool = ctx.Pool(workers) if workers > 1 else None
     it = pool.imap(_features_of, jobs, chunksize=16) if pool else map(_features_of, jobs)
     try:
-        for path, arrays, sid, beh in tqdm(it, total=len(jobs), desc="features", unit="scene", disable=not progress):
+        for _path, arrays, sid, beh in tqdm(it, total=len(jobs), desc="features", unit="scene", disable=not progress):
             if sid is None:
                 skipped.append(arrays)
                 continue

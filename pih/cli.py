@@ -9,7 +9,7 @@ import json
 import sys
 import warnings
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -30,9 +30,9 @@ real_app = typer.Typer(help="The real-data benchmark: windows of every real log,
                        no_args_is_help=True)
 app.add_typer(real_app, name="real")
 
-VariantOpt = Annotated[Optional[str], typer.Option(
+VariantOpt = Annotated[str | None, typer.Option(
     help="Model variant: full, road_only, free_only, no_temporal, goal_only, goal_only_temporal, fm28, fm38, fm48.")]
-CheckpointOpt = Annotated[Optional[Path], typer.Option(help="A PiH checkpoint (default: the bundled one).")]
+CheckpointOpt = Annotated[Path | None, typer.Option(help="A PiH checkpoint (default: the bundled one).")]
 # Window cutting, shared by every command that cuts logs into forecasting windows.
 NumObservedOpt = Annotated[int, typer.Option(help="Observed steps per window.")]
 NumFutureOpt = Annotated[int, typer.Option(help="Future steps per window.")]
@@ -40,7 +40,7 @@ StrideOpt = Annotated[int, typer.Option(help="Steps between window starts (nuSce
 MinTravelOpt = Annotated[float, typer.Option(help="Least distance the focal vehicle travels in a window.")]
 
 
-def _fail(msg: str) -> None:
+def _fail(msg: str) -> NoReturn:
     print(f"pih: error: {msg}", file=sys.stderr)
     raise typer.Exit(code=2)
 
@@ -81,13 +81,13 @@ def scenes_info(
 
 @app.command("synth")
 def synth_cmd(
-    out: Annotated[Optional[Path], typer.Option(help="Folder to write the scenario folders into.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Folder to write the scenario folders into.")] = None,
     n: Annotated[int, typer.Option(help="Number of scenes to generate.")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed; scene i depends only on (seed, i).")] = 0,
-    map: Annotated[Optional[Path], typer.Option("--map", help="Populate this AV2 map JSON instead of procedural maps.")] = None,
+    map: Annotated[Path | None, typer.Option("--map", help="Populate this AV2 map JSON instead of procedural maps.")] = None,
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-    stats: Annotated[Optional[Path], typer.Option(help="Report behaviour mix and constant-velocity error of this folder instead of generating.")] = None,
-    real: Annotated[Optional[Path], typer.Option(
+    stats: Annotated[Path | None, typer.Option(help="Report behaviour mix and constant-velocity error of this folder instead of generating.")] = None,
+    real: Annotated[Path | None, typer.Option(
         help="With --stats: also report the constant-velocity error on real data; pass your AV2 data root "
              "(scenario folders and/or sensor logs). Default: none (synthetic figures only).")] = None,
 ) -> None:
@@ -169,7 +169,7 @@ def cache_cmd(
     data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders.")],
     out: Annotated[Path, typer.Option(help="Cache folder to (re)write.")],
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+    limit: Annotated[int | None, typer.Option(help="Only the first N scenes.")] = None,
     max_drop_rate: Annotated[float, typer.Option(
         help="Build a map-drop augmentation cache: each scene's map broken at a rate in [0.02, this].")] = 0.0,
     drop_seed: Annotated[int, typer.Option(help="Seed of the augmentation rates and lanes.")] = 1,
@@ -206,24 +206,24 @@ def anchors_fit_cmd(
 def train_cmd(
     cache: Annotated[list[Path], typer.Option(help="Training feature cache (pih cache); repeat to read several as one.")],
     out: Annotated[Path, typer.Option(help="Run folder: last.pt (resumable) and model.pt (weights).")],
-    val_cache: Annotated[Optional[Path], typer.Option(help="Validation feature cache.")] = None,
+    val_cache: Annotated[Path | None, typer.Option(help="Validation feature cache.")] = None,
     variant: VariantOpt = "full",
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 20000,
     batch_size: Annotated[int, typer.Option(help="Batch size per process.")] = 64,
     lr: Annotated[float, typer.Option(help="Initial learning rate (cosine schedule).")] = 5e-4,
     seed: Annotated[int, typer.Option(help="Seed of data order, anchors and weights.")] = 0,
     val_every: Annotated[int, typer.Option(help="Validate every N steps.")] = 1000,
-    threads: Annotated[Optional[int], typer.Option(help="torch CPU threads per process.")] = None,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads per process.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue out/last.pt exactly.")] = False,
-    augment_cache: Annotated[Optional[Path], typer.Option(
+    augment_cache: Annotated[Path | None, typer.Option(
         help="Map-dropped cache of the same scenes (pih cache --max-drop-rate).")] = None,
     map_drop_augment: Annotated[float, typer.Option(
         help="Share of training samples read from --augment-cache (0 = the paper's training).")] = 0.0,
-    mix_cache: Annotated[Optional[list[Path]], typer.Option(
+    mix_cache: Annotated[list[Path] | None, typer.Option(
         help="Second cache(s) drawn at random for --mix-share of the samples (e.g. synthetic beside real).")] = None,
     mix_share: Annotated[float, typer.Option(help="Share of samples drawn from --mix-cache.")] = 0.0,
     mirror: Annotated[float, typer.Option(help="Share of samples mirrored left-right (driving side included).")] = 0.0,
-    init: Annotated[Optional[Path], typer.Option(
+    init: Annotated[Path | None, typer.Option(
         help="Fine-tune: start from this checkpoint's weights and free-move anchors (same variant).")] = None,
 ) -> None:
     """Train PiH (or a variant). Run under `torchrun --nproc-per-node N` for data-parallel training."""
@@ -243,16 +243,16 @@ def eval_cmd(
     data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
     checkpoint: CheckpointOpt = None,
     variant: VariantOpt = None,
-    baseline: Annotated[Optional[str], typer.Option(help="Score a baseline instead: cv (K=1) or cv-k6.")] = None,
+    baseline: Annotated[str | None, typer.Option(help="Score a baseline instead: cv (K=1) or cv-k6.")] = None,
     drop_rate: Annotated[float, typer.Option(help="Map-drop protocol rate, a fraction (0.1 = 10 %).")] = 0.0,
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
-    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the metrics JSON here.")] = None,
-    per_scene: Annotated[Optional[Path], typer.Option(
+    limit: Annotated[int | None, typer.Option(help="Only the first N scenes.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics JSON here.")] = None,
+    per_scene: Annotated[Path | None, typer.Option(
         "--per-scene", help="Also write one row per scene (Parquet): id, path, format, city, behaviour, target type "
                             "and speed, K=6/K=1 metrics, lateral DE, top score, lanes dropped, model, drop rate, error. "
                             "Unscorable scenes are rows with their error; pooled metrics are the means of the others.")] = None,
-    cache_dir: Annotated[Optional[Path], typer.Option(
+    cache_dir: Annotated[Path | None, typer.Option(
         help="With --per-scene: results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE); "
              "keyed by scene files, checkpoint bytes and settings.")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="With --per-scene: neither read nor write the cache.")] = False,
@@ -297,11 +297,11 @@ def eval_cmd(
 def robustness_cmd(
     data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
     out: Annotated[Path, typer.Option(help="Folder for robustness.json / .md / .png.")] = Path("reports/robustness"),
-    model: Annotated[Optional[list[str]], typer.Option(
+    model: Annotated[list[str] | None, typer.Option(
         help="Models to compare (repeatable): full, road_only (bundled), cv, cv-k6, or a checkpoint path; "
              "LABEL=PATH names a checkpoint in the tables.")] = None,
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
-    limit: Annotated[Optional[int], typer.Option(help="Only the first N scenes.")] = None,
+    limit: Annotated[int | None, typer.Option(help="Only the first N scenes.")] = None,
     drop_mode: Annotated[str, typer.Option(help="Where holes go: near-future (the protocol: lanes near the ground-truth "
                                                 "future), off-route (lanes along a route the agent does not take; also "
                                                 "reports the pull of mass toward it) or random (future-blind).")] = "near-future",
@@ -336,10 +336,10 @@ def report_cmd(
 
 @app.command("bench")
 def bench_cmd(
-    scenes: Annotated[Optional[Path], typer.Option(help="Scenes to run on (default: the bundled sample scenes).")] = None,
+    scenes: Annotated[Path | None, typer.Option(help="Scenes to run on (default: the bundled sample scenes).")] = None,
     checkpoint: CheckpointOpt = None,
     repeats: Annotated[int, typer.Option(help="Batch-1 predictions to take the median of.")] = 100,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures here.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures here.")] = None,
 ) -> None:
     """Latency per stage, throughput, FLOPs vs matmul rate, training samples/s."""
     from pih.bench import default_bench_scenes, run_bench
@@ -355,9 +355,9 @@ def bench_cmd(
 
 @app.command("view")
 def view_cmd(
-    scenes: Annotated[Optional[Path], typer.Option(help="Folder of scenario folders (default: bundled sample scenes).")] = None,
+    scenes: Annotated[Path | None, typer.Option(help="Folder of scenario folders (default: bundled sample scenes).")] = None,
     checkpoint: CheckpointOpt = None,
-    compare_checkpoint: Annotated[Optional[Path], typer.Option(
+    compare_checkpoint: Annotated[Path | None, typer.Option(
         help="Model for the robustness compare mode (default: the bundled road-following-only variant).")] = None,
     host: Annotated[str, typer.Option(help="Interface to bind; 127.0.0.1 keeps the app local.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port (a busy port moves to the next free one).")] = 8080,
@@ -370,7 +370,7 @@ def view_cmd(
     scenes_table: Annotated[bool, typer.Option(
         "--scenes-table/--no-scenes-table",
         help="Score every scene with both models in the background for the Dataset / Scenes panels.")] = True,
-    results_cache: Annotated[Optional[Path], typer.Option(
+    results_cache: Annotated[Path | None, typer.Option(
         help="Per-scene results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE).")] = None,
 ) -> None:
     """Open the interactive debugger: browse scenes, inspect each PiH stage, break the map live."""
@@ -430,7 +430,7 @@ def real_lolo_cmd(
     lr: Annotated[float, typer.Option(help="Fine-tuning learning rate (cosine).")] = 2e-4,
     synthetic_share: Annotated[float, typer.Option(help="Share of each batch drawn from the synthetic cache.")] = 0.5,
     mirror: Annotated[float, typer.Option(help="Share of samples mirrored left-right.")] = 0.0,
-    fold: Annotated[Optional[list[str]], typer.Option(help="Only these held-out logs (repeatable).")] = None,
+    fold: Annotated[list[str] | None, typer.Option(help="Only these held-out logs (repeatable).")] = None,
 ) -> None:
     """Leave-one-log-out: fine-tune on all logs but one (plus synthetic), score the held-out one."""
     from dataclasses import asdict

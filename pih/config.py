@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import typing
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 def to_dict(cfg: Any) -> dict:
@@ -27,7 +30,7 @@ def from_dict(cls: type[T], data: dict) -> T:
     kwargs = {}
     for name, value in data.items():
         typ = hints[name]
-        if dataclasses.is_dataclass(typ) and isinstance(value, dict):
+        if dataclasses.is_dataclass(typ) and isinstance(typ, type) and isinstance(value, dict):
             value = from_dict(typ, value)
         elif isinstance(value, list) and typing.get_origin(typ) is tuple:
             value = tuple(value)

@@ -267,7 +267,7 @@ def lane_label_rows(mid: np.ndarray, centre: np.ndarray, radius_m: float = 45.0,
         return []
     d = np.linalg.norm(mid - centre, axis=-1)
     placed: list[np.ndarray] = []
-    out = []
+    out: list[int] = []
     for r in np.argsort(d):
         if d[r] > radius_m or len(out) >= limit:
             break

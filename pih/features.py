@@ -141,7 +141,7 @@ class LanePieces:
     attributes: np.ndarray
 
 
-_PIECES_CACHE: "weakref.WeakKeyDictionary[LaneGraph, dict]" = weakref.WeakKeyDictionary()
+_PIECES_CACHE: weakref.WeakKeyDictionary[LaneGraph, dict] = weakref.WeakKeyDictionary()
 
 
 def lane_turn_direction(centerlines_m: np.ndarray) -> np.ndarray:
@@ -325,7 +325,7 @@ class PiHBatch:
     def batch_size(self) -> int:
         return self.x_tar.shape[0]
 
-    def to(self, device: torch.device | str) -> "PiHBatch":
+    def to(self, device: torch.device | str) -> PiHBatch:
         return PiHBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
 

@@ -17,12 +17,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from pih.features import ROAD_INDEX, FeatureConfig, PiHBatch
+from pih.layers import MLP
 from pih.modules.decoder import TrajectoryDecoder
 from pih.modules.encoders import SpatialEncoder, TemporalEncoder
 from pih.modules.lateral import LateralPredictor, masked_softmax
 from pih.modules.longitudinal import LongitudinalPredictor
 from pih.modules.selector import select_trajectories
-from pih.layers import MLP
 
 LATERAL_KINDS = ("hybrid", "road", "free", "none")
 
@@ -106,7 +106,7 @@ class PiHOutput:
     scores: torch.Tensor
     trajectory_valid: torch.Tensor
 
-    def item(self, i: int) -> "PiHOutput":
+    def item(self, i: int) -> PiHOutput:
         """The i-th sample of the batch, keeping a batch axis of 1."""
         return PiHOutput(**{f.name: getattr(self, f.name)[i : i + 1] for f in fields(self)})
 
@@ -139,6 +139,10 @@ def _bce_on_probs(probs: torch.Tensor, label: torch.Tensor, valid: torch.Tensor)
 
 class PiH(nn.Module):
     """The PiH network. ``free_move_anchors`` [K_f, M, 2] are fixed (fitted by K-means)."""
+
+    # Buffers (register_buffer), declared for the type checker.
+    free_move_anchors: torch.Tensor
+    arc_frac: torch.Tensor
 
     def __init__(self, cfg: ModelConfig, free_move_anchors: torch.Tensor | None = None) -> None:
         super().__init__()

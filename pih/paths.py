@@ -22,7 +22,8 @@ def safe_name(text: object, max_len: int = MAX_NAME, empty: str = "unnamed") -> 
     """One path component made of ``[A-Za-z0-9_.-]`` only.
 
     Runs of other characters (``/``, ``\\``, NUL, spaces, non-ASCII) become one ``_``; leading
-    dots and dashes are dropped (no ``..``, no hidden files, no option-like names); an empty result becomes ``empty``; names
+    dots and dashes are dropped (no ``..``, no hidden files, no option-like names); an empty result
+    becomes ``empty``; names
     longer than ``max_len`` are cut and end with a short hash of the full text (so distinct
     long ids stay distinct). Names that are already safe come back unchanged.
     """

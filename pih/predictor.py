@@ -57,7 +57,7 @@ class Predictor:
         self.checkpoint: Path | None = None  # the file it was loaded from (results cache keys hash it)
 
     @classmethod
-    def from_checkpoint(cls, path: Path | str | None = None, variant: str = "full") -> "Predictor":
+    def from_checkpoint(cls, path: Path | str | None = None, variant: str = "full") -> Predictor:
         """Load ``path``, or the bundled checkpoint of ``variant`` when no path is given."""
         ckpt = Path(path) if path is not None else bundled_checkpoint(variant)
         model, cfg, _ = load_model(ckpt)

@@ -17,6 +17,7 @@ import re
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -25,6 +26,9 @@ from pih.baselines import BASELINES
 from pih.errors import PiHError
 from pih.paths import safe_name
 from pih.scene import Scene
+
+if TYPE_CHECKING:
+    from pih.predictor import Predictor
 
 SET_FILE = "real_set.json"
 _NUSC_SCENE = re.compile(r"scene-\d{4}")
@@ -245,7 +249,7 @@ def fine_tune(base_checkpoint: Path, train_caches: list[Path], synthetic_caches:
     return res.checkpoint
 
 
-def score_folder(folder: Path, models: dict[str, object]) -> dict:
+def score_folder(folder: Path, models: dict[str, Predictor | str]) -> dict:
     """pih eval summaries of several models (Predictors or baseline names) on one folder."""
     from pih.evaluate import featurise, load_scenes, score
     from pih.features import FeatureConfig
@@ -290,7 +294,7 @@ def run_lolo(real_dir: Path, base_checkpoint: Path, synthetic_caches: list[Path]
         ckpt = fine_tune(base_checkpoint, others, synthetic_caches, work / recipe.name / held, recipe, progress,
                          augment_caches=[aug[n] for n in caches if n != held] if aug else None)
         tuned = Predictor.from_checkpoint(ckpt)
-        models: dict[str, object] = {recipe.name: tuned}
+        models: dict[str, Predictor | str] = {recipe.name: tuned}
         if with_base:
             models.update({"synthetic-only": base, **{b: b for b in BASELINES}})
         metrics = score_folder(real_dir / held, models)

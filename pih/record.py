@@ -52,17 +52,47 @@ import os
 import sys
 import threading
 import uuid
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 
 from pih.display import (
-    AGENT, COMPARE, CROSSWALK, DRIVABLE, FOCAL, FREE_ANCHOR, FULL, FUTURE_GT, FUTURE_OTHER, HISTORY, LANE_BOUNDARY,
-    LANE_CENTRE, LANE_DROPPED, LAYER, LAYERS, PREDICTION_STAGES, ROAD_ANCHOR, SCENE_STAGES, Layer, MapGeometry,
-    StageGeometry, agent_boxes, cluster_colors, draw_order, goal_colors, lane_colors, lane_label_rows, map_geometry,
-    path_colors, pick, prob_colors, scene_metrics, stage_geometry,
+    AGENT,
+    COMPARE,
+    CROSSWALK,
+    DRIVABLE,
+    FOCAL,
+    FREE_ANCHOR,
+    FULL,
+    FUTURE_GT,
+    FUTURE_OTHER,
+    HISTORY,
+    LANE_BOUNDARY,
+    LANE_CENTRE,
+    LANE_DROPPED,
+    LAYER,
+    LAYERS,
+    PREDICTION_STAGES,
+    ROAD_ANCHOR,
+    SCENE_STAGES,
+    Layer,
+    MapGeometry,
+    StageGeometry,
+    agent_boxes,
+    cluster_colors,
+    draw_order,
+    goal_colors,
+    lane_colors,
+    lane_label_rows,
+    map_geometry,
+    path_colors,
+    pick,
+    prob_colors,
+    scene_metrics,
+    stage_geometry,
 )
 from pih.errors import DataFormatError, PiHError
 from pih.predictor import Prediction
@@ -160,6 +190,12 @@ class LogContext:
         if self._map is None:
             self._map = map_geometry(self.scene)
         return self._map
+
+    @property
+    def geometry(self) -> StageGeometry:
+        """``stages``, for the loggers of a prediction's layers (only run with one)."""
+        assert self.stages is not None
+        return self.stages
 
     def entity(self, key: str, **parts: str) -> str:
         """Entity path of layer ``key`` (pih.display.LAYERS) under this scene (or prediction) root."""
@@ -288,7 +324,7 @@ def _lanes_label(row: np.ndarray) -> str:
 
 @logger("road_anchors")
 def _log_road_anchors(ctx: LogContext) -> None:
-    g = ctx.stages
+    g = ctx.geometry
     ctx.rec.log(ctx.entity("road_anchors"), _rr().LineStrips2D(
         _strips(g.road_anchors, ctx.origin), radii=0.15,
         colors=_rgba(ROAD_ANCHOR, 0.35 + 0.65 * _relative(g.road_anchor_prob)),
@@ -298,7 +334,7 @@ def _log_road_anchors(ctx: LogContext) -> None:
 
 @logger("free_anchors")
 def _log_free_anchors(ctx: LogContext) -> None:
-    g = ctx.stages
+    g = ctx.geometry
     ctx.rec.log(ctx.entity("free_anchors"), _rr().LineStrips2D(
         _strips(g.free_anchors, ctx.origin), radii=0.06,
         colors=_rgba(FREE_ANCHOR, 0.25 + 0.75 * _relative(g.free_anchor_prob)),
@@ -309,7 +345,7 @@ def _log_free_anchors(ctx: LogContext) -> None:
 @logger("paths")
 def _log_paths(ctx: LogContext) -> None:
     """The top-L̄ lateral paths (coloured by p(P)) and their probabilities as a bar chart."""
-    rr, g = _rr(), ctx.stages
+    rr, g = _rr(), ctx.geometry
     path = ctx.entity("paths")
     ctx.rec.log(path, rr.LineStrips2D(
         _strips(g.paths, ctx.origin), radii=0.3, colors=path_colors(g),
@@ -320,7 +356,7 @@ def _log_paths(ctx: LogContext) -> None:
 
 @logger("goals")
 def _log_goals(ctx: LogContext) -> None:
-    g = ctx.stages
+    g = ctx.geometry
     ctx.rec.log(ctx.entity("goals"), _rr().Points2D(
         local_xy(g.goal_points.reshape(-1, 2), ctx.origin), radii=0.35, colors=goal_colors(g),
         labels=[f"P{i} goal {j}: p(g|P)={gp:.3f} joint={gp * pp:.4f}"
@@ -332,7 +368,7 @@ def _log_goals(ctx: LogContext) -> None:
 def _log_decoded(ctx: LogContext) -> None:
     """All decoded trajectories coloured by joint probability, and again by selector cluster
     (``pih/selector/clusters``: the viewer's colours of this layer)."""
-    rr, g = _rr(), ctx.stages
+    rr, g = _rr(), ctx.geometry
     dp = np.asarray(g.decoded_prob, dtype=np.float64)
     strips = _strips(g.decoded, ctx.origin)
     ctx.rec.log(ctx.entity("decoded"), rr.LineStrips2D(
@@ -349,7 +385,7 @@ def _log_decoded(ctx: LogContext) -> None:
 def _log_final(ctx: LogContext) -> None:
     """The K final trajectories and their end points (labels: rank and score); full PiH green,
     the compared model orange, as in the viewer."""
-    rr, g = _rr(), ctx.stages
+    rr, g = _rr(), ctx.geometry
     traj = _strips(g.trajectories, ctx.origin)
     colour, order = (COMPARE, draw_order("compare")) if ctx.compare else (FULL, draw_order("final"))
     labels = [f"#{k + 1} score {s:.3f}" for k, s in enumerate(g.scores)]
@@ -506,7 +542,8 @@ def describe(prediction: Prediction, origin: np.ndarray, *, model: str = "", not
         f"- **time** {s.num_timesteps} steps at 10 Hz, {s.num_observed} observed (current frame {s.current_step})",
         f"- **model** {model or 'unknown'}",
         "- **timings** " + ", ".join(f"{k} {v:.1f} ms" for k, v in prediction.timings_ms.items()),
-        f"- **frame** coordinates are world minus ({origin[0]:.3f}, {origin[1]:.3f}) m (focal agent at the current step)",
+        f"- **frame** coordinates are world minus ({origin[0]:.3f}, {origin[1]:.3f}) m "
+        "(focal agent at the current step)",
     ]
     if note:
         lines += ["", "## Edits", note]
@@ -743,8 +780,8 @@ class SceneRecorder:
         self._styles: set[str] = set()
         self._closed = False
 
-    def log_prediction(self, prediction: "Prediction", edit_index: int, label: str,
-                       compare: "Prediction | None" = None, *, model: str = "", compare_model: str = "") -> None:
+    def log_prediction(self, prediction: Prediction, edit_index: int, label: str,
+                       compare: Prediction | None = None, *, model: str = "", compare_model: str = "") -> None:
         rr = _rr()
         scene = prediction.scene
         root = scene_root(scene.scenario_id)
@@ -795,7 +832,7 @@ class SceneRecorder:
             self._rec.flush()
             self._rec.disconnect()
 
-    def __enter__(self) -> "SceneRecorder":
+    def __enter__(self) -> SceneRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -18,12 +18,13 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 
+from pih.baselines import BASELINES
 from pih.checkpoint import TrainConfig, read_checkpoint, variant_config
 from pih.config import from_dict, to_dict
-from pih.baselines import BASELINES
 from pih.errors import DataFormatError, PiHError
 
 #: Rows of the paper's tables, as variant names of model.VARIANTS.
@@ -190,7 +191,8 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
             return {**info, "checkpoint": str(model_path), "history": payload["history"]}
         log(f"{variant}: existing run has another config; retraining")
     resume = (run / "last.pt").is_file() and from_dict(TrainConfig, read_checkpoint(run / "last.pt")["train_config"]) == tc
-    log(f"training {variant}{' with map-drop augmentation' if augment_cache else ''}: {cfg.steps} steps x batch {cfg.batch_size} x {cfg.nproc} process(es)"
+    log(f"training {variant}{' with map-drop augmentation' if augment_cache else ''}: {cfg.steps} steps "
+        f"x batch {cfg.batch_size} x {cfg.nproc} process(es)"
         + (" (resuming)" if resume else ""))
     t = time.perf_counter()
     args = ["train", "--cache", str(train_cache), "--val-cache", str(val_cache), "--out", str(run),
@@ -258,8 +260,15 @@ def fmt(x: float | None, nd: int = 3) -> str:
 
 
 def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
-    from pih.evaluate import (ROBUSTNESS_RATES, featurise, load_scenes, relative_increase, robustness_sweep, score,
-                              write_json)
+    from pih.evaluate import (
+        ROBUSTNESS_RATES,
+        featurise,
+        load_scenes,
+        relative_increase,
+        robustness_sweep,
+        score,
+        write_json,
+    )
     from pih.predictor import Predictor
     from pih.robustness import plot_sweep
 
@@ -303,7 +312,7 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
         plot_sweep(sweep_aug, out / "robustness_augmented.png",
                    title=f"map-drop augmented training vs the paper's, {len(ss.scenes)} held-out scenes")
 
-    real = {}
+    real: dict[str, Any] = {}
     real_dir = real_windows(Path(cfg.real_data), work, log) if cfg.real_data else None
     if real_dir is not None:
         rs = load_scenes(real_dir, progress=False)
@@ -374,7 +383,8 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     for v in [x for x in TABLE1 if x in res] + list(BASELINES):
         r = res[v]
         L.append(f"| {LABELS.get(v, v)} | {fmt(r['K6']['minADE'])} | {fmt(r['K6']['minFDE'])} | {fmt(r['K6']['MR'])} | "
-                 f"{fmt(r['K6']['brier_minFDE'])} | {fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} | {fmt(r['K1']['MR'])} |")
+                 f"{fmt(r['K6']['brier_minFDE'])} | {fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} | "
+                 f"{fmt(r['K1']['MR'])} |")
     L.append("\n" + train_note(TABLE1) + " Constant-velocity rows need no training.\n")
 
     L.append("## Table 2 — lateral displacement error (m) at arc length\n")

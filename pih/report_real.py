@@ -16,13 +16,17 @@ import time
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pih.config import from_dict, to_dict
 from pih.baselines import BASELINES
+from pih.config import from_dict, to_dict
 from pih.errors import PiHError
 from pih.report import DataSpec, ReportConfig, _Log, ensure_cache, ensure_data, ensure_trained, machine_description
+
+if TYPE_CHECKING:
+    from pih.predictor import Predictor
 
 #: Fine-tuning recipes the real study can compare (name -> FineTuneRecipe overrides).
 RECIPES: dict[str, dict] = {
@@ -106,7 +110,7 @@ def is_real_config(path: Path) -> bool:
         return False
 
 
-def _speed_bins(real_dir: Path, folds: list, models: dict[str, dict[str, object]]) -> dict:
+def _speed_bins(real_dir: Path, folds: list, models: dict[str, dict[str, Predictor | str]]) -> dict:
     """K=1 minFDE by the target's speed over its last 0.5 s, pooled over held-out folds."""
     from pih.evaluate import featurise, load_scenes, score_rows
     from pih.features import FeatureConfig
@@ -125,7 +129,7 @@ def _speed_bins(real_dir: Path, folds: list, models: dict[str, dict[str, object]
             acc: MetricAccumulator = score_rows(m, feats)
             rows.setdefault(name, []).append(acc.column("1_fde"))
     sp = np.asarray(speeds)
-    out = {"edges": list(edges), "count": [], "K1_minFDE": {}}
+    out: dict[str, Any] = {"edges": list(edges), "count": [], "K1_minFDE": {}}
     for lo, hi in zip(edges[:-1], edges[1:]):
         out["count"].append(int(((sp >= lo) & (sp < hi)).sum()))
     for name, parts in rows.items():
@@ -174,7 +178,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
 
     # The bundle candidates first: the product needs them whether or not the study runs to its end.
     log(f"bundle candidates: every variant fine-tuned on all real logs with {cfg.bundle_recipe}")
-    bundle = {}
+    bundle: dict[str, dict[str, Any]] = {}
     bundle_recipe = cfg.recipe(cfg.bundle_recipe)
     for v in cfg.variants:
         t = time.perf_counter()
@@ -224,7 +228,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     pooled_all = {m: pooled(merged, m) for m in model_names}
 
     log("speed bins of K=1 minFDE")
-    per_fold_models = {}
+    per_fold_models: dict[str, dict[str, Predictor | str]] = {}
     for f in merged:
         per_fold_models[f.log] = {
             "synthetic-only": Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]),

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import threading
 import warnings
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -30,6 +30,9 @@ from pih.errors import DataFormatError, PiHError
 from pih.metrics import LATERAL_ARC_LENGTHS_M, MetricAccumulator
 from pih.predictor import Predictor, SelectorSettings
 from pih.scene import Scene
+
+if TYPE_CHECKING:
+    from pih.features import SceneFeatures
 
 #: Bump when the row layout or a metric's definition changes: old cache files are then ignored.
 RESULTS_VERSION = 1
@@ -124,7 +127,7 @@ def _fill(row: dict, acc: MetricAccumulator, k: int, top: float) -> None:
     row["top_score"] = float(top)
 
 
-def _prepare(path: str, scene: "Scene | str", cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, object]:
+def _prepare(path: str, scene: Scene | str, cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, SceneFeatures | None]:
     """(row, features or None) of one scene: its identity, the map-drop protocol at ``drop_rate``
     and the model's features; a scene that cannot be featurised or has no future is an error row."""
     from pih.features import scene_features
@@ -147,12 +150,12 @@ def _prepare(path: str, scene: "Scene | str", cfg, name: str, drop_rate: float, 
     return row, f
 
 
-def _read_and_prepare(path: str, cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, object]:
+def _read_and_prepare(path: str, cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, SceneFeatures | None]:
     """Worker side of :func:`per_scene_results`: read, drop, featurise (no network)."""
     return _prepare(path, _read(path), cfg, name, drop_rate, seed)
 
 
-def _score_todo(rows: list[dict], todo: list[tuple[int, object]], model, sel, lock) -> None:
+def _score_todo(rows: list[dict], todo: list[tuple[int, SceneFeatures]], model, sel, lock) -> None:
     """Score (row index, features) pairs as one batch; a failing batch is scored scene by scene."""
     try:
         _score_chunk(rows, todo, model, sel, lock)
@@ -170,7 +173,7 @@ def _feature_config(model: Predictor | str):
     return model.feature_config if isinstance(model, Predictor) else FeatureConfig()
 
 
-def score_scenes(items: Sequence[tuple[str, "Scene | str"]], model: Predictor | str, drop_rate: float = 0.0,
+def score_scenes(items: Sequence[tuple[str, Scene | str]], model: Predictor | str, drop_rate: float = 0.0,
                  seed: int = 0, sel: SelectorSettings = SelectorSettings(), batch_size: int = 32,
                  lock: threading.Lock | None = None) -> list[dict]:
     """One row per (path, scene or its read error), in order. Scenes are featurised after the
@@ -181,7 +184,7 @@ def score_scenes(items: Sequence[tuple[str, "Scene | str"]], model: Predictor | 
 
     name, cfg = model_name(model), _feature_config(model)
     rows: list[dict] = []
-    todo: list[tuple[int, object]] = []  # (row index, features)
+    todo: list[tuple[int, SceneFeatures]] = []  # (row index, features)
     for path, scene in items:
         row, f = _prepare(path, scene, cfg, name, drop_rate, seed)
         rows.append(row)
@@ -192,7 +195,7 @@ def score_scenes(items: Sequence[tuple[str, "Scene | str"]], model: Predictor | 
     return rows
 
 
-def _score_chunk(rows: list[dict], chunk: list[tuple[int, object]], model, sel, lock) -> None:
+def _score_chunk(rows: list[dict], chunk: list[tuple[int, SceneFeatures]], model, sel, lock) -> None:
     feats = [f for _, f in chunk]
     pred, scores, valid = _predict(model, feats, sel, lock)
     gt = np.stack([f.future_xy for f in feats]).astype(np.float64)
@@ -366,7 +369,7 @@ def _read(path: str) -> Scene | str:
 
 def per_scene_results(data: Path | str, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0,
                       limit: int | None = None, sel: SelectorSettings = SelectorSettings(),
-                      cache: Path | str | None | bool = None, progress: bool = False,
+                      cache: Path | str | None | Literal[False] = None, progress: bool = False,
                       on_progress: Callable[[int, int], None] | None = None,
                       workers: int = 0) -> tuple[list[dict], bool]:
     """(rows, from cache) of every scene source under ``data`` (sorted, the first ``limit``).
@@ -409,7 +412,7 @@ def _score_paths(paths: list[str], model: Predictor | str, drop_rate: float, see
 
     name, cfg = model_name(model), _feature_config(model)
     rows: list[dict] = []
-    todo: list[tuple[int, object]] = []
+    todo: list[tuple[int, SceneFeatures]] = []
 
     def take(prepared) -> None:
         for row, f in prepared:

@@ -4,11 +4,19 @@ and a PNG plot of each metric's relative increase over the intact map."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from pih.baselines import BASELINES
 from pih.errors import PiHError
-from pih.evaluate import (ROBUSTNESS_RATES, load_scenes, model_name, relative_increase, resolve_model,
-                          robustness_sweep, write_json)
+from pih.evaluate import (
+    ROBUSTNESS_RATES,
+    load_scenes,
+    model_name,
+    relative_increase,
+    resolve_model,
+    robustness_sweep,
+    write_json,
+)
 from pih.predictor import Predictor
 
 METRICS = (("K6", "minADE"), ("K6", "minFDE"), ("K6", "MR"), ("K1", "minFDE"))
@@ -134,7 +142,7 @@ def run_robustness(data: Path, specs: list[str], out_dir: Path, seed: int = 0, l
         raise PiHError(f"two models are named {dup[0]!r}; label them as LABEL=PATH, e.g. {dup[0]}_aug=runs/x/model.pt")
     ss = load_scenes(data, limit, progress=progress)
     sweep = robustness_sweep(ss.scenes, models, seed=seed, progress=progress, drop_mode=drop_mode)
-    result = {"data": str(data), "num_scenes": len(ss.scenes), "seed": seed, "rates": list(ROBUSTNESS_RATES),
+    result: dict[str, Any] = {"data": str(data), "num_scenes": len(ss.scenes), "seed": seed, "rates": list(ROBUSTNESS_RATES),
               "drop_mode": drop_mode, "models": [model_name(m) for m in models], "sweep": sweep,
               "skipped": ss.skipped}
     pull_md = ""

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -284,7 +286,7 @@ class LaneGraph:
         right_neighbor_id: list[int | None],
         left_mark_type: list[str] | None = None,
         right_mark_type: list[str] | None = None,
-    ) -> "LaneGraph":
+    ) -> LaneGraph:
         """Build a graph from per-lane lists; boundaries are [P, 2] or [P, 3] (z = 0 if absent)."""
 
         def as3(b: np.ndarray) -> np.ndarray:
@@ -312,7 +314,7 @@ class LaneGraph:
         right_neighbor_id: list[int | None],
         left_mark_type: list[str] | None = None,
         right_mark_type: list[str] | None = None,
-    ) -> "LaneGraph":
+    ) -> LaneGraph:
         """:meth:`build` from boundaries already padded: [N, P, 3] with prefix masks [N, P] (a reader
         that holds every point in one array skips a per-lane Python pass)."""
         n = len(lane_id)
@@ -359,7 +361,7 @@ class LaneGraph:
             right_neighbor_id=np.asarray([NO_LANE if x is None else x for x in right_neighbor_id], dtype=np.int64).reshape(n),
         )
 
-    def select(self, keep: np.ndarray) -> "LaneGraph":
+    def select(self, keep: np.ndarray) -> LaneGraph:
         """The sub-graph of lanes where ``keep`` [N] is True; references to dropped lanes vanish."""
         keep = np.asarray(keep, dtype=bool)
         kept_ids = self.lane_id[keep]
@@ -422,7 +424,7 @@ class MapAreas:
     def build(
         drivable_areas: dict[int, np.ndarray] | None = None,
         crosswalks: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-    ) -> "MapAreas":
+    ) -> MapAreas:
         """From {id: [P, 2|3] polygon} and {id: (edge1, edge2)} (z = 0 where absent)."""
         drivable_areas = drivable_areas or {}
         crosswalks = crosswalks or {}
@@ -487,14 +489,14 @@ class Scene:
         """Indices of the first ``future_len`` future timesteps (clipped to the scene)."""
         return np.arange(self.num_observed, min(self.num_observed + future_len, self.num_timesteps))
 
-    def replace(self, **changes: object) -> "Scene":
+    def replace(self, **changes: Any) -> Scene:
         return dataclasses.replace(self, **changes)
 
 
 # ---------------------------------------------------------------- map editing (pure functions)
 
 
-def without_lanes(scene: Scene, lane_ids: object) -> Scene:
+def without_lanes(scene: Scene, lane_ids: Iterable[int]) -> Scene:
     """A new scene whose lane graph no longer holds (nor references) the given lane ids."""
     drop = np.asarray(list(lane_ids) if not isinstance(lane_ids, np.ndarray) else lane_ids, dtype=np.int64)
     keep = ~np.isin(scene.lanes.lane_id, drop)

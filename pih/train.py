@@ -181,7 +181,8 @@ def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
     ``stop_at`` ends this run early at that step (after saving last.pt), to be resumed later.
     ``augment_cache_path``: a map-dropped cache of the same scenes (``pih cache --max-drop-rate``;
-    one per training cache, in the same order), read for a ``cfg.map_drop_augment`` share of the samples. Several training caches are read as
+    one per training cache, in the same order), read for a ``cfg.map_drop_augment`` share of the samples.
+    Several training caches are read as
     one. ``mix_cache_path``: cache(s) drawn at random for a ``cfg.mix_share`` of the samples (e.g.
     synthetic scenes beside real ones). ``cfg.init_checkpoint`` starts from trained weights and keeps
     their free-move anchors (fine-tuning).

@@ -14,8 +14,17 @@ import numpy as np
 import pytest
 import torch
 
-from pih.checkpoint import (BUNDLED, FORMAT, VERSION, TrainConfig, bundled_checkpoint, load_model, read_checkpoint,
-                            save_checkpoint, variant_config)
+from pih.checkpoint import (
+    BUNDLED,
+    FORMAT,
+    VERSION,
+    TrainConfig,
+    bundled_checkpoint,
+    load_model,
+    read_checkpoint,
+    save_checkpoint,
+    variant_config,
+)
 from pih.errors import CheckpointError
 from pih.model import PiH
 from tests.conftest import SAMPLE_SCENES

@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
+from pih.checkpoint import TrainConfig
 from pih.evaluate import featurise, relative_increase, robustness_sweep, score
 from pih.features import FeatureConfig
+from pih.predictor import Predictor
 from pih.robustness import plot_sweep, sweep_table
 from pih.scene import map_drop_lane_ids
 from tests.test_model import make_model
-from pih.checkpoint import TrainConfig
-from pih.predictor import Predictor
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pih.features import (AGENT_INDEX, ROAD_INDEX, FeatureConfig, collate, gt_path, lane_turn_direction,
-                          scene_features)
+from pih.features import AGENT_INDEX, ROAD_INDEX, FeatureConfig, collate, gt_path, lane_turn_direction, scene_features
 from pih.scene import transform_scene, without_lanes
 from tests.helpers import straight_scene
 

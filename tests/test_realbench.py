@@ -10,8 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pih.realbench import (SET_FILE, FineTuneRecipe, discover_real_logs, lolo_table, pooled, read_real_set, run_lolo,
-                           windows_of)
+from pih.realbench import (
+    SET_FILE,
+    FineTuneRecipe,
+    discover_real_logs,
+    lolo_table,
+    pooled,
+    read_real_set,
+    run_lolo,
+    windows_of,
+)
 from tests.conftest import ROOT
 
 SHARED = ROOT.parent / "shared" / "data"

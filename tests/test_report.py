@@ -7,7 +7,7 @@ import json
 import pytest
 
 from pih.errors import PiHError
-from pih.report import ReportConfig, DataSpec, load_config, run_report
+from pih.report import DataSpec, ReportConfig, load_config, run_report
 from tests.conftest import ROOT, SHARED
 
 

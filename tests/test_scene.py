@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from pih.errors import SceneError
-from pih.scene import (LaneGraph, drop_map, lanes_near_points, map_drop_lane_ids, transform_scene,
-                       without_lanes)
+from pih.scene import LaneGraph, drop_map, lanes_near_points, map_drop_lane_ids, transform_scene, without_lanes
 from tests.helpers import straight_lanes, straight_scene
 
 

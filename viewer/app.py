@@ -2,7 +2,8 @@
 
 The full model runs per scene on the server; each browser tab gets its own
 :class:`~viewer.session.ClientSession` (scene, layers, map edits, selector sizes; its parts are
-in ``viewer/session/``) built in ``on_client_connect`` on ``client.gui`` / ``client.scene``. Shared things (the models, the
+in ``viewer/session/``) built in ``on_client_connect`` on ``client.gui`` / ``client.scene``.
+Shared things (the models, the
 prediction cache, the session recorder) are guarded by locks, because viser runs callbacks
 concurrently in a thread pool.
 
@@ -18,9 +19,10 @@ import io
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Literal
 
 from pih.errors import CheckpointError, PiHError
 from pih.predictor import Prediction, Predictor, SelectorSettings
@@ -67,7 +69,7 @@ class ViewerApp:
                  compare_checkpoint: Path | str | None = None, host: str = "127.0.0.1", port: int = 8080,
                  record_dir: Path | str = "recordings", session_recording: bool = True,
                  torch_threads: int | None = 1, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
-                 scenes_table: bool = True, results_cache: Path | str | None | bool = None,
+                 scenes_table: bool = True, results_cache: Path | str | None | Literal[False] = None,
                  table_page_size: int = TABLE_PAGE_SIZE) -> None:
         self.catalog = SceneCatalog(scenes_dir)
         # Batch-1 inference is a few ms of small matmuls: one intra-op thread is as fast and,
@@ -124,7 +126,7 @@ class ViewerApp:
         models = [("main", self.predictor)] + ([("cmp", self.compare_predictor)] if self.compare_predictor else [])
 
         def scorer(indices: list[int]) -> list[dict]:
-            items = []
+            items: list[tuple[str, Scene | str]] = []
             for i in indices:
                 path = str(self.catalog.entries[i].path)
                 try:
@@ -147,7 +149,7 @@ class ViewerApp:
         def load() -> list[dict] | None:
             if store is None or not paths:
                 return None
-            got = {tag: store.get(k) for tag, k in keys().items()}
+            got: dict[str, Any] = {tag: store.get(k) for tag, k in keys().items()}
             if any(v is None or [r["path"] for r in v] != paths for v in got.values()):
                 return None
             return [merge_rows(a, b) for a, b in zip(got["main"], got.get("cmp", [None] * len(paths)))]
@@ -162,7 +164,7 @@ class ViewerApp:
 
     # ------------------------------------------------------------------ lifecycle
 
-    def start(self) -> "ViewerApp":
+    def start(self) -> ViewerApp:
         import viser
         from viser import _messages
 
@@ -272,7 +274,7 @@ class ViewerApp:
             s.closed = True
 
     def wait_for_session(self, timeout: float = 30.0, client_id: int | None = None,
-                         exclude: set[int] | frozenset[int] = frozenset()) -> "ClientSession":
+                         exclude: set[int] | frozenset[int] = frozenset()) -> ClientSession:
         """The newest ready session (of ``client_id``, or not in ``exclude``), waiting for it."""
         t_end = time.monotonic() + timeout
         with self._session_event:
@@ -387,6 +389,7 @@ def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_
     try:
         print(app.banner(), flush=True)
         if host not in LOCAL_HOSTS:
+            assert app.guard is not None  # set by app.start()
             where = (f"from other machines open http://{socket.gethostname()}:{app.port}/?token={app.guard.token}; "
                      if host in WILDCARD_HOSTS else "")
             print(f"pih: warning: bound to {host}: {where}anyone who can reach this port and knows the URL's "

@@ -107,7 +107,7 @@ class SceneCatalog:
     def _broken_looking_dirs(self, known: set[Path]) -> list[Path]:
         """Children of the root that hold AV2 scenario files but no readable layout (e.g. only
         a map, or a misnamed parquet): listed so that the user sees why they are skipped."""
-        out = []
+        out: list[Path] = []
         if self.root in known:
             return out
         known_s = {str(k) for k in known}
@@ -241,7 +241,7 @@ class SceneCatalog:
             raise PiHError(f"{path}: cannot resolve the path ({one_line(e)})") from None
         if not r.is_relative_to(self.root):
             raise PiHError(f"{path}: refused, the viewer only opens folders under {self.root}")
-        for i, e in enumerate(self.entries):
-            if e.path == r:
+        for i, entry in enumerate(self.entries):
+            if entry.path == r:
                 return i
         raise PiHError(f"{path}: not a scenario folder under {self.root}")

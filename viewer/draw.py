@@ -11,19 +11,45 @@ all lanes are ONE line-segments node, all goals ONE point cloud, and so on. The 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
 # Colours, the draw order (Z) and the layers' node names are pih.display's: the recorder uses the
 # same ones. Re-exported here for the drawing code and the tests.
 from pih.display import (  # noqa: F401
-    AGENT, BACKGROUND, CLUSTER_PALETTE, COMPARE, CROSSWALK, DRIVABLE, FOCAL, FREE_ANCHOR, FULL, FUTURE_GT, HISTORY,
-    LANE_BOUNDARY, LANE_DROPPED, LAYER, ROAD_ANCHOR, Z, cluster_colors, goal_colors, goal_joint, lane_colors,
-    lane_label_rows, path_colors, pick, prob_colors,
+    AGENT,
+    BACKGROUND,
+    CLUSTER_PALETTE,
+    COMPARE,
+    CROSSWALK,
+    DRIVABLE,
+    FOCAL,
+    FREE_ANCHOR,
+    FULL,
+    FUTURE_GT,
+    HISTORY,
+    LANE_BOUNDARY,
+    LANE_DROPPED,
+    LAYER,
+    ROAD_ANCHOR,
+    MapGeometry,
+    StageGeometry,
+    Z,
+    agent_boxes,
+    agent_histories,
+    cluster_colors,
+    focal_future,
+    goal_colors,
+    goal_joint,
+    lane_colors,
+    lane_label_rows,
+    map_geometry,
+    path_colors,
+    pick,
+    prob_colors,
 )
-from pih.display import MapGeometry, StageGeometry, agent_boxes, agent_histories, focal_future, map_geometry
 from pih.scene import Scene
 
 
@@ -279,11 +305,11 @@ class SceneDrawing:
             future = self.future_at(step, focal)
             hist = [xy for _, xy, f in self.histories_at(step, focal) if f]
         ahead = np.array([np.cos(heading), np.sin(heading)])
-        pts = [here[None], here + ahead[None] * 60.0, here + ahead[None] * -15.0]
+        parts = [here[None], here + ahead[None] * 60.0, here + ahead[None] * -15.0]
         if len(future):
-            pts.append(future)
-        pts += hist
-        pts = np.concatenate(pts)
+            parts.append(future)
+        parts += hist
+        pts = np.concatenate(parts)
         lo, hi = pts.min(0), pts.max(0)
         centre = (lo + hi) / 2
         half = np.maximum((hi - lo) / 2 + 12.0, 25.0)
@@ -395,8 +421,8 @@ class SceneDrawing:
         pts = np.empty((len(segs), 2, 3), np.float32)
         pts[..., :2] = segs
         pts[..., 2] = Z["agents"]
-        focal = np.concatenate([np.repeat(is_focal, 4), is_focal])
-        out = [segments_node(node("agents"), pts, pick(focal, FOCAL, AGENT), 2.2)]
+        focal_mask = np.concatenate([np.repeat(is_focal, 4), is_focal])
+        out = [segments_node(node("agents"), pts, pick(focal_mask, FOCAL, AGENT), 2.2)]
         fc = c[is_focal]
         if len(fc):
             faces = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * k for k in range(len(fc))])
@@ -409,8 +435,8 @@ class SceneDrawing:
         segs, own = polyline_segments(lines, Z["history"])
         if len(segs) == 0:
             return []
-        focal = np.array([f for _, _, f in hist])[own]
-        n = segments_node(node("history"), segs, pick(focal, FOCAL, HISTORY), 2.0)
+        focal_mask = np.array([f for _, _, f in hist])[own]
+        n = segments_node(node("history"), segs, pick(focal_mask, FOCAL, HISTORY), 2.0)
         return [n] if n else []
 
     def future_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:

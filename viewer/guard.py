@@ -188,11 +188,11 @@ def guarded(guard: ConnectionGuard):
 
             return original(handler, *args, process_request=check, **kwargs)
 
-        ws_server.serve = serve
+        ws_server.serve = serve  # type: ignore[misc, assignment]  # patched for the duration of the block
         try:
             yield guard
         finally:
-            ws_server.serve = original
+            ws_server.serve = original  # type: ignore[misc]
     if not guard.installed:
         raise RuntimeError("viewer: could not install the connection guard on viser's server "
                            "(viser changed how it starts websockets); refusing to serve unguarded")

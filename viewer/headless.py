@@ -13,7 +13,7 @@ import time
 import msgspec
 
 
-def ws_url(target: "int | str", host: str = "127.0.0.1", token: str | None = None) -> str:
+def ws_url(target: int | str, host: str = "127.0.0.1", token: str | None = None) -> str:
     """The websocket URL of a viewer: ``target`` is its page URL (``app.url``, with ``?token=``)
     or a port (then ``token`` is passed in the query string)."""
     from urllib.parse import urlsplit
@@ -28,12 +28,13 @@ def ws_url(target: "int | str", host: str = "127.0.0.1", token: str | None = Non
 class HeadlessClient:
     """``target``: the viewer's URL (``app.url``: it carries the token) or a port plus ``token``."""
 
-    def __init__(self, target: "int | str", host: str = "127.0.0.1", width: int = 1280, height: int = 800,
+    def __init__(self, target: int | str, host: str = "127.0.0.1", width: int = 1280, height: int = 800,
                  fov_rad: float = 0.42, token: str | None = None) -> None:
         import viser
         from websockets.sync.client import connect
+        from websockets.typing import Subprotocol
 
-        self.ws = connect(ws_url(target, host, token), subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+        self.ws = connect(ws_url(target, host, token), subprotocols=[Subprotocol(f"viser-v{viser.__version__}")], max_size=None,
                           open_timeout=20)
         self.received_bytes = 0
         self.received_frames = 0

@@ -41,7 +41,7 @@ def measure(app, client, session, edits: int = 20, timeout_s: float = 30.0) -> d
     timings = []
     # Drop lanes one by one (each map is new, so every edit predicts afresh); if the scene has
     # fewer clickable lanes than edits, restore them in the same order (again new maps).
-    seq = []
+    seq: list[int] = []
     while len(seq) < edits:
         seq += lanes + lanes[:-1]
     for lid in seq[:edits]:
@@ -55,7 +55,10 @@ def measure(app, client, session, edits: int = 20, timeout_s: float = 30.0) -> d
             raise TimeoutError("the click produced no update")
         timings.append(session.timings[-1])
     fresh = [t for t in timings if not t.cached]
-    med = (lambda xs: float(np.median(xs)) if xs else None)
+
+    def med(xs):
+        return float(np.median(xs)) if xs else None
+
     return {
         "edits": len(timings), "fresh_predictions": len(fresh),
         "median_total_ms": med([t.total_ms for t in timings]),

@@ -8,8 +8,8 @@ loggers to the same keys in ``pih/record.py``; a test checks that no layer lacks
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from pih.display import LAYER, LAYERS, Layer
 from viewer import draw

@@ -14,8 +14,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +69,7 @@ class TableQuery:
     page: int = 0
     page_size: int = 20
 
-    def with_(self, **kw) -> "TableQuery":
+    def with_(self, **kw) -> TableQuery:
         return replace(self, **kw)
 
 
@@ -123,7 +124,8 @@ def sort_rows(rows: Sequence[dict], sort: str, reverse: bool = False) -> list[di
     col, desc = SORTS.get(sort, (sort, True))
     desc = desc != reverse
     text = col in ("scenario_id", "behaviour", "city", "target_type", "name")
-    have, missing = [], []
+    have: list[dict] = []
+    missing: list[dict] = []
     for r in rows:
         v = r.get(col)
         if r.get("state", "done") != "done" or r.get("error"):
@@ -134,6 +136,7 @@ def sort_rows(rows: Sequence[dict], sort: str, reverse: bool = False) -> list[di
             (have if v not in (None, "") else missing).append(r)
         else:
             (have if math.isfinite(_num(v)) else missing).append(r)
+    key: Callable[[dict], Any]
     if text:
         key = lambda r: (str(r.get(col)).lower(), r["index"])  # noqa: E731
     elif col == "MR_K6":  # misses first, the worst of them first
@@ -169,7 +172,7 @@ def pooled(rows: Sequence[dict], prefix: str = "") -> dict | None:
             and math.isfinite(_num(r.get(f"{prefix}minFDE_K6")))]
     if not good:
         return None
-    out = {"n": len(good)}
+    out: dict[str, float] = {"n": len(good)}
     for m in ("minADE_K6", "minFDE_K6", "MR_K6", "brier_minFDE_K6", "minADE_K1", "minFDE_K1", "MR_K1", "lateral_DE"):
         v = np.asarray([_num(r.get(f"{prefix}{m}")) for r in good])
         v = v[np.isfinite(v)]
@@ -311,7 +314,7 @@ class ScenesTable:
 
     # ------------------------------------------------------------------ filling
 
-    def start(self) -> "ScenesTable":
+    def start(self) -> ScenesTable:
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="pih-scenes-table", daemon=True)
             self._thread.start()

@@ -210,7 +210,7 @@ def _parse_xml(path: Path):
         from defusedxml import DefusedXmlException
     except ImportError:  # not installed: refuse anything that could declare entities
         DET = None
-        DefusedXmlException = ValueError  # type: ignore[assignment,misc]
+        DefusedXmlException = ValueError
     try:
         if DET is not None:
             return DET.parse(str(path), forbid_dtd=True).getroot()
@@ -313,9 +313,10 @@ def _load_city_map(resolved: str, mtime_ns: int, size: int) -> CityMap:
         if len(refs) < 2:
             raise DataFormatError(path, f"lane {lid} has fewer than 2 distinct centreline nodes")
 
+        # Called only within this iteration (below), so the loop's current tags / lid are meant.
         def neighbour(key: str) -> int | None:
-            v = tags.get(key, "None")
-            return None if v in ("", "None") else _int(v, path, f"lane {lid} {key}")
+            v = tags.get(key, "None")  # noqa: B023
+            return None if v in ("", "None") else _int(v, path, f"lane {lid} {key}")  # noqa: B023
 
         lane_ids.append(lid)
         rows.append(np.asarray(refs, dtype=np.int64))

@@ -484,7 +484,7 @@ def read_sensor_log(log_dir: Path | str) -> SensorLog:
         city = maps[0].stem.split("____")[1].split("_city")[0].lower()
     a = {c: ann.column(c).to_numpy(zero_copy_only=False) for c in ann.column_names}
     p = {c: poses.column(c).to_numpy(zero_copy_only=False) for c in poses.column_names}
-    for name, cols, path in ((ann_path, a, ann_path), (pose_path, p, pose_path)):
+    for _name, cols, path in ((ann_path, a, ann_path), (pose_path, p, pose_path)):
         for c in ("qw", "qx", "qy", "qz", "tx_m", "ty_m"):
             if not np.isfinite(cols[c].astype(np.float64)).all():
                 raise DataFormatError(path, f"column {c} has non-finite values")

@@ -3,16 +3,16 @@
 A format is one module (or object) with ``name``, ``detect(path) -> bool`` (a file or folder),
 ``find(root) -> list[Path]`` (its scene sources at or below ``root``), ``select(files) ->
 list[str]`` (its scene sources among the path strings of one walk of a tree, so that a folder of
-25,000 scenes is listed in one pass for every format) and ``read(path) -> Scene``. Adding a dataset: write the module, add one line to :data:`FORMATS`,
-add its tests (README, "Adding a dataset format").
+25,000 scenes is listed in one pass for every format) and ``read(path) -> Scene``.
+Adding a dataset: write the module, add one line to :data:`FORMATS`, add its tests (README, "Adding a dataset format").
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from pih.data import av1, av2, scenarionet
 from pih.errors import DataFormatError
@@ -30,7 +30,7 @@ class SceneFormat:
     select: Callable[[list[str]], list[str]]
 
     @staticmethod
-    def of(module) -> "SceneFormat":
+    def of(module) -> SceneFormat:
         """The entry of a format module (module-level ``name``, ``detect``, ``find``, ``read``, ``select``)."""
         return SceneFormat(module.name, module.detect, module.find, module.read, module.select)
 

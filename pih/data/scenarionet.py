@@ -53,8 +53,7 @@ import numpy as np
 from pih.data.kinematics import backward_velocity
 from pih.data.windows import cut_track_windows, safe_id, zero_velocity_at_run_starts
 from pih.errors import DataFormatError, DataRepairWarning, SceneError
-from pih.scene import (CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, LaneGraph, MapAreas, Scene,
-                       lanes_near_points)
+from pih.scene import CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, LaneGraph, MapAreas, Scene, lanes_near_points
 
 name = "scenarionet"
 
@@ -90,9 +89,11 @@ def _safe_globals() -> dict[tuple[str, str], object]:
     import collections
 
     try:
-        from numpy._core import multiarray as ma, numeric as nu
+        from numpy._core import multiarray as ma
+        from numpy._core import numeric as nu
     except ImportError:  # numpy < 2
-        from numpy.core import multiarray as ma, numeric as nu  # type: ignore[no-redef]
+        from numpy.core import multiarray as ma  # type: ignore[no-redef]
+        from numpy.core import numeric as nu  # type: ignore[no-redef]
     allowed: dict[tuple[str, str], object] = {}
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
         allowed[(mod, "_reconstruct")] = ma._reconstruct
@@ -128,7 +129,8 @@ _ALLOWED: dict[tuple[str, str], object] | None = None
 
 class SafeUnpickler(pickle.Unpickler):
     """An Unpickler that builds only numpy arrays / dtypes / scalars, builtin containers,
-    ``collections.defaultdict`` / ``OrderedDict`` and ``_codecs.encode`` (protocol-2 bytes) (an explicit allow-list: no ``eval``, ``exec``,
+    ``collections.defaultdict`` / ``OrderedDict`` and ``_codecs.encode`` (protocol-2 bytes) (an explicit allow-list:
+    no ``eval``, ``exec``,
     ``getattr``, ``__import__``, ``os.system``, no classes of the converter such as
     ``__main__.AgentType``). Anything else raises DataFormatError before it is imported."""
 
@@ -369,7 +371,7 @@ def _read_map(features: object, path: Path, dataset: str) -> _MapParts:
         return out
 
     lefts, rights, inter, ltype, succ, pred, ln, rn = [], [], [], [], [], [], [], []
-    for (fid, feat, pts), lid in zip(raw, int_ids):
+    for (_fid, feat, pts), lid in zip(raw, int_ids):
         left, right = offset_boundaries(pts, _half_width(feat))
         lefts.append(left)
         rights.append(right)

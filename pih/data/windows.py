@@ -13,7 +13,6 @@ import numpy as np
 from pih.scene import CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, LaneGraph, MapAreas, Scene, lanes_near_points
 
 
-
 def safe_id(text: object, max_len: int = 120) -> str:
     """``text`` cut to ``max_len`` characters and made a safe folder name by the project's one
     rule, :func:`pih.paths.safe_name` (only [A-Za-z0-9_.-], no '..', no leading '.' or '-').
@@ -86,7 +85,7 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
     for start in window_starts(len(timestamps_ns), length, cfg.stride, cfg.num_observed, keyframe_period):
         sl = slice(start, start + length)
         win_valid = ag.valid[:, sl]
-        full = win_valid.all(-1)
+        full = np.asarray(win_valid.all(-1))
         travel = np.linalg.norm(ag.position_m[:, start + length - 1] - ag.position_m[:, start], axis=-1)
         focal_candidates = np.flatnonzero(vehicle & full & (travel >= cfg.min_travel_m))
         present = win_valid[:, cur_off]

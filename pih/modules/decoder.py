@@ -12,6 +12,8 @@ from pih.modules.lateral import PATH_SCALE_M
 class TrajectoryDecoder(nn.Module):
     """Decode one future trajectory [..., F, 2] (agent frame, metres) per (path, goal) pair."""
 
+    ramp: torch.Tensor  # buffer
+
     def __init__(self, hidden: int, future_steps: int) -> None:
         super().__init__()
         self.f = future_steps

@@ -28,6 +28,8 @@ def waypoint_inputs(points_m: torch.Tensor, arc_frac: torch.Tensor, flag: float 
 class LateralPredictor(nn.Module):
     """(Z_tar [B, H], E_P [B, L, H], valid [B, L]) -> logits [B, L], offsets [B, L, M, 2], E'_P [B, L, H]."""
 
+    arc_frac: torch.Tensor  # buffer
+
     def __init__(self, hidden: int, mcg_blocks: int, num_waypoints: int) -> None:
         super().__init__()
         self.m = num_waypoints

@@ -15,8 +15,15 @@ import pyarrow.feather as feather
 import pyarrow.parquet as pq
 import pytest
 
-from pih.data.av2 import (WindowConfig, cut_windows, find_scenario_dirs, read_map, read_scenario, read_sensor_log,
-                          write_scenario)
+from pih.data.av2 import (
+    WindowConfig,
+    cut_windows,
+    find_scenario_dirs,
+    read_map,
+    read_scenario,
+    read_sensor_log,
+    write_scenario,
+)
 from pih.errors import DataFormatError, DataRepairWarning
 from pih.geometry import point_to_polylines
 from tests.conftest import FORECASTING, SENSOR_LOGS, read_quiet

@@ -16,8 +16,14 @@ import pytest
 
 from pih.data import find_scenes, read_scene
 from pih.data.av2 import WindowConfig
-from pih.data.scenarionet import (SafeUnpickler, crosswalk_edges, read_log, read_scenarionet, rebuild_successors,
-                                  safe_load, scenarionet_windows)
+from pih.data.scenarionet import (
+    SafeUnpickler,
+    crosswalk_edges,
+    read_scenarionet,
+    rebuild_successors,
+    safe_load,
+    scenarionet_windows,
+)
 from pih.data.windows import safe_id, window_starts
 from pih.errors import DataFormatError, DataRepairWarning
 from pih.features import scene_features

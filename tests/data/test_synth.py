@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from pih.data import synth
+from pih.data.av2 import read_map, read_scenario, scenario_files, write_scenario
 from pih.data.synth.geometry import _resample, _wrap
 from pih.data.synth.maps import _generate_map
 from pih.data.synth.routing import _MapInfo
 from pih.data.synth.stats import _cv_endpoint_error, _real_scenes
-from pih.data.av2 import read_map, read_scenario, scenario_files, write_scenario
 from pih.errors import DataRepairWarning, PiHError
 from pih.scene import CATEGORY_FOCAL, LaneGraph, Scene
 

@@ -186,10 +186,9 @@ def _handshake(port: int, path: str = "/", headers: dict | None = None, websocke
 
 def test_foreign_origin_and_missing_token_are_refused(app, tab):
     """Only the viewer's own page (right Host, own Origin or none, this run's token) connects."""
+    import viser
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
-
-    import viser
 
     port, token = app.port, app.guard.token
     sub = [f"viser-v{viser.__version__}"]

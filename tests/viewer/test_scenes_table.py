@@ -13,8 +13,7 @@ import pytest
 from tests.viewer.test_app import SCENES, app, checkpoints, index_of, scenes_dir, tab, wait_for  # noqa: F401
 from viewer.app import ViewerApp
 from viewer.headless import HeadlessClient
-from viewer.scenes_table import (ScenesTable, TableQuery, histogram, merge_rows, page_markdown, pooled, query,
-                                 sort_rows)
+from viewer.scenes_table import ScenesTable, TableQuery, histogram, merge_rows, page_markdown, pooled, query, sort_rows
 
 NAN = math.nan
 

@@ -3,15 +3,35 @@ helpers about a scene's target (used by the session's parts and by the app)."""
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pih.scene import Scene
 
+if TYPE_CHECKING:
+    from viewer.scenes_table import TablePage
+
 CAMERA_FOV_RAD = np.deg2rad(24.0)
 PLAY_HZ = 10.0  # Play steps the drawn frame this often (the data's rate: real time)
 TABLE_REFRESH_S = 0.4  # a tab redraws its table at most this often while the fill runs
+
+
+class SessionState:
+    """Base of ClientSession's parts (the mixins): the declared types of the state that several
+    parts assign. Declarations only, for the type checker; ClientSession.__init__ sets the values."""
+
+    index: int | None
+    target: int | None
+    pred_step: int | None
+    _play_thread: threading.Thread | None
+    last_click: dict | None
+    robustness: dict | None
+    last_record: Path | None
+    table_page: TablePage | None
 
 
 @dataclass

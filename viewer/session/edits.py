@@ -17,9 +17,10 @@ from pih.predictor import SelectorSettings
 from pih.scene import Scene, map_drop_lane_ids, without_lanes
 from viewer.catalog import one_line
 from viewer.mdsafe import md_code, md_text, safe_markdown
+from viewer.session.common import SessionState
 
 
-class EditsMixin:
+class EditsMixin(SessionState):
     """Actions that change what the model sees or what is drawn (public API: tests drive them)."""
 
     def select(self, index: int, t0: float | None = None, reason: str = "select scene") -> bool:
@@ -56,12 +57,12 @@ class EditsMixin:
             self.robustness = None
             self.message = ""
             self._show_index(index)
-            e = cat.entries[index]
+            entry = cat.entries[index]
             # Titles, descriptions, ids and names come from the data: no images, no HTML (mdsafe).
-            desc = [f"**{md_text(e.title)}**" if e.title else f"**{md_code(scene.scenario_id)}**"]
-            if e.description or scene.description:
-                desc.append(safe_markdown(e.description or scene.description))
-            desc.append(f"{md_code(e.name)} · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
+            desc = [f"**{md_text(entry.title)}**" if entry.title else f"**{md_code(scene.scenario_id)}**"]
+            if entry.description or scene.description:
+                desc.append(safe_markdown(entry.description or scene.description))
+            desc.append(f"{md_code(entry.name)} · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
                         f"city {md_text(scene.city or '–')}")
             if drawing.notes:
                 desc.append("⚠ large map, drawing limited: " + "; ".join(drawing.notes) + " (the model sees all of it)")

@@ -13,9 +13,10 @@ import time
 
 from viewer.layers import LAYERS
 from viewer.mdsafe import md_code, md_text
+from viewer.session.common import SessionState
 
 
-class GuiMixin:
+class GuiMixin(SessionState):
     """Builds the tab's GUI and routes its events to the session's actions."""
 
     def _build_gui(self) -> None:

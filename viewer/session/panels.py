@@ -9,10 +9,10 @@ import numpy as np
 
 from pih.predictor import Prediction
 from viewer.mdsafe import md_code, md_text
-from viewer.session.common import UpdateTiming, fmt, multi_mode_key
+from viewer.session.common import SessionState, UpdateTiming, fmt, multi_mode_key
 
 
-class PanelsMixin:
+class PanelsMixin(SessionState):
     """Markdown of the session's state (called with ``self.lock`` held or on a snapshot)."""
 
     def _status_md(self) -> str:
@@ -55,8 +55,8 @@ class PanelsMixin:
         scores = []
         for name, p in (("PiH", pred), (self.app.compare_predictor.name if self.app.compare_predictor else "", cmp)):
             if p is not None:
-                sc = p.output.scores[0][p.output.trajectory_valid[0]].numpy()
-                scores.append(f"{name} scores: " + ", ".join(f"{v:.2f}" for v in np.sort(sc)[::-1]))
+                sv = p.output.scores[0][p.output.trajectory_valid[0]].numpy()
+                scores.append(f"{name} scores: " + ", ".join(f"{v:.2f}" for v in np.sort(sv)[::-1]))
         tail = "\n\n" + "  \n".join(scores)
         if metrics is None:
             sc = pred.scene

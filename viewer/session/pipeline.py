@@ -13,10 +13,10 @@ import time
 from pih.display import scene_metrics, stage_geometry
 from pih.scene import without_lanes
 from viewer.catalog import one_line
-from viewer.session.common import UpdateTiming
+from viewer.session.common import SessionState, UpdateTiming
 
 
-class UpdateMixin:
+class UpdateMixin(SessionState):
     """update() (re-predict and redraw) and redraw() (layer switches and frame only)."""
 
     def _snapshot(self) -> dict:
@@ -52,8 +52,6 @@ class UpdateMixin:
             self.client.flush()
 
     def _update_locked(self, view: dict, t0: float, reason: str) -> UpdateTiming | None:
-        from pih.display import scene_metrics, stage_geometry
-
         app = self.app
         tm = UpdateTiming(reason=reason, total_ms=0.0)
         error = None

@@ -16,6 +16,7 @@ from pih.paths import inside, safe_name
 from pih.predictor import Prediction
 from viewer.catalog import one_line
 from viewer.mdsafe import md_code, md_text
+from viewer.session.common import SessionState
 
 SESSION_RECORDING_MAX_MB = 200  # default cap of one session recording (--session-recording-max-mb)
 SESSION_QUEUE = 64  # predictions waiting to be logged; more are dropped (and counted)
@@ -150,7 +151,7 @@ class SessionRecorder:
 
 
 
-class RecordMixin:
+class RecordMixin(SessionState):
     """The Record button: the current scene, edits and prediction as one .rrd file."""
 
     def record(self) -> Path | None:

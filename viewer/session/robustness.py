@@ -7,10 +7,10 @@ import numpy as np
 
 from viewer.catalog import one_line
 from viewer.mdsafe import md_text
-from viewer.session.common import multi_mode_key
+from viewer.session.common import SessionState, multi_mode_key
 
 
-class RobustnessMixin:
+class RobustnessMixin(SessionState):
     """compute_robustness(): the sweep over pih.evaluate.ROBUSTNESS_RATES (predictions cached)."""
 
     def compute_robustness(self) -> dict | None:
@@ -63,7 +63,10 @@ class RobustnessMixin:
                 lines = ["| model | minADE 0→10 % | minFDE 0→10 % |", "|---|---:|---:|"]
                 for name, r in res["models"].items():
                     a, f = r["minADE"], r["minFDE"]
-                    rel = (lambda v: f" ({(v[-1] / v[0] - 1) * 100:+.0f} %)" if v[0] > 0 else "")
+
+                    def rel(v):
+                        return f" ({(v[-1] / v[0] - 1) * 100:+.0f} %)" if v[0] > 0 else ""
+
                     lines.append(f"| {name} | {a[0]:.2f} → {a[-1]:.2f}{rel(a)} | {f[0]:.2f} → {f[-1]:.2f}{rel(f)} |")
                 self.g_robust_md.content = "\n".join(lines) + f"\n\nSeed {seed}, L̄={sel.num_paths} M̄={sel.num_goals} K={sel.num_modes}."
                 self.robustness = res

@@ -11,10 +11,10 @@ import numpy as np
 
 from viewer.mdsafe import md_text
 from viewer.scenes_table import ALL, SORTS, THRESHOLDS, histogram, page_markdown, pooled, step_series, summary_markdown
-from viewer.session.common import TABLE_REFRESH_S
+from viewer.session.common import TABLE_REFRESH_S, SessionState
 
 
-class TableMixin:
+class TableMixin(SessionState):
     """The scenes-table panel: its widgets, its query and its redraw on the fill's progress."""
 
     def _build_table_gui(self, gui) -> None:
@@ -169,8 +169,9 @@ class TableMixin:
         edges, counts = histogram(rows, "minFDE_K6", prefixes=prefixes)
         if sum(int(c.sum()) for c in counts) == 0:
             return
-        data, series = [], [{"label": "minFDE m"}]
-        for p, c, name, color in zip(prefixes, counts, (self.app.predictor.name, cmp.name if cmp else ""),
+        data: list[np.ndarray] = []
+        series: list[dict] = [{"label": "minFDE m"}]
+        for _p, c, name, color in zip(prefixes, counts, (self.app.predictor.name, cmp.name if cmp else ""),
                                      ("#16a048", "#ff820e")):
             x, y = step_series(edges, c)
             if not data:

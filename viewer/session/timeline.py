@@ -15,10 +15,10 @@ import numpy as np
 from pih.errors import PiHError
 from pih.scene import CATEGORY_SCORED
 from viewer.mdsafe import md_code, md_text
-from viewer.session.common import PLAY_HZ, observed_steps
+from viewer.session.common import PLAY_HZ, SessionState, observed_steps
 
 
-class TimeMixin:
+class TimeMixin(SessionState):
     """Target and time actions, and the Time folder's widgets kept in step with them."""
 
     def _target_problem(self, agent: int, step: int) -> str | None:
@@ -42,6 +42,7 @@ class TimeMixin:
         """(label, agent row) of the agents that may be the target at the current step: the
         scene's focal first, then scored / to-predict agents, then the rest, nearest first."""
         base, step = self.base, self.pred_step
+        assert step is not None  # set with the scene
         ag = base.agents
         ttp = {str(t) for t in (base.extras.get("tracks_to_predict") or [])}
         here = ag.position_m[self.target if self.target is not None else base.focal_index, step]
@@ -86,6 +87,7 @@ class TimeMixin:
 
     def _time_md(self) -> str:
         base, f, step = self.base, self.frame, self.pred_step
+        assert step is not None  # set with the scene
         dt = (f - step) / 10.0
         rel = "the current step" if f == step else f"{dt:+.1f} s from the current step"
         own = "" if step == base.current_step else f" (moved from the scene's own {base.current_step})"
@@ -108,6 +110,7 @@ class TimeMixin:
                 return False
             if agent == self.target:
                 return True
+            assert self.pred_step is not None  # set with the scene
             why = self._target_problem(agent, self.pred_step)
             scene = None
             if why is None:
@@ -126,6 +129,7 @@ class TimeMixin:
             self.time_note = ""
             self._refresh_time_gui()
             self._aim_camera()
+            assert scene is not None  # why is None: the replace above succeeded
             tid = scene.focal_track_id
         self.update(t0, f"{reason or 'target'} {tid}")
         return True
@@ -203,6 +207,7 @@ class TimeMixin:
                 self._time_refuse(f"frame {frame} has {frame + 1} steps of history; predicting needs {need} "
                                   f"({need / 10:.0f} s): use frame {need - 1} or later")
                 return False
+            assert self.target is not None  # set with the scene
             why = self._target_problem(self.target, frame)
             scene = None
             if why is None:
@@ -230,6 +235,7 @@ class TimeMixin:
             own = self.base.current_step
             self.time_note = ""
             target = self.target
+            assert target is not None  # set with the scene
             if self._target_problem(target, own) is not None:
                 self.time_note = (f"target {md_code(self.base.agents.track_id[target])} cannot be predicted at step "
                                   f"{own}: back to the scene's focal agent")

@@ -9,16 +9,35 @@ vehicle and its timing) around the planner.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
-from pih.data.synth.constants import (BEHAVIOURS, DT_S, EVENT_STEP_RANGE, NUM_OBSERVED, OFF_MAP_MIN_DIST_M,
-                                      SIM_STEPS, WINDOW_SLACK, SynthError, _needed_length, _Retry)
+from pih.data.synth.constants import (
+    BEHAVIOURS,
+    DT_S,
+    EVENT_STEP_RANGE,
+    NUM_OBSERVED,
+    OFF_MAP_MIN_DIST_M,
+    SIM_STEPS,
+    WINDOW_SLACK,
+    SynthError,
+    _needed_length,
+    _Retry,
+)
 from pih.data.synth.geometry import _cum_length, _headings, _hermite, _integrate, _resample, _wrap
-from pih.data.synth.routing import (_arc, _blend, _finalize, _MapInfo, _project, _Raw, _raw_route, _route_backward,
-                                    _route_forward)
+from pih.data.synth.routing import (
+    _arc,
+    _blend,
+    _finalize,
+    _MapInfo,
+    _project,
+    _Raw,
+    _raw_route,
+    _route_backward,
+    _route_forward,
+)
 from pih.data.synth.traffic import _Agent, _vehicle
 
 #: trigger(s_now, v_now) -> (new focal path, extra stops, keep old stops) or None (no room there).
@@ -40,7 +59,7 @@ class _Plan:
     v_focal: float = 10.0
     #: For manoeuvres started at a fixed step (lane change, U-turn, pull-off, yield stop):
     #: trigger(s_now, v_now) -> (new focal path, extra stops, keep old stops) or None (cannot).
-    trigger: object = None
+    trigger: _Trigger | None = None
     trigger_step: int | None = None
     window_start: int | None = None
 
@@ -344,7 +363,7 @@ def _plan_focal(rng: np.random.Generator, info: _MapInfo, behaviour: str) -> _Pl
         raise SynthError(f"behaviour {behaviour!r} cannot be staged on this map: no lane suits it")
     anchor = int(cands[int(rng.integers(len(cands)))])
     v_f = float(rng.uniform(*spec.speed_mps))
-    t_nominal_s = (WINDOW_SLACK / 2 + np.mean(EVENT_STEP_RANGE[behaviour])) * DT_S
+    t_nominal_s = (WINDOW_SLACK / 2 + float(np.mean(EVENT_STEP_RANGE[behaviour]))) * DT_S
     lead_in = v_f * t_nominal_s + 40.0
     back = _route_backward(rng, info, anchor, lead_in)
     if spec.ends_at_anchor:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from pih.errors import PiHError
 
-
 DT_S = 0.1
 NUM_STEPS = 110
 NUM_OBSERVED = 50

@@ -7,8 +7,15 @@ import math
 import numpy as np
 
 from pih.data.synth.behaviours import _Plan
-from pih.data.synth.constants import (DESCRIPTIONS, DT_S, EVENT_STEP_RANGE, NUM_OBSERVED, OFF_MAP_MIN_DIST_M,
-                                      WINDOW_SLACK, _Retry)
+from pih.data.synth.constants import (
+    DESCRIPTIONS,
+    DT_S,
+    EVENT_STEP_RANGE,
+    NUM_OBSERVED,
+    OFF_MAP_MIN_DIST_M,
+    WINDOW_SLACK,
+    _Retry,
+)
 from pih.data.synth.routing import _MapInfo, _project
 from pih.data.synth.simulation import _SimOut
 

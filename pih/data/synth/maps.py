@@ -170,7 +170,7 @@ def _map_straight(mb: _MapBuilder, rng: np.random.Generator, min_lanes: int) -> 
 def _map_curved(mb: _MapBuilder, rng: np.random.Generator, min_lanes: int) -> None:
     pieces = [(float(rng.uniform(110, 170)), 0.0, 0.0)]
     sign = rng.choice([-1.0, 1.0])
-    for c in range(int(rng.integers(1, 3))):
+    for _c in range(int(rng.integers(1, 3))):
         radius = float(rng.uniform(30, 90))
         angle = math.radians(float(rng.uniform(55, 120)))
         trans = float(rng.uniform(12, 25))
@@ -311,11 +311,11 @@ def _map_intersection(mb: _MapBuilder, rng: np.random.Generator, n_arms: int, mi
                 pairs = [(n_in - 1, n_out - 1)]
             for k, m in pairs:
                 _connector(mb, arm_in, k, arm_out, m, width)
-    corners = []
+    corner_pts = []
     for arm in arms:
-        corners.append(_offset(arm.pts[0], arm.yaw[0], -arm.n_fwd * width - 0.5))
-        corners.append(_offset(arm.pts[0], arm.yaw[0], arm.n_bwd * width + 0.5))
-    corners = np.array(corners)
+        corner_pts.append(_offset(arm.pts[0], arm.yaw[0], -arm.n_fwd * width - 0.5))
+        corner_pts.append(_offset(arm.pts[0], arm.yaw[0], arm.n_bwd * width + 0.5))
+    corners = np.array(corner_pts)
     order = np.argsort(np.arctan2(corners[:, 1], corners[:, 0]))
     mb.areas.append(corners[order])
 
@@ -358,7 +358,8 @@ def generate_map(rng: np.random.Generator, kind: str | None = None) -> MapData:
     """A procedural road map of ``kind`` (one of :data:`MAP_KINDS`; random if None).
 
     Lanes are 20–57 m pieces (shorter on curves, so that outer lanes stay under 60 m) linked
-    by successors, with boundaries one lane width apart (3.3–3.8 m), neighbour links between parallel same-direction lanes, both travel directions,
+    by successors, with boundaries one lane width apart (3.3–3.8 m), neighbour links between parallel
+    same-direction lanes, both travel directions,
     1–3 lanes per direction, intersections with left/right/straight connector lanes
     (is_intersection), drivable-area polygons and a few crosswalks. The whole map is rotated
     by a random angle about the origin.

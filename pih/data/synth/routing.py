@@ -123,11 +123,11 @@ class _Raw:
     def s(self) -> np.ndarray:
         return _cum_length(self.pts)
 
-    def cut(self, s_max: float) -> "_Raw":
+    def cut(self, s_max: float) -> _Raw:
         keep = self.s < s_max
         return _Raw(self.pts[keep], self.lane[keep], self.slane[keep])
 
-    def after(self, s_min: float) -> "_Raw":
+    def after(self, s_min: float) -> _Raw:
         keep = self.s > s_min
         return _Raw(self.pts[keep], self.lane[keep], self.slane[keep])
 
@@ -143,19 +143,21 @@ class _Raw:
         return pts, self.lane[idx], q - origin[idx]
 
     @staticmethod
-    def join(*parts: "_Raw") -> "_Raw":
-        parts = [p for p in parts if len(p.pts)]
+    def join(*parts: _Raw) -> _Raw:
+        parts = tuple(p for p in parts if len(p.pts))
         return _Raw(np.concatenate([p.pts for p in parts]), np.concatenate([p.lane for p in parts]),
                     np.concatenate([p.slane for p in parts]))
 
     @staticmethod
-    def free(pts: np.ndarray) -> "_Raw":
+    def free(pts: np.ndarray) -> _Raw:
         return _Raw(np.asarray(pts, dtype=np.float64), np.full(len(pts), -1, dtype=np.int64), np.zeros(len(pts)))
 
 
 def _raw_route(info: _MapInfo, route: list[int]) -> _Raw:
     """The centrelines of ``route`` chained into one raw path."""
-    pts, lane, slane = [], [], []
+    pts: list[np.ndarray] = []
+    lane: list[np.ndarray] = []
+    slane: list[np.ndarray] = []
     for n, l in enumerate(route):
         c, cum = info.cl[l], info.cum[l]
         first = 1 if n and np.linalg.norm(c[0] - pts[-1][-1]) < 1.0 else 0

@@ -140,8 +140,8 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
     stop_off = np.full((a, k_max), SIM_STEPS + 1)
     stop_wait = np.full((a, k_max), 10 ** 6)
     for i, row in enumerate(stops):
-        for k, (s_k, on_k, off_k, w_k) in enumerate(row):
-            stop_s[i, k], stop_on[i, k], stop_off[i, k], stop_wait[i, k] = s_k, on_k, off_k, w_k
+        for j, (s_k, on_k, off_k, w_k) in enumerate(row):
+            stop_s[i, j], stop_on[i, j], stop_off[i, j], stop_wait[i, j] = s_k, on_k, off_k, w_k
 
     half = np.array([ag.size_m[0] / 2 for ag in agents])
     a_max = np.array([ag.a_max for ag in agents])
@@ -177,6 +177,7 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
     inf_row = np.full(a, np.inf)
     for t in range(SIM_STEPS):
         if t == plan.trigger_step:
+            assert plan.trigger is not None  # a trigger step comes with its trigger
             made = plan.trigger(float(s[0]), float(v[0]))
             if made is None:
                 raise _Retry("the focal's manoeuvre has no room where the focal is")

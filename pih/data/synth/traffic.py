@@ -9,7 +9,7 @@ import numpy as np
 
 from pih.data.synth.constants import SIM_STEPS, _needed_length
 from pih.data.synth.geometry import _headings, _offset
-from pih.data.synth.routing import _finalize, _MapInfo, _Raw, _raw_route, _blend, _route_forward
+from pih.data.synth.routing import _blend, _finalize, _MapInfo, _Raw, _raw_route, _route_forward
 
 if TYPE_CHECKING:
     from pih.data.synth.behaviours import _Plan
@@ -138,8 +138,8 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
                       pulses=int(rng.random() < 0.25), bus=bus)
         if rng.random() < 0.22:  # a lane change somewhere ahead
             s_lc = u + float(rng.uniform(5, 90))
-            _, l_at, _ = raw.at(np.array([s_lc]))
-            l_at = int(l_at[0])
+            _, l_arr, _ = raw.at(np.array([s_lc]))
+            l_at = int(l_arr[0])
             if l_at >= 0 and not info.inter[l_at]:
                 nbs = [x for x in (int(info.ln[l_at]), int(info.rn[l_at])) if x >= 0]
                 if nbs:

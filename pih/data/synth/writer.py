@@ -14,13 +14,23 @@ import numpy as np
 
 from pih.data.av2 import MapData, read_map, write_scenario
 from pih.data.synth.behaviours import _anchor_candidates, _Plan, _plan_focal
-from pih.data.synth.constants import (BEHAVIOUR_MAPS, BEHAVIOURS, DEFAULT_MIX, DT_S, EVENT_STEP_RANGE, NUM_OBSERVED,
-                                      NUM_STEPS, WINDOW_SLACK, SynthError, _Retry)
+from pih.data.synth.constants import (
+    BEHAVIOUR_MAPS,
+    BEHAVIOURS,
+    DEFAULT_MIX,
+    DT_S,
+    EVENT_STEP_RANGE,
+    NUM_OBSERVED,
+    NUM_STEPS,
+    WINDOW_SLACK,
+    SynthError,
+    _Retry,
+)
 from pih.data.synth.geometry import _wrap
 from pih.data.synth.labels import _check_label, _describe, _event_step, _timing_shift
 from pih.data.synth.maps import _generate_map
 from pih.data.synth.routing import _MapInfo
-from pih.data.synth.simulation import _simulate, _SimOut
+from pih.data.synth.simulation import _SimOut, _simulate
 from pih.data.synth.traffic import _Agent, _spawn_others
 from pih.scene import CATEGORY_FOCAL, CATEGORY_SCORED, AgentTracks, Scene
 
@@ -50,8 +60,8 @@ def _build_scene(rng: np.random.Generator, noise_rng: np.random.Generator, info:
     valid = (steps[None] >= first[:, None]) & (steps[None] <= last[:, None])
     valid[0] = True
     count = valid.sum(1)
-    keep = [0] + [i for i in np.argsort(-count[1:], kind="stable") + 1 if count[i] >= 10][:20]
-    keep = np.array(sorted(keep))
+    keep_rows = [0] + [i for i in np.argsort(-count[1:], kind="stable") + 1 if count[i] >= 10][:20]
+    keep = np.array(sorted(keep_rows))
     if len(keep) < 6:
         raise _Retry(f"only {len(keep) - 1} other agents are visible")
     pos, yaw, speed, valid = pos[keep], yaw[keep], speed[keep], valid[keep]

@@ -63,8 +63,9 @@ def straight_path(cfg: AnchorConfig) -> np.ndarray:
     return np.stack([s, np.zeros_like(s)], axis=-1)
 
 
-def road_following_candidates(lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfig,
-                              centerlines_agent: np.ndarray | None = None) -> RoadFollowingCandidates:
+def road_following_candidates(
+    lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfig, centerlines_agent: np.ndarray | None = None
+) -> RoadFollowingCandidates:
     """Depth-first search along successors from the lanes under the agent (docs/design.md: anchors).
 
     ``centerlines_agent`` [N, C, 2] may be passed when the caller already moved the
@@ -169,4 +170,3 @@ def fit_free_move_anchors(paths_m: np.ndarray, num_anchors: int = 64, seed: int 
     # Order by lateral end position (left to right) so anchor indices read sensibly in the UI.
     order = np.lexsort((centres[:, -1, 0], -centres[:, -1, 1]))
     return centres[order].astype(np.float32)
-

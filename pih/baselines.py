@@ -13,7 +13,12 @@ CV_WINDOW_STEPS = 3
 #: (speed factor, yaw-rate offset rad/s, score) of the cv-k6 modes; the first is plain CV with
 #: the observed yaw rate.
 CV_K6_MODES: tuple[tuple[float, float, float], ...] = (
-    (1.0, 0.0, 0.35), (0.6, 0.0, 0.15), (1.3, 0.0, 0.15), (1.0, 0.25, 0.125), (1.0, -0.25, 0.125), (0.0, 0.0, 0.1),
+    (1.0, 0.0, 0.35),
+    (0.6, 0.0, 0.15),
+    (1.3, 0.0, 0.15),
+    (1.0, 0.25, 0.125),
+    (1.0, -0.25, 0.125),
+    (0.0, 0.0, 0.1),
 )
 
 

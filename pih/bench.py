@@ -33,8 +33,14 @@ def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
-def run_bench(predictor: Predictor, scenes: list[Scene], repeats: int = 50, batch: int = 64,
-              train_steps: int = 5, sel: SelectorSettings = SelectorSettings()) -> dict:
+def run_bench(
+    predictor: Predictor,
+    scenes: list[Scene],
+    repeats: int = 50,
+    batch: int = 64,
+    train_steps: int = 5,
+    sel: SelectorSettings = SelectorSettings(),
+) -> dict:
     """All figures of `pih bench` (see the module docstring), as a JSON-ready dict."""
     if not scenes:
         raise ValueError("bench needs at least one scene")
@@ -84,7 +90,8 @@ def run_bench(predictor: Predictor, scenes: list[Scene], repeats: int = 50, batc
         "batch": batch,
         "num_scenes": len(scenes),
         "torch_threads": torch.get_num_threads(),
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + f", {torch.get_num_threads()} threads",
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip()
+        + f", {torch.get_num_threads()} threads",
         "model": predictor.name,
     }
 

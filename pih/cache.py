@@ -51,9 +51,16 @@ def _features_of(args: tuple[str, FeatureConfig, float, int]):
         return path, str(e), None, None
 
 
-def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(), workers: int = 2,
-                progress: bool = True, limit: int | None = None, max_drop_rate: float = 0.0,
-                drop_seed: int = 0) -> int:
+def build_cache(
+    data_dir: Path,
+    out: Path,
+    cfg: FeatureConfig = FeatureConfig(),
+    workers: int = 2,
+    progress: bool = True,
+    limit: int | None = None,
+    max_drop_rate: float = 0.0,
+    drop_seed: int = 0,
+) -> int:
     """Featurise every scenario folder under ``data_dir`` into ``out``; returns the scene count.
 
     Unreadable scenes are skipped and listed in meta.json under "skipped" (never silently).
@@ -74,8 +81,12 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    rates = [float(np.random.default_rng([drop_seed, i]).uniform(min(0.02, max_drop_rate), max_drop_rate))
-             if max_drop_rate > 0 else 0.0 for i in range(len(dirs))]
+    rates = [
+        float(np.random.default_rng([drop_seed, i]).uniform(min(0.02, max_drop_rate), max_drop_rate))
+        if max_drop_rate > 0
+        else 0.0
+        for i in range(len(dirs))
+    ]
     jobs = [(d, cfg, r, drop_seed) for d, r in zip(dirs, rates)]
     results: dict[str, np.memmap] = {}
     ids, behaviours, skipped = [], [], []
@@ -90,8 +101,9 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
                 continue
             if not results:
                 for name, a in arrays.items():
-                    results[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=a.dtype,
-                                                              shape=(len(jobs),) + a.shape)
+                    results[name] = np.lib.format.open_memmap(
+                        tmp / f"{name}.npy", mode="w+", dtype=a.dtype, shape=(len(jobs),) + a.shape
+                    )
             for name, a in arrays.items():
                 results[name][n_ok] = a
             ids.append(sid)
@@ -111,9 +123,17 @@ def build_cache(data_dir: Path, out: Path, cfg: FeatureConfig = FeatureConfig(),
         np.save(tmp / f"{name}.tmp.npy", np.ascontiguousarray(full[:n_ok]))
         del full
         os.replace(tmp / f"{name}.tmp.npy", tmp / f"{name}.npy")
-    meta = {"feature_config": to_dict(cfg), "num_scenes": n_ok, "scenario_ids": ids, "behaviours": behaviours,
-            "skipped": skipped, "source": str(data_dir), "max_drop_rate": max_drop_rate, "drop_seed": drop_seed,
-            "drop_mode": TRAIN_DROP_MODE if max_drop_rate > 0 else None}
+    meta = {
+        "feature_config": to_dict(cfg),
+        "num_scenes": n_ok,
+        "scenario_ids": ids,
+        "behaviours": behaviours,
+        "skipped": skipped,
+        "source": str(data_dir),
+        "max_drop_rate": max_drop_rate,
+        "drop_seed": drop_seed,
+        "drop_mode": TRAIN_DROP_MODE if max_drop_rate > 0 else None,
+    }
     (tmp / META_FILE).write_text(json.dumps(meta))
     if out.exists():
         shutil.rmtree(out)
@@ -149,8 +169,13 @@ def load_cache(path: Path | str, in_memory: bool = False) -> FeatureCache:
         if not f.is_file():
             raise DataFormatError(f, "cache field is missing; rebuild the cache")
         arrays[name] = np.load(f, mmap_mode=None if in_memory else "r")
-    return FeatureCache(path=path, arrays=arrays, feature_config=from_dict(FeatureConfig, meta["feature_config"]),
-                        scenario_ids=meta["scenario_ids"], behaviours=meta["behaviours"])
+    return FeatureCache(
+        path=path,
+        arrays=arrays,
+        feature_config=from_dict(FeatureConfig, meta["feature_config"]),
+        scenario_ids=meta["scenario_ids"],
+        behaviours=meta["behaviours"],
+    )
 
 
 def upgrade_kinematics(path: Path | str) -> int:

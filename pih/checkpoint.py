@@ -71,9 +71,16 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def save_checkpoint(path: Path | str, model: PiH, train_cfg: TrainConfig, step: int, history: list[dict],
-                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None,
-                    extra: dict | None = None) -> None:
+def save_checkpoint(
+    path: Path | str,
+    model: PiH,
+    train_cfg: TrainConfig,
+    step: int,
+    history: list[dict],
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    extra: dict | None = None,
+) -> None:
     """Write atomically: a temporary ``.<name>.*.tmp`` file in the same folder, then os.replace.
 
     Everything is stored as tensors and plain containers (see :func:`_plain`), so the file loads
@@ -83,8 +90,14 @@ def save_checkpoint(path: Path | str, model: PiH, train_cfg: TrainConfig, step: 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
-        "format": FORMAT, "version": VERSION, "variant": train_cfg.variant, "train_config": to_dict(train_cfg),
-        "state_dict": model.state_dict(), "step": int(step), "history": history, "extra": extra or {},
+        "format": FORMAT,
+        "version": VERSION,
+        "variant": train_cfg.variant,
+        "train_config": to_dict(train_cfg),
+        "state_dict": model.state_dict(),
+        "step": int(step),
+        "history": history,
+        "extra": extra or {},
     }
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
@@ -125,15 +138,19 @@ def read_checkpoint(path: Path | str) -> dict:
     except pickle.UnpicklingError as e:
         refused = _refused_global(str(e))
         if refused:  # a pickle that asks for a class or function: refused, never called
-            raise CheckpointError(f"{path}: refusing to load: the checkpoint holds Python objects beyond tensors "
-                                  f"and plain containers ({refused})") from None
+            raise CheckpointError(
+                f"{path}: refusing to load: the checkpoint holds Python objects beyond tensors "
+                f"and plain containers ({refused})"
+            ) from None
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({e.__class__.__name__})") from None
     except Exception as e:  # torch raises many types for corrupt files
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({e.__class__.__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a PiH checkpoint (no '{FORMAT}' format tag)")
     if payload.get("version") != VERSION:
-        raise CheckpointError(f"{path}: PiH checkpoint version {payload.get('version')} is not supported (need {VERSION})")
+        raise CheckpointError(
+            f"{path}: PiH checkpoint version {payload.get('version')} is not supported (need {VERSION})"
+        )
     return payload
 
 

@@ -26,12 +26,17 @@ scenes_app = typer.Typer(help="Inspect scenario folders.", no_args_is_help=True)
 app.add_typer(scenes_app, name="scenes")
 anchors_app = typer.Typer(help="Free-move path anchors (K-means over training paths).", no_args_is_help=True)
 app.add_typer(anchors_app, name="anchors")
-real_app = typer.Typer(help="The real-data benchmark: windows of every real log, leave-one-log-out.",
-                       no_args_is_help=True)
+real_app = typer.Typer(
+    help="The real-data benchmark: windows of every real log, leave-one-log-out.", no_args_is_help=True
+)
 app.add_typer(real_app, name="real")
 
-VariantOpt = Annotated[str | None, typer.Option(
-    help="Model variant: full, road_only, free_only, no_temporal, goal_only, goal_only_temporal, fm28, fm38, fm48.")]
+VariantOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Model variant: full, road_only, free_only, no_temporal, goal_only, goal_only_temporal, fm28, fm38, fm48."
+    ),
+]
 CheckpointOpt = Annotated[Path | None, typer.Option(help="A PiH checkpoint (default: the bundled one).")]
 # Window cutting, shared by every command that cuts logs into forecasting windows.
 NumObservedOpt = Annotated[int, typer.Option(help="Observed steps per window.")]
@@ -47,7 +52,12 @@ def _fail(msg: str) -> NoReturn:
 
 @scenes_app.command("info")
 def scenes_info(
-    path: Annotated[Path, typer.Argument(help="A scene (AV2 scenario folder, ScenarioNet .pkl, Argoverse 1 .csv), or a folder holding many.")],
+    path: Annotated[
+        Path,
+        typer.Argument(
+            help="A scene (AV2 scenario folder, ScenarioNet .pkl, Argoverse 1 .csv), or a folder holding many."
+        ),
+    ],
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per scenario, one per line.")] = False,
 ) -> None:
     """Summarise scenes of any format: id, format, agents, lanes, timesteps, focal track, city."""
@@ -65,9 +75,15 @@ def scenes_info(
             failed += 1
             continue
         row = {
-            "path": str(d), "format": s.extras.get("format", ""), "scenario_id": s.scenario_id, "num_agents": s.agents.num_agents,
-            "num_lanes": s.lanes.num_lanes, "num_timesteps": s.num_timesteps,
-            "num_observed": s.num_observed, "focal_id": s.focal_track_id, "city": s.city,
+            "path": str(d),
+            "format": s.extras.get("format", ""),
+            "scenario_id": s.scenario_id,
+            "num_agents": s.agents.num_agents,
+            "num_lanes": s.lanes.num_lanes,
+            "num_timesteps": s.num_timesteps,
+            "num_observed": s.num_observed,
+            "focal_id": s.focal_track_id,
+            "city": s.city,
         }
         if "behaviour" in s.extras:
             row["behaviour"] = s.extras["behaviour"]
@@ -84,12 +100,21 @@ def synth_cmd(
     out: Annotated[Path | None, typer.Option(help="Folder to write the scenario folders into.")] = None,
     n: Annotated[int, typer.Option(help="Number of scenes to generate.")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed; scene i depends only on (seed, i).")] = 0,
-    map: Annotated[Path | None, typer.Option("--map", help="Populate this AV2 map JSON instead of procedural maps.")] = None,
+    map: Annotated[
+        Path | None, typer.Option("--map", help="Populate this AV2 map JSON instead of procedural maps.")
+    ] = None,
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
-    stats: Annotated[Path | None, typer.Option(help="Report behaviour mix and constant-velocity error of this folder instead of generating.")] = None,
-    real: Annotated[Path | None, typer.Option(
-        help="With --stats: also report the constant-velocity error on real data; pass your AV2 data root "
-             "(scenario folders and/or sensor logs). Default: none (synthetic figures only).")] = None,
+    stats: Annotated[
+        Path | None,
+        typer.Option(help="Report behaviour mix and constant-velocity error of this folder instead of generating."),
+    ] = None,
+    real: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --stats: also report the constant-velocity error on real data; pass your AV2 data root "
+            "(scenario folders and/or sensor logs). Default: none (synthetic figures only)."
+        ),
+    ] = None,
 ) -> None:
     """Generate synthetic traffic scenes (AV2 scenario folders), or report statistics of a set."""
     from pih.data import synth
@@ -135,7 +160,9 @@ def convert_sensor_cmd(
 
 @app.command("convert-scenarionet")
 def convert_scenarionet_cmd(
-    src: Annotated[Path, typer.Argument(help="A ScenarioNet .pkl file, or a folder holding some (searched recursively).")],
+    src: Annotated[
+        Path, typer.Argument(help="A ScenarioNet .pkl file, or a folder holding some (searched recursively).")
+    ],
     out: Annotated[Path, typer.Option(help="Folder to write the windows into, as AV2 scenario folders.")],
     num_observed: NumObservedOpt = 20,
     num_future: NumFutureOpt = 30,
@@ -170,8 +197,10 @@ def cache_cmd(
     out: Annotated[Path, typer.Option(help="Cache folder to (re)write.")],
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
     limit: Annotated[int | None, typer.Option(help="Only the first N scenes.")] = None,
-    max_drop_rate: Annotated[float, typer.Option(
-        help="Build a map-drop augmentation cache: each scene's map broken at a rate in [0.02, this].")] = 0.0,
+    max_drop_rate: Annotated[
+        float,
+        typer.Option(help="Build a map-drop augmentation cache: each scene's map broken at a rate in [0.02, this]."),
+    ] = 0.0,
     drop_seed: Annotated[int, typer.Option(help="Seed of the augmentation rates and lanes.")] = 1,
 ) -> None:
     """Featurise scenes into a memory-mapped cache that training reads."""
@@ -204,7 +233,9 @@ def anchors_fit_cmd(
 
 @app.command("train")
 def train_cmd(
-    cache: Annotated[list[Path], typer.Option(help="Training feature cache (pih cache); repeat to read several as one.")],
+    cache: Annotated[
+        list[Path], typer.Option(help="Training feature cache (pih cache); repeat to read several as one.")
+    ],
     out: Annotated[Path, typer.Option(help="Run folder: last.pt (resumable) and model.pt (weights).")],
     val_cache: Annotated[Path | None, typer.Option(help="Validation feature cache.")] = None,
     variant: VariantOpt = "full",
@@ -215,26 +246,52 @@ def train_cmd(
     val_every: Annotated[int, typer.Option(help="Validate every N steps.")] = 1000,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads per process.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue out/last.pt exactly.")] = False,
-    augment_cache: Annotated[Path | None, typer.Option(
-        help="Map-dropped cache of the same scenes (pih cache --max-drop-rate).")] = None,
-    map_drop_augment: Annotated[float, typer.Option(
-        help="Share of training samples read from --augment-cache (0 = the paper's training).")] = 0.0,
-    mix_cache: Annotated[list[Path] | None, typer.Option(
-        help="Second cache(s) drawn at random for --mix-share of the samples (e.g. synthetic beside real).")] = None,
+    augment_cache: Annotated[
+        Path | None, typer.Option(help="Map-dropped cache of the same scenes (pih cache --max-drop-rate).")
+    ] = None,
+    map_drop_augment: Annotated[
+        float, typer.Option(help="Share of training samples read from --augment-cache (0 = the paper's training).")
+    ] = 0.0,
+    mix_cache: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Second cache(s) drawn at random for --mix-share of the samples (e.g. synthetic beside real)."
+        ),
+    ] = None,
     mix_share: Annotated[float, typer.Option(help="Share of samples drawn from --mix-cache.")] = 0.0,
     mirror: Annotated[float, typer.Option(help="Share of samples mirrored left-right (driving side included).")] = 0.0,
-    init: Annotated[Path | None, typer.Option(
-        help="Fine-tune: start from this checkpoint's weights and free-move anchors (same variant).")] = None,
+    init: Annotated[
+        Path | None,
+        typer.Option(help="Fine-tune: start from this checkpoint's weights and free-move anchors (same variant)."),
+    ] = None,
 ) -> None:
     """Train PiH (or a variant). Run under `torchrun --nproc-per-node N` for data-parallel training."""
     from pih.checkpoint import TrainConfig, variant_config
     from pih.train import train
 
-    cfg = TrainConfig(variant=variant or "full", model=variant_config(variant or "full"), steps=steps,
-                      batch_size=batch_size, lr=lr, seed=seed, val_every=val_every, map_drop_augment=map_drop_augment,
-                      mix_share=mix_share, mirror_prob=mirror, init_checkpoint=str(init) if init else "")
-    result = train(cfg, list(cache), out, val_cache, resume=resume, threads=threads, augment_cache_path=augment_cache,
-                   mix_cache_path=list(mix_cache) if mix_cache else None)
+    cfg = TrainConfig(
+        variant=variant or "full",
+        model=variant_config(variant or "full"),
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        seed=seed,
+        val_every=val_every,
+        map_drop_augment=map_drop_augment,
+        mix_share=mix_share,
+        mirror_prob=mirror,
+        init_checkpoint=str(init) if init else "",
+    )
+    result = train(
+        cfg,
+        list(cache),
+        out,
+        val_cache,
+        resume=resume,
+        threads=threads,
+        augment_cache_path=augment_cache,
+        mix_cache_path=list(mix_cache) if mix_cache else None,
+    )
     print(f"wrote {result.checkpoint}")
 
 
@@ -248,14 +305,25 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
     limit: Annotated[int | None, typer.Option(help="Only the first N scenes.")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics JSON here.")] = None,
-    per_scene: Annotated[Path | None, typer.Option(
-        "--per-scene", help="Also write one row per scene (Parquet): id, path, format, city, behaviour, target type "
-                            "and speed, K=6/K=1 metrics, lateral DE, top score, lanes dropped, model, drop rate, error. "
-                            "Unscorable scenes are rows with their error; pooled metrics are the means of the others.")] = None,
-    cache_dir: Annotated[Path | None, typer.Option(
-        help="With --per-scene: results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE); "
-             "keyed by scene files, checkpoint bytes and settings.")] = None,
-    no_cache: Annotated[bool, typer.Option("--no-cache", help="With --per-scene: neither read nor write the cache.")] = False,
+    per_scene: Annotated[
+        Path | None,
+        typer.Option(
+            "--per-scene",
+            help="Also write one row per scene (Parquet): id, path, format, city, behaviour, target type "
+            "and speed, K=6/K=1 metrics, lateral DE, top score, lanes dropped, model, drop rate, error. "
+            "Unscorable scenes are rows with their error; pooled metrics are the means of the others.",
+        ),
+    ] = None,
+    cache_dir: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --per-scene: results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE); "
+            "keyed by scene files, checkpoint bytes and settings."
+        ),
+    ] = None,
+    no_cache: Annotated[
+        bool, typer.Option("--no-cache", help="With --per-scene: neither read nor write the cache.")
+    ] = False,
 ) -> None:
     """minADE/minFDE/MR at K=6 and K=1, brier-minFDE and lateral DE of a model or baseline."""
     from pih.evaluate import evaluate, model_name, resolve_model, write_json
@@ -266,28 +334,47 @@ def eval_cmd(
 
         if per_scene.suffix != ".parquet":
             _fail(f"--per-scene {per_scene}: the file name must end in .parquet")
-        rows, hit = per_scene_results(data, model, drop_rate=drop_rate, seed=seed, limit=limit,
-                                      cache=False if no_cache else cache_dir, progress=sys.stderr.isatty(), workers=2)
+        rows, hit = per_scene_results(
+            data,
+            model,
+            drop_rate=drop_rate,
+            seed=seed,
+            limit=limit,
+            cache=False if no_cache else cache_dir,
+            progress=sys.stderr.isatty(),
+            workers=2,
+        )
         try:
             write_rows(rows, per_scene)
         except OSError as e:
             _fail(f"--per-scene {per_scene}: cannot write ({e.strerror or e})")
         bad = [r for r in rows if r["error"]]
         res = summary_from_rows(rows)
-        res.update({"drop_rate": drop_rate, "model": model_name(model), "data": str(data),
-                    "skipped": [f"{r['path']}: {r['error']}" for r in bad]})
-        print(f"wrote {len(rows)} rows ({len(scored(rows))} scored) to {per_scene}" + (" (from cache)" if hit else ""),
-              file=sys.stderr)
+        res.update(
+            {
+                "drop_rate": drop_rate,
+                "model": model_name(model),
+                "data": str(data),
+                "skipped": [f"{r['path']}: {r['error']}" for r in bad],
+            }
+        )
+        print(
+            f"wrote {len(rows)} rows ({len(scored(rows))} scored) to {per_scene}" + (" (from cache)" if hit else ""),
+            file=sys.stderr,
+        )
     else:
         res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit)
     if json_out:
         write_json(res, json_out)
     k6, k1 = res["K6"], res["K1"]
-    print(f"{res['model']} on {res['num_scenes']} scenes (drop {drop_rate:.0%}): "
-          f"K6 minADE {k6['minADE']:.3f} minFDE {k6['minFDE']:.3f} MR {k6['MR']:.3f} brier {k6['brier_minFDE']:.3f} | "
-          f"K1 minADE {k1['minADE']:.3f} minFDE {k1['minFDE']:.3f} MR {k1['MR']:.3f}")
-    lat = "  ".join(f"{k}m {v[0]:.2f} (n={v[1]})" if v[0] is not None else f"{k}m - (n=0)"
-                    for k, v in res["lateral_DE"].items())
+    print(
+        f"{res['model']} on {res['num_scenes']} scenes (drop {drop_rate:.0%}): "
+        f"K6 minADE {k6['minADE']:.3f} minFDE {k6['minFDE']:.3f} MR {k6['MR']:.3f} brier {k6['brier_minFDE']:.3f} | "
+        f"K1 minADE {k1['minADE']:.3f} minFDE {k1['minFDE']:.3f} MR {k1['MR']:.3f}"
+    )
+    lat = "  ".join(
+        f"{k}m {v[0]:.2f} (n={v[1]})" if v[0] is not None else f"{k}m - (n=0)" for k, v in res["lateral_DE"].items()
+    )
     print(f"lateral DE: {lat}")
     if res["skipped"]:
         print(f"skipped {len(res['skipped'])} unreadable scenes", file=sys.stderr)
@@ -297,14 +384,23 @@ def eval_cmd(
 def robustness_cmd(
     data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
     out: Annotated[Path, typer.Option(help="Folder for robustness.json / .md / .png.")] = Path("reports/robustness"),
-    model: Annotated[list[str] | None, typer.Option(
-        help="Models to compare (repeatable): full, road_only (bundled), cv, cv-k6, or a checkpoint path; "
-             "LABEL=PATH names a checkpoint in the tables.")] = None,
+    model: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Models to compare (repeatable): full, road_only (bundled), cv, cv-k6, or a checkpoint path; "
+            "LABEL=PATH names a checkpoint in the tables."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Map-drop seed.")] = 0,
     limit: Annotated[int | None, typer.Option(help="Only the first N scenes.")] = None,
-    drop_mode: Annotated[str, typer.Option(help="Where holes go: near-future (the protocol: lanes near the ground-truth "
-                                                "future), off-route (lanes along a route the agent does not take; also "
-                                                "reports the pull of mass toward it) or random (future-blind).")] = "near-future",
+    drop_mode: Annotated[
+        str,
+        typer.Option(
+            help="Where holes go: near-future (the protocol: lanes near the ground-truth "
+            "future), off-route (lanes along a route the agent does not take; also "
+            "reports the pull of mass toward it) or random (future-blind)."
+        ),
+    ] = "near-future",
 ) -> None:
     """Map-drop sweep 0-10 %: table and plot of each metric's relative increase."""
     from pih.robustness import run_robustness, sweep_table
@@ -312,8 +408,10 @@ def robustness_cmd(
     res = run_robustness(data, model or ["full", "road_only"], out, seed=seed, limit=limit, drop_mode=drop_mode)
     print(sweep_table(res["sweep"]))
     for name, r in res.get("route_pull", {}).items():
-        print(f"{name}: off-route pull {r['mean_pull']:+.3f} (mass near the dropped route "
-              f"{r['mass_near_route_intact']:.3f} -> {r['mass_near_route_dropped']:.3f}, {r['num_scenes']} scenes)")
+        print(
+            f"{name}: off-route pull {r['mean_pull']:+.3f} (mass near the dropped route "
+            f"{r['mass_near_route_intact']:.3f} -> {r['mass_near_route_dropped']:.3f}, {r['num_scenes']} scenes)"
+        )
     print(f"wrote {out}/robustness.json, robustness.md, robustness.png")
 
 
@@ -346,8 +444,9 @@ def bench_cmd(
     from pih.evaluate import write_json
     from pih.predictor import Predictor
 
-    res = run_bench(Predictor.from_checkpoint(checkpoint), default_bench_scenes(scenes or sample_scenes_dir()),
-                    repeats=repeats)
+    res = run_bench(
+        Predictor.from_checkpoint(checkpoint), default_bench_scenes(scenes or sample_scenes_dir()), repeats=repeats
+    )
     if json_out:
         write_json(res, json_out)
     print(json.dumps(res, indent=2))
@@ -355,32 +454,56 @@ def bench_cmd(
 
 @app.command("view")
 def view_cmd(
-    scenes: Annotated[Path | None, typer.Option(help="Folder of scenario folders (default: bundled sample scenes).")] = None,
+    scenes: Annotated[
+        Path | None, typer.Option(help="Folder of scenario folders (default: bundled sample scenes).")
+    ] = None,
     checkpoint: CheckpointOpt = None,
-    compare_checkpoint: Annotated[Path | None, typer.Option(
-        help="Model for the robustness compare mode (default: the bundled road-following-only variant).")] = None,
+    compare_checkpoint: Annotated[
+        Path | None,
+        typer.Option(help="Model for the robustness compare mode (default: the bundled road-following-only variant)."),
+    ] = None,
     host: Annotated[str, typer.Option(help="Interface to bind; 127.0.0.1 keeps the app local.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port (a busy port moves to the next free one).")] = 8080,
     record_dir: Annotated[Path, typer.Option(help="Where the Record button writes .rrd files.")] = Path("recordings"),
-    session_recording: Annotated[bool, typer.Option(
-        "--session-recording/--no-session-recording",
-        help="Log every new prediction to a session .rrd in --record-dir (an `edit` timeline).")] = True,
-    session_recording_max_mb: Annotated[float, typer.Option(
-        help="Stop the session recording (the file stays complete) once it reaches this size.")] = 200.0,
-    scenes_table: Annotated[bool, typer.Option(
-        "--scenes-table/--no-scenes-table",
-        help="Score every scene with both models in the background for the Dataset / Scenes panels.")] = True,
-    results_cache: Annotated[Path | None, typer.Option(
-        help="Per-scene results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE).")] = None,
+    session_recording: Annotated[
+        bool,
+        typer.Option(
+            "--session-recording/--no-session-recording",
+            help="Log every new prediction to a session .rrd in --record-dir (an `edit` timeline).",
+        ),
+    ] = True,
+    session_recording_max_mb: Annotated[
+        float, typer.Option(help="Stop the session recording (the file stays complete) once it reaches this size.")
+    ] = 200.0,
+    scenes_table: Annotated[
+        bool,
+        typer.Option(
+            "--scenes-table/--no-scenes-table",
+            help="Score every scene with both models in the background for the Dataset / Scenes panels.",
+        ),
+    ] = True,
+    results_cache: Annotated[
+        Path | None,
+        typer.Option(help="Per-scene results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE)."),
+    ] = None,
 ) -> None:
     """Open the interactive debugger: browse scenes, inspect each PiH stage, break the map live."""
     from viewer.app import serve
 
     if not session_recording_max_mb > 0:
         _fail(f"--session-recording-max-mb must be > 0 (got {session_recording_max_mb})")
-    serve(scenes_dir=scenes or sample_scenes_dir(), checkpoint=checkpoint, compare_checkpoint=compare_checkpoint,
-          host=host, port=port, record_dir=record_dir, session_recording=session_recording,
-          session_recording_max_mb=session_recording_max_mb, scenes_table=scenes_table, results_cache=results_cache)
+    serve(
+        scenes_dir=scenes or sample_scenes_dir(),
+        checkpoint=checkpoint,
+        compare_checkpoint=compare_checkpoint,
+        host=host,
+        port=port,
+        record_dir=record_dir,
+        session_recording=session_recording,
+        session_recording_max_mb=session_recording_max_mb,
+        scenes_table=scenes_table,
+        results_cache=results_cache,
+    )
 
 
 @app.command("record")
@@ -388,7 +511,9 @@ def record_cmd(
     scene_dirs: Annotated[list[Path], typer.Argument(help="Scenario folders (or folders holding them).")],
     out: Annotated[Path, typer.Option(help="Output .rrd file.")],
     checkpoint: CheckpointOpt = None,
-    drop_sweep: Annotated[bool, typer.Option("--drop-sweep", help="Also log each map-drop rate on a drop_rate timeline.")] = False,
+    drop_sweep: Annotated[
+        bool, typer.Option("--drop-sweep", help="Also log each map-drop rate on a drop_rate timeline.")
+    ] = False,
 ) -> None:
     """Write a Rerun recording of every PiH stage for the given scenes."""
     from pih.record import record_scenes
@@ -399,7 +524,9 @@ def record_cmd(
 
 @real_app.command("build")
 def real_build_cmd(
-    data: Annotated[Path, typer.Option(help="Data root: AV2 sensor logs, AV2 scenarios, ScenarioNet files (any depth).")],
+    data: Annotated[
+        Path, typer.Option(help="Data root: AV2 sensor logs, AV2 scenarios, ScenarioNet files (any depth).")
+    ],
     out: Annotated[Path, typer.Option(help="Folder for the windows, one sub-folder per log, and real_set.json.")],
     num_observed: NumObservedOpt = 20,
     num_future: NumFutureOpt = 30,
@@ -444,9 +571,18 @@ def real_lolo_cmd(
     models = [name, "synthetic-only", *BASELINES]
     table = lolo_table(folds, models)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "lolo.json").write_text(json.dumps({
-        "recipe": asdict(recipe), "base": str(base), "real": str(real),
-        "folds": [asdict(f) for f in folds], "pooled": {m: pooled(folds, m) for m in models}}, indent=2))
+    (out / "lolo.json").write_text(
+        json.dumps(
+            {
+                "recipe": asdict(recipe),
+                "base": str(base),
+                "real": str(real),
+                "folds": [asdict(f) for f in folds],
+                "pooled": {m: pooled(folds, m) for m in models},
+            },
+            indent=2,
+        )
+    )
     (out / "lolo.md").write_text(table)
     print(table)
 
@@ -457,8 +593,7 @@ def main() -> None:
 
     tune_allocator()
     warnings.simplefilter("once")
-    warnings.showwarning = lambda message, category, *args, **kw: print(
-        f"pih: warning: {message}", file=sys.stderr)
+    warnings.showwarning = lambda message, category, *args, **kw: print(f"pih: warning: {message}", file=sys.stderr)
     try:
         app()
     except PiHError as e:

@@ -44,21 +44,48 @@ FREE_ANCHOR = (150, 176, 208)
 FULL = (22, 160, 72)  # full PiH final trajectories: green
 COMPARE = (255, 130, 14)  # road-following-only model: orange
 #: Categorical palette (tab10 without green/orange, which belong to the two models).
-CLUSTER_PALETTE = np.array([
-    (31, 119, 180), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194),
-    (127, 127, 127), (188, 189, 34), (23, 190, 207), (57, 59, 121), (132, 60, 57),
-    (99, 121, 57), (123, 65, 115),
-], dtype=np.uint8)
+CLUSTER_PALETTE = np.array(
+    [
+        (31, 119, 180),
+        (214, 39, 40),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (127, 127, 127),
+        (188, 189, 34),
+        (23, 190, 207),
+        (57, 59, 121),
+        (132, 60, 57),
+        (99, 121, 57),
+        (123, 65, 115),
+    ],
+    dtype=np.uint8,
+)
 #: Sequential map for probabilities on a light background (YlOrRd-like: pale -> dark red).
 _PROB_STOPS = np.array([(254, 217, 118), (253, 141, 60), (240, 59, 32), (189, 0, 38), (110, 0, 50)], dtype=np.float64)
 
 #: Draw order, bottom to top, as the viewer's z (m) of each thing: a few cm apart so that
 #: overlapping flat layers never z-fight. The recorder logs the rank (:func:`draw_order`).
 Z: dict[str, float] = {
-    "drivable": -0.06, "crosswalks": -0.04, "lane_boundaries": 0.0, "lanes": 0.01, "lanes_dropped": 0.02,
-    "history": 0.05, "agents_fill": 0.07, "agents": 0.08, "free_anchors": 0.10, "road_anchors": 0.12,
-    "paths": 0.16, "decoded": 0.20, "clusters": 0.22, "goals": 0.24, "compare": 0.30, "final": 0.32,
-    "future_gt": 0.36, "lane_ids": 0.4, "labels": 0.5,
+    "drivable": -0.06,
+    "crosswalks": -0.04,
+    "lane_boundaries": 0.0,
+    "lanes": 0.01,
+    "lanes_dropped": 0.02,
+    "history": 0.05,
+    "agents_fill": 0.07,
+    "agents": 0.08,
+    "free_anchors": 0.10,
+    "road_anchors": 0.12,
+    "paths": 0.16,
+    "decoded": 0.20,
+    "clusters": 0.22,
+    "goals": 0.24,
+    "compare": 0.30,
+    "final": 0.32,
+    "future_gt": 0.36,
+    "lane_ids": 0.4,
+    "labels": 0.5,
 }
 _RANK = {k: float(i) for i, k in enumerate(sorted(Z, key=Z.__getitem__))}
 
@@ -100,9 +127,16 @@ def lane_colors(is_intersection: np.ndarray) -> np.ndarray:
 
 #: Box size (length, width) of agents whose size the data does not give, by object type.
 DEFAULT_SIZE_M: dict[str, tuple[float, float]] = {
-    "vehicle": (4.6, 1.9), "bus": (12.0, 2.6), "pedestrian": (0.6, 0.6), "cyclist": (1.8, 0.7),
-    "motorcyclist": (2.1, 0.8), "riderless_bicycle": (1.8, 0.6), "static": (1.0, 1.0),
-    "background": (1.0, 1.0), "construction": (0.6, 0.6), "unknown": (1.0, 1.0),
+    "vehicle": (4.6, 1.9),
+    "bus": (12.0, 2.6),
+    "pedestrian": (0.6, 0.6),
+    "cyclist": (1.8, 0.7),
+    "motorcyclist": (2.1, 0.8),
+    "riderless_bicycle": (1.8, 0.6),
+    "static": (1.0, 1.0),
+    "background": (1.0, 1.0),
+    "construction": (0.6, 0.6),
+    "unknown": (1.0, 1.0),
 }
 
 
@@ -122,10 +156,15 @@ class MapGeometry:
 
 def map_geometry(scene: Scene) -> MapGeometry:
     ln, ar = scene.lanes, scene.areas
-    cross = [np.concatenate([e1[:, :2], e2[::-1, :2]]) for e1, e2 in zip(
-        unpad(ar.crosswalk_edge1_m, ar.crosswalk_edge1_valid), unpad(ar.crosswalk_edge2_m, ar.crosswalk_edge2_valid))]
+    cross = [
+        np.concatenate([e1[:, :2], e2[::-1, :2]])
+        for e1, e2 in zip(
+            unpad(ar.crosswalk_edge1_m, ar.crosswalk_edge1_valid), unpad(ar.crosswalk_edge2_m, ar.crosswalk_edge2_valid)
+        )
+    ]
     return MapGeometry(
-        lane_id=ln.lane_id, centerline_m=ln.centerline_m,
+        lane_id=ln.lane_id,
+        centerline_m=ln.centerline_m,
         left_boundaries=[b[:, :2] for b in unpad(ln.left_boundary_m, ln.left_boundary_valid)],
         right_boundaries=[b[:, :2] for b in unpad(ln.right_boundary_m, ln.right_boundary_valid)],
         is_intersection=ln.is_intersection,
@@ -164,8 +203,14 @@ def agent_boxes(scene: Scene, step: int | None = None) -> AgentBoxes:
     unknown = ~np.isfinite(size).all(-1)
     if unknown.any():
         size[unknown] = np.array([DEFAULT_SIZE_M[str(x)] for x in ag.object_type[rows][unknown]])
-    return AgentBoxes(track_id=ag.track_id[rows], object_type=ag.object_type[rows], center_m=ag.position_m[rows, t],
-                      yaw_rad=ag.heading_rad[rows, t], size_m=size, is_focal=rows == scene.focal_index)
+    return AgentBoxes(
+        track_id=ag.track_id[rows],
+        object_type=ag.object_type[rows],
+        center_m=ag.position_m[rows, t],
+        yaw_rad=ag.heading_rad[rows, t],
+        size_m=size,
+        is_focal=rows == scene.focal_index,
+    )
 
 
 def agent_histories(scene: Scene, obs_steps: int = 20) -> list[tuple[str, np.ndarray, bool]]:
@@ -224,23 +269,28 @@ def stage_geometry(pred: Prediction) -> StageGeometry:
     road = valid & is_road
     free = valid & ~is_road
     n_road = int(is_road.sum())
-    lanes = pred.features.road_path_lane_ids[: n_road][road[:n_road]] if n_road else np.zeros((0, 1), np.int64)
+    lanes = pred.features.road_path_lane_ids[:n_road][road[:n_road]] if n_road else np.zeros((0, 1), np.int64)
     pv = o["path_valid"].astype(bool)
     idx = o["path_index"][pv]
     mv = o["mode_valid"].reshape(-1).astype(bool)
     f = o["decoded"].shape[-2]
     tv = o["trajectory_valid"].astype(bool)
     return StageGeometry(
-        road_anchors=w(o["anchors"][road]), road_anchor_prob=o["lateral_prob"][road] if len(o["lateral_prob"]) else np.zeros(0),
+        road_anchors=w(o["anchors"][road]),
+        road_anchor_prob=o["lateral_prob"][road] if len(o["lateral_prob"]) else np.zeros(0),
         road_anchor_lanes=lanes,
-        free_anchors=w(o["anchors"][free]), free_anchor_prob=o["lateral_prob"][free] if len(o["lateral_prob"]) else np.zeros(0),
+        free_anchors=w(o["anchors"][free]),
+        free_anchor_prob=o["lateral_prob"][free] if len(o["lateral_prob"]) else np.zeros(0),
         paths=w(o["path_xy"][pv]) if len(o["lateral_prob"]) else np.zeros((0, o["path_xy"].shape[1], 2)),
         path_prob=o["path_prob"][pv] if len(o["lateral_prob"]) else np.zeros(0),
         path_is_road=is_road[idx] if len(o["lateral_prob"]) else np.zeros(0, bool),
-        goal_points=w(o["goal_candidates"][pv] + o["goal_offset"][pv]), goal_prob=o["goal_prob"][pv],
-        decoded=w(o["decoded"].reshape(-1, f, 2)[mv]), decoded_prob=o["joint_prob"].reshape(-1)[mv],
+        goal_points=w(o["goal_candidates"][pv] + o["goal_offset"][pv]),
+        goal_prob=o["goal_prob"][pv],
+        decoded=w(o["decoded"].reshape(-1, f, 2)[mv]),
+        decoded_prob=o["joint_prob"].reshape(-1)[mv],
         decoded_cluster=o["assignment"][mv],
-        trajectories=w(o["trajectories"][tv]), scores=o["scores"][tv],
+        trajectories=w(o["trajectories"][tv]),
+        scores=o["scores"][tv],
     )
 
 
@@ -259,8 +309,9 @@ def goal_colors(g: StageGeometry) -> np.ndarray:
     return prob_colors(goal_joint(g))
 
 
-def lane_label_rows(mid: np.ndarray, centre: np.ndarray, radius_m: float = 45.0, limit: int = 50,
-                    min_gap_m: float = 7.0) -> list[int]:
+def lane_label_rows(
+    mid: np.ndarray, centre: np.ndarray, radius_m: float = 45.0, limit: int = 50, min_gap_m: float = 7.0
+) -> list[int]:
     """Rows of the lanes whose id label to show (midpoints ``mid`` [N, 2]): within ``radius_m``
     of ``centre``, nearest first, none closer than ``min_gap_m`` to one already kept (no clutter)."""
     if len(mid) == 0:
@@ -316,16 +367,30 @@ LAYERS: tuple[Layer, ...] = (
     Layer("crosswalks", "Crosswalks", "map", True, "/map/crosswalks", "map/crosswalks"),
     Layer("agents", "Agents (target: blue)", "agents", True, "/agents/boxes", "agents/boxes"),
     Layer("history", "Observed history", "agents", True, "/agents/history", "agents/{track}/history"),
-    Layer("future_gt", "Ground-truth future (pink)", "ground_truth", True, "/agents/future_gt",
-          "agents/{track}/future_gt"),
-    Layer("road_anchors", "Road-following candidates", "anchors", True, "/pih/anchors/road_following",
-          "pih/anchors/road_following"),
+    Layer(
+        "future_gt", "Ground-truth future (pink)", "ground_truth", True, "/agents/future_gt", "agents/{track}/future_gt"
+    ),
+    Layer(
+        "road_anchors",
+        "Road-following candidates",
+        "anchors",
+        True,
+        "/pih/anchors/road_following",
+        "pih/anchors/road_following",
+    ),
     Layer("free_anchors", "Free-move anchors", "anchors", False, "/pih/anchors/free_move", "pih/anchors/free_move"),
     Layer("paths", "Top-L̄ lateral paths (p)", "lateral", True, "/pih/lateral/paths", "pih/lateral/paths"),
-    Layer("goals", "Goal heatmap p(g|P)·p(P)", "longitudinal", True, "/pih/longitudinal/goals",
-          "pih/longitudinal/goals"),
-    Layer("decoded", "All L̄·M̄ decoded (by cluster)", "decoder", False, "/pih/decoder/trajectories",
-          "pih/decoder/trajectories"),
+    Layer(
+        "goals", "Goal heatmap p(g|P)·p(P)", "longitudinal", True, "/pih/longitudinal/goals", "pih/longitudinal/goals"
+    ),
+    Layer(
+        "decoded",
+        "All L̄·M̄ decoded (by cluster)",
+        "decoder",
+        False,
+        "/pih/decoder/trajectories",
+        "pih/decoder/trajectories",
+    ),
     Layer("final", "Final K trajectories + scores", "selector", True, "/pih/prediction", "pih/prediction"),
 )
 LAYER: dict[str, Layer] = {lay.key: lay for lay in LAYERS}
@@ -338,6 +403,11 @@ def scene_metrics(pred: Prediction) -> dict | None:
         return None
     o = pred.output
     acc = MetricAccumulator(k=o.trajectories.shape[1])
-    acc.add(o.trajectories.numpy().astype(np.float64), o.scores.numpy(), o.trajectory_valid.numpy(),
-            f.future_xy[None].astype(np.float64), f.future_valid[None])
+    acc.add(
+        o.trajectories.numpy().astype(np.float64),
+        o.scores.numpy(),
+        o.trajectory_valid.numpy(),
+        f.future_xy[None].astype(np.float64),
+        f.future_valid[None],
+    )
     return acc.summary()

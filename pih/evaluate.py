@@ -49,8 +49,15 @@ def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, pr
         raise DataFormatError(root, "no scenario folders found")
     if workers > 1 and len(dirs) > 32:
         with mp.get_context("fork" if hasattr(os, "fork") else None).Pool(workers) as pool:
-            results = list(tqdm(pool.imap(_read, dirs, chunksize=16), total=len(dirs), desc="read", unit="scene",
-                                disable=not progress))
+            results = list(
+                tqdm(
+                    pool.imap(_read, dirs, chunksize=16),
+                    total=len(dirs),
+                    desc="read",
+                    unit="scene",
+                    disable=not progress,
+                )
+            )
     else:
         results = [_read(d) for d in tqdm(dirs, desc="read", unit="scene", disable=not progress)]
     scenes = [r for r in results if isinstance(r, Scene)]
@@ -58,8 +65,14 @@ def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, pr
     return SceneSet(scenes, skipped)
 
 
-def featurise(scenes: list[Scene], cfg: FeatureConfig, drop_rate: float = 0.0, seed: int = 0,
-              progress: bool = False, drop_mode: str = "near-future") -> list[SceneFeatures]:
+def featurise(
+    scenes: list[Scene],
+    cfg: FeatureConfig,
+    drop_rate: float = 0.0,
+    seed: int = 0,
+    progress: bool = False,
+    drop_mode: str = "near-future",
+) -> list[SceneFeatures]:
     """Features of every scene after a map drop of ``drop_mode`` at ``drop_rate`` (0 = intact map)."""
     out = []
     for s in tqdm(scenes, desc=f"features@{drop_rate:.0%}", unit="scene", disable=not progress):
@@ -72,8 +85,12 @@ def featurise(scenes: list[Scene], cfg: FeatureConfig, drop_rate: float = 0.0, s
     return out
 
 
-def score_rows(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
-               batch_size: int = 64) -> MetricAccumulator:
+def score_rows(
+    model: Predictor | str,
+    features: list[SceneFeatures],
+    sel: SelectorSettings = SelectorSettings(),
+    batch_size: int = 64,
+) -> MetricAccumulator:
     """Per-scene metrics of a Predictor (or a baseline name: cv, cv-k6) on featurised scenes."""
     acc = MetricAccumulator(k=sel.num_modes)
     for start in range(0, len(features), batch_size):
@@ -89,8 +106,12 @@ def score_rows(model: Predictor | str, features: list[SceneFeatures], sel: Selec
     return acc
 
 
-def score(model: Predictor | str, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
-          batch_size: int = 64) -> dict:
+def score(
+    model: Predictor | str,
+    features: list[SceneFeatures],
+    sel: SelectorSettings = SelectorSettings(),
+    batch_size: int = 64,
+) -> dict:
     """Metrics summary of a Predictor (or a baseline name: cv, cv-k6) on featurised scenes."""
     return score_rows(model, features, sel, batch_size).summary()
 
@@ -113,8 +134,16 @@ def resolve_model(checkpoint: Path | None, variant: str | None, baseline: str | 
     return Predictor.from_checkpoint(None, variant or "full")
 
 
-def evaluate(data: Path, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0, limit: int | None = None,
-             sel: SelectorSettings = SelectorSettings(), progress: bool = True, workers: int = 2) -> dict:
+def evaluate(
+    data: Path,
+    model: Predictor | str,
+    drop_rate: float = 0.0,
+    seed: int = 0,
+    limit: int | None = None,
+    sel: SelectorSettings = SelectorSettings(),
+    progress: bool = True,
+    workers: int = 2,
+) -> dict:
     """The `pih eval` JSON: metrics plus num_scenes, drop_rate, model, data, skipped (every scene
     that could not be read or scored, with its reason). Reading and features run in ``workers``
     processes while the network scores full batches (pih.results.per_scene_results)."""
@@ -122,8 +151,9 @@ def evaluate(data: Path, model: Predictor | str, drop_rate: float = 0.0, seed: i
 
     if not 0.0 <= drop_rate <= 1.0:
         raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
-    rows, _ = per_scene_results(data, model, drop_rate, seed, limit, sel, cache=False, progress=progress,
-                                workers=workers)
+    rows, _ = per_scene_results(
+        data, model, drop_rate, seed, limit, sel, cache=False, progress=progress, workers=workers
+    )
     bad = [f"{r['path']}: {r['error']}" for r in rows if r["error"]]
     if len(bad) == len(rows):
         raise DataFormatError(data, f"no scene could be scored ({len(bad)} skipped; first: {bad[0]})")
@@ -132,9 +162,15 @@ def evaluate(data: Path, model: Predictor | str, drop_rate: float = 0.0, seed: i
     return result
 
 
-def robustness_sweep(scenes: list[Scene], models: list[Predictor | str], rates=ROBUSTNESS_RATES, seed: int = 0,
-                     sel: SelectorSettings = SelectorSettings(), progress: bool = True,
-                     drop_mode: str = "near-future") -> dict:
+def robustness_sweep(
+    scenes: list[Scene],
+    models: list[Predictor | str],
+    rates=ROBUSTNESS_RATES,
+    seed: int = 0,
+    sel: SelectorSettings = SelectorSettings(),
+    progress: bool = True,
+    drop_mode: str = "near-future",
+) -> dict:
     """{model: {rate: summary}} with features built once per rate and shared by all models; holes
     are placed by ``drop_mode`` (pih.scene.DROP_MODES)."""
     cfgs = {id(m): (m.feature_config if isinstance(m, Predictor) else FeatureConfig()) for m in models}

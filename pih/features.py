@@ -23,17 +23,46 @@ from pih.kinematics import smoothed_kinematics
 from pih.scene import LANE_TYPES, LaneGraph, Scene
 
 AGENT_TYPE_GROUPS: dict[str, int] = {
-    "vehicle": 0, "bus": 1, "pedestrian": 2, "cyclist": 3, "motorcyclist": 3,
-    "riderless_bicycle": 3, "static": 4, "background": 4, "construction": 4, "unknown": 4,
+    "vehicle": 0,
+    "bus": 1,
+    "pedestrian": 2,
+    "cyclist": 3,
+    "motorcyclist": 3,
+    "riderless_bicycle": 3,
+    "static": 4,
+    "background": 4,
+    "construction": 4,
+    "unknown": 4,
 }
 NUM_TYPE_GROUPS = 5
 AGENT_FEATURES: tuple[str, ...] = (
-    "x", "y", "vx", "vy", "ax", "ay", "cos_yaw", "sin_yaw", "valid",
-    "type_vehicle", "type_bus", "type_pedestrian", "type_cyclist", "type_other",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "ax",
+    "ay",
+    "cos_yaw",
+    "sin_yaw",
+    "valid",
+    "type_vehicle",
+    "type_bus",
+    "type_pedestrian",
+    "type_cyclist",
+    "type_other",
 )
 ROAD_FEATURES: tuple[str, ...] = (
-    "x", "y", "dir_x", "dir_y", "is_intersection", "turn_left", "turn_straight", "turn_right",
-    "lane_vehicle", "lane_bike", "lane_bus",
+    "x",
+    "y",
+    "dir_x",
+    "dir_y",
+    "is_intersection",
+    "turn_left",
+    "turn_straight",
+    "turn_right",
+    "lane_vehicle",
+    "lane_bike",
+    "lane_bus",
 )
 AGENT_INDEX = {n: i for i, n in enumerate(AGENT_FEATURES)}
 ROAD_INDEX = {n: i for i, n in enumerate(ROAD_FEATURES)}
@@ -100,8 +129,9 @@ class SceneFeatures:
 # ----------------------------------------------------------------------------- agents
 
 
-def agent_features(scene: Scene, agent_rows: np.ndarray, frame: Frame2D, steps: np.ndarray,
-                   steps_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def agent_features(
+    scene: Scene, agent_rows: np.ndarray, frame: Frame2D, steps: np.ndarray, steps_ok: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """[A, T, I_A] features of the given agents over ``steps`` in the agent frame, and [A, T] valid.
 
     ``steps_ok`` [T] is False for steps before the scene starts (left padding).
@@ -117,10 +147,18 @@ def agent_features(scene: Scene, agent_rows: np.ndarray, frame: Frame2D, steps: 
     yaw = ag.heading_rad[agent_rows][:, st] - frame.yaw_rad
     types = np.array([AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows]], dtype=np.int64)
     one_hot = np.eye(NUM_TYPE_GROUPS)[types]  # [A, 5]
-    feats = np.concatenate([
-        pos, vel, acc, np.cos(yaw)[..., None], np.sin(yaw)[..., None], valid[..., None].astype(np.float64),
-        np.broadcast_to(one_hot[:, None], valid.shape + (NUM_TYPE_GROUPS,)),
-    ], axis=-1)
+    feats = np.concatenate(
+        [
+            pos,
+            vel,
+            acc,
+            np.cos(yaw)[..., None],
+            np.sin(yaw)[..., None],
+            valid[..., None].astype(np.float64),
+            np.broadcast_to(one_hot[:, None], valid.shape + (NUM_TYPE_GROUPS,)),
+        ],
+        axis=-1,
+    )
     feats = np.where(valid[..., None], feats, 0.0)
     return feats.astype(np.float32), valid
 
@@ -171,9 +209,18 @@ def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
     pts = batched_interp_polylines(lanes.centerline_m, s.reshape(-1), owner).reshape(len(lane_row), points, 2)
     turn = lane_turn_direction(lanes.centerline_m) if n else np.zeros(0, dtype=np.int64)
     ltype = np.array([LANE_TYPES.index(t) for t in lanes.lane_type], dtype=np.int64)
-    attrs = np.concatenate([
-        lanes.is_intersection[:, None].astype(np.float64), np.eye(3)[turn], np.eye(len(LANE_TYPES))[ltype],
-    ], axis=-1)[lane_row] if n else np.zeros((0, 1 + 3 + len(LANE_TYPES)))
+    attrs = (
+        np.concatenate(
+            [
+                lanes.is_intersection[:, None].astype(np.float64),
+                np.eye(3)[turn],
+                np.eye(len(LANE_TYPES))[ltype],
+            ],
+            axis=-1,
+        )[lane_row]
+        if n
+        else np.zeros((0, 1 + 3 + len(LANE_TYPES)))
+    )
     out = LanePieces(points_m=pts, lane_row=lane_row, attributes=attrs)
     per_graph[key] = out
     return out
@@ -283,13 +330,27 @@ def scene_features(scene: Scene, cfg: FeatureConfig = FeatureConfig(), with_futu
         path, path_real, standing = gt_path(future_xy, future_valid, cfg)
 
     return SceneFeatures(
-        origin_m=frame.origin_m, yaw_rad=frame.yaw_rad,
-        x_tar=x_tar[0], x_tar_valid=x_tar_valid[0], x_obs=x_obs, x_obs_valid=x_obs_valid,
-        obs_agent_index=obs_index, x_road=x_road, x_road_valid=x_road_valid, road_lane_id=road_lane_id,
-        road_paths=rf.path_m.astype(np.float32), road_paths_valid=rf.valid, road_paths_real=rf.real,
-        road_path_lane_ids=rf.lane_ids, road_fallback=rf.fallback, has_future=has_future,
-        future_xy=future_xy.astype(np.float32), future_valid=future_valid,
-        gt_path=path.astype(np.float32), gt_path_real=path_real, standing=standing,
+        origin_m=frame.origin_m,
+        yaw_rad=frame.yaw_rad,
+        x_tar=x_tar[0],
+        x_tar_valid=x_tar_valid[0],
+        x_obs=x_obs,
+        x_obs_valid=x_obs_valid,
+        obs_agent_index=obs_index,
+        x_road=x_road,
+        x_road_valid=x_road_valid,
+        road_lane_id=road_lane_id,
+        road_paths=rf.path_m.astype(np.float32),
+        road_paths_valid=rf.valid,
+        road_paths_real=rf.real,
+        road_path_lane_ids=rf.lane_ids,
+        road_fallback=rf.fallback,
+        has_future=has_future,
+        future_xy=future_xy.astype(np.float32),
+        future_valid=future_valid,
+        gt_path=path.astype(np.float32),
+        gt_path_real=path_real,
+        standing=standing,
     )
 
 

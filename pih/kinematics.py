@@ -47,8 +47,9 @@ def _difference_over(x: np.ndarray, k: np.ndarray, dt_s: float) -> np.ndarray:
     return out
 
 
-def smoothed_kinematics(pos: np.ndarray, valid: np.ndarray, dt_s: float,
-                        steps: int = SMOOTH_STEPS) -> tuple[np.ndarray, np.ndarray]:
+def smoothed_kinematics(
+    pos: np.ndarray, valid: np.ndarray, dt_s: float, steps: int = SMOOTH_STEPS
+) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration [..., T, 2] of an observed window of positions [..., T, 2].
 
     v_t = (p_t - p_{t-k}) / (k dt) with k = min(steps, length of the unbroken run before t); a

@@ -30,8 +30,14 @@ class DisplacementMetrics:
     best: np.ndarray
 
 
-def displacement_metrics(pred: np.ndarray, scores: np.ndarray, mode_valid: np.ndarray, gt: np.ndarray,
-                         gt_valid: np.ndarray, miss_threshold_m: float = MISS_THRESHOLD_M) -> DisplacementMetrics:
+def displacement_metrics(
+    pred: np.ndarray,
+    scores: np.ndarray,
+    mode_valid: np.ndarray,
+    gt: np.ndarray,
+    gt_valid: np.ndarray,
+    miss_threshold_m: float = MISS_THRESHOLD_M,
+) -> DisplacementMetrics:
     """minADE / minFDE / miss / brier-minFDE over the valid modes of each sample."""
     if pred.ndim != 4 or pred.shape[-1] != 2:
         raise ValueError(f"pred must be [B, K, F, 2], got {pred.shape}")
@@ -48,8 +54,11 @@ def displacement_metrics(pred: np.ndarray, scores: np.ndarray, mode_valid: np.nd
     min_fde = fde[rows, best]
     p_best = scores[rows, best]
     return DisplacementMetrics(
-        min_ade=ade[rows, best], min_fde=min_fde, miss=min_fde > miss_threshold_m,
-        brier_fde=min_fde + (1.0 - p_best) ** 2, best=best,
+        min_ade=ade[rows, best],
+        min_fde=min_fde,
+        miss=min_fde > miss_threshold_m,
+        brier_fde=min_fde + (1.0 - p_best) ** 2,
+        best=best,
     )
 
 
@@ -68,8 +77,9 @@ def path_points(traj: np.ndarray, traj_valid: np.ndarray, arc_lengths_m: np.ndar
     return sample_at_arc_lengths(distance_gated(pts), np.asarray(arc_lengths_m, dtype=np.float64))
 
 
-def lateral_de(top1_traj: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray,
-               arc_lengths_m: tuple[int, ...] = LATERAL_ARC_LENGTHS_M) -> tuple[np.ndarray, np.ndarray]:
+def lateral_de(
+    top1_traj: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray, arc_lengths_m: tuple[int, ...] = LATERAL_ARC_LENGTHS_M
+) -> tuple[np.ndarray, np.ndarray]:
     """Lateral DE [B, S] between the top-1 trajectory's path and the ground-truth path at each arc
     length, and counted [B, S]: only where the ground truth reaches that length. A predicted
     path shorter than s is extended straight (the path rule of docs/design.md)."""
@@ -94,15 +104,25 @@ class MetricAccumulator:
     k: int = 6
     rows: dict[str, list[np.ndarray]] = field(default_factory=dict)
 
-    def add(self, pred: np.ndarray, scores: np.ndarray, mode_valid: np.ndarray, gt: np.ndarray,
-            gt_valid: np.ndarray) -> None:
+    def add(
+        self, pred: np.ndarray, scores: np.ndarray, mode_valid: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray
+    ) -> None:
         mk = displacement_metrics(pred, scores, mode_valid, gt, gt_valid)
         p1, s1, v1 = top1(pred, scores, mode_valid)
         m1 = displacement_metrics(p1, s1, v1, gt, gt_valid)
         de, counted = lateral_de(p1[:, 0], gt, gt_valid)
-        for name, arr in (("k_ade", mk.min_ade), ("k_fde", mk.min_fde), ("k_miss", mk.miss), ("k_brier", mk.brier_fde),
-                          ("1_ade", m1.min_ade), ("1_fde", m1.min_fde), ("1_miss", m1.miss), ("1_brier", m1.brier_fde),
-                          ("lat_de", de), ("lat_counted", counted)):
+        for name, arr in (
+            ("k_ade", mk.min_ade),
+            ("k_fde", mk.min_fde),
+            ("k_miss", mk.miss),
+            ("k_brier", mk.brier_fde),
+            ("1_ade", m1.min_ade),
+            ("1_fde", m1.min_fde),
+            ("1_miss", m1.miss),
+            ("1_brier", m1.brier_fde),
+            ("lat_de", de),
+            ("lat_counted", counted),
+        ):
             self.rows.setdefault(name, []).append(arr)
 
     def column(self, name: str) -> np.ndarray:
@@ -118,10 +138,12 @@ class MetricAccumulator:
             raise ValueError("no scenes were evaluated")
 
         def block(prefix: str) -> dict:
-            return {"minADE": float(self.column(f"{prefix}_ade").mean()),
-                    "minFDE": float(self.column(f"{prefix}_fde").mean()),
-                    "MR": float(self.column(f"{prefix}_miss").mean()),
-                    "brier_minFDE": float(self.column(f"{prefix}_brier").mean())}
+            return {
+                "minADE": float(self.column(f"{prefix}_ade").mean()),
+                "minFDE": float(self.column(f"{prefix}_fde").mean()),
+                "MR": float(self.column(f"{prefix}_miss").mean()),
+                "brier_minFDE": float(self.column(f"{prefix}_brier").mean()),
+            }
 
         de, counted = self.column("lat_de"), self.column("lat_counted")
         lateral = {}

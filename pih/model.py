@@ -154,7 +154,9 @@ class PiH(nn.Module):
             if free_move_anchors is None:
                 free_move_anchors = torch.zeros(cfg.num_free_move, m, 2)
             if tuple(free_move_anchors.shape) != (cfg.num_free_move, m, 2):
-                raise ValueError(f"free-move anchors must be [{cfg.num_free_move}, {m}, 2], got {tuple(free_move_anchors.shape)}")
+                raise ValueError(
+                    f"free-move anchors must be [{cfg.num_free_move}, {m}, 2], got {tuple(free_move_anchors.shape)}"
+                )
         else:
             free_move_anchors = torch.zeros(0, m, 2)
         self.register_buffer("free_move_anchors", free_move_anchors.float().clone())
@@ -170,8 +172,9 @@ class PiH(nn.Module):
 
     def encode(self, batch: PiHBatch) -> torch.Tensor:
         """Z_tar [B, H] = MLP([Z_spat; Z_temp])."""
-        c_tar, z_spat = self.spatial(batch.x_tar, batch.x_tar_valid, batch.x_obs, batch.x_obs_valid,
-                                     batch.x_road, batch.x_road_valid)
+        c_tar, z_spat = self.spatial(
+            batch.x_tar, batch.x_tar_valid, batch.x_obs, batch.x_obs_valid, batch.x_road, batch.x_road_valid
+        )
         if self.temporal is None:
             return self.fuse(z_spat)
         z_temp = self.temporal(c_tar, batch.x_tar, batch.x_tar_valid, batch.x_obs, batch.x_obs_valid)
@@ -269,8 +272,9 @@ class PiH(nn.Module):
     # ------------------------------------------------------------------ inference
 
     @torch.no_grad()
-    def forward(self, batch: PiHBatch, num_paths: int = 6, num_goals: int = 8, num_modes: int = 6,
-                timings: dict | None = None) -> PiHOutput:
+    def forward(
+        self, batch: PiHBatch, num_paths: int = 6, num_goals: int = 8, num_modes: int = 6, timings: dict | None = None
+    ) -> PiHOutput:
         """Full hierarchical inference with the trajectory selector (L̄, M̄, K).
 
         ``timings``, if given, receives "selector_ms" (the K-means selector's share)."""
@@ -304,7 +308,11 @@ class PiH(nn.Module):
             num_goals = num_goals * num_paths  # the same trajectory budget, all from one goal set
         g = cand.shape[2]
         g_logits, g_off, e_g = self.longitudinal(
-            context.reshape(b * lb, -1), cand.reshape(b * lb, g, 2), arc.reshape(b * lb, g), cand_valid.reshape(b * lb, g))
+            context.reshape(b * lb, -1),
+            cand.reshape(b * lb, g, 2),
+            arc.reshape(b * lb, g),
+            cand_valid.reshape(b * lb, g),
+        )
         g_probs = masked_softmax(g_logits, cand_valid.reshape(b * lb, g)).reshape(b, lb, g)
         g_off = g_off.reshape(b, lb, g, 2)
         e_g = e_g.reshape(b, lb, g, -1)
@@ -315,16 +323,34 @@ class PiH(nn.Module):
         mode_valid = torch.gather(cand_valid, 2, goal_index) & (goal_prob > 0) & path_valid.unsqueeze(-1)
         joint = path_prob.unsqueeze(-1) * goal_prob * mode_valid
         decoded = self.decoder(
-            z[:, None, None].expand(-1, lb, mb, -1), context.unsqueeze(2).expand(-1, -1, mb, -1), e_goal, goal_xy)
+            z[:, None, None].expand(-1, lb, mb, -1), context.unsqueeze(2).expand(-1, -1, mb, -1), e_goal, goal_xy
+        )
         t_sel = time.perf_counter()
-        sel = select_trajectories(decoded.reshape(b, lb * mb, -1, 2), joint.reshape(b, -1), mode_valid.reshape(b, -1),
-                                  num_modes)
+        sel = select_trajectories(
+            decoded.reshape(b, lb * mb, -1, 2), joint.reshape(b, -1), mode_valid.reshape(b, -1), num_modes
+        )
         if timings is not None:
             timings["selector_ms"] = (time.perf_counter() - t_sel) * 1e3
         return PiHOutput(
-            anchors=anchors, anchor_valid=valid, anchor_is_road=is_road, lateral_prob=probs, lateral_offset=offsets,
-            path_index=path_index.masked_fill(~path_valid, -1), path_prob=path_prob * path_valid, path_valid=path_valid,
-            path_xy=path_xy, goal_candidates=cand, goal_prob=g_probs, goal_offset=g_off, goal_index=goal_index,
-            goal_xy=goal_xy, joint_prob=joint, mode_valid=mode_valid, decoded=decoded, assignment=sel.assignment,
-            trajectories=sel.trajectories, scores=sel.scores, trajectory_valid=sel.valid,
+            anchors=anchors,
+            anchor_valid=valid,
+            anchor_is_road=is_road,
+            lateral_prob=probs,
+            lateral_offset=offsets,
+            path_index=path_index.masked_fill(~path_valid, -1),
+            path_prob=path_prob * path_valid,
+            path_valid=path_valid,
+            path_xy=path_xy,
+            goal_candidates=cand,
+            goal_prob=g_probs,
+            goal_offset=g_off,
+            goal_index=goal_index,
+            goal_xy=goal_xy,
+            joint_prob=joint,
+            mode_valid=mode_valid,
+            decoded=decoded,
+            assignment=sel.assignment,
+            trajectories=sel.trajectories,
+            scores=sel.scores,
+            trajectory_valid=sel.valid,
         )

@@ -72,8 +72,9 @@ class Predictor:
     def features(self, scene: Scene, with_future: bool = True) -> SceneFeatures:
         return scene_features(scene, self.feature_config, with_future=with_future)
 
-    def run(self, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(),
-            timings: dict | None = None) -> PiHOutput:
+    def run(
+        self, features: list[SceneFeatures], sel: SelectorSettings = SelectorSettings(), timings: dict | None = None
+    ) -> PiHOutput:
         """The network and selector on a list of featurised scenes (one batch)."""
         batch = collate(features)
         with torch.inference_mode():
@@ -89,6 +90,14 @@ class Predictor:
         out = self.run([f], sel, timings)
         t2 = time.perf_counter()
         selector_ms = timings.get("selector_ms", 0.0)
-        return Prediction(scene=scene, features=f, output=out, timings_ms={
-            "features": (t1 - t0) * 1e3, "network": (t2 - t1) * 1e3 - selector_ms, "selector": selector_ms,
-            "total": (t2 - t0) * 1e3})
+        return Prediction(
+            scene=scene,
+            features=f,
+            output=out,
+            timings_ms={
+                "features": (t1 - t0) * 1e3,
+                "network": (t2 - t1) * 1e3 - selector_ms,
+                "selector": selector_ms,
+                "total": (t2 - t0) * 1e3,
+            },
+        )

@@ -50,7 +50,7 @@ def _log_name_of_pkl(path: Path) -> str:
     stem = path.stem
     for prefix in ("sd_", "wa_sd_"):
         if stem.startswith(prefix):
-            stem = stem[len(prefix):]
+            stem = stem[len(prefix) :]
     return "waymo-" + stem.split("_")[-1] if "waymo" in str(path).lower() or "tfrecord" in stem else stem
 
 
@@ -117,8 +117,16 @@ def windows_of(log: RealLog, cfg) -> tuple[list[Scene], list[str]]:
                     scenes = cut_windows(read_sensor_log(p), cfg)
                 elif log.source == "av2-scenario":
                     s = read_scene(p)
-                    scenes = cut_track_windows(s.scenario_id, s.city, s.timestamps_ns, s.agents, s.lanes, s.areas, cfg,
-                                               description=f"AV2 scenario {s.scenario_id}")
+                    scenes = cut_track_windows(
+                        s.scenario_id,
+                        s.city,
+                        s.timestamps_ns,
+                        s.agents,
+                        s.lanes,
+                        s.areas,
+                        cfg,
+                        description=f"AV2 scenario {s.scenario_id}",
+                    )
                 else:
                     scenes = scenarionet_windows(p, cfg)
         except PiHError as e:
@@ -153,9 +161,15 @@ def build_real_set(root: Path | str, out: Path | str, cfg=None, progress: bool =
         for s in scenes:
             write_scenario(s, folder)
         speeds = [focal_speed_mps(s) for s in scenes]
-        summary["logs"].append({**asdict(log), "windows": len(scenes), "skipped": skipped,
-                                "city": scenes[0].city if scenes else "",
-                                "median_speed_mps": float(np.median(speeds)) if speeds else None})
+        summary["logs"].append(
+            {
+                **asdict(log),
+                "windows": len(scenes),
+                "skipped": skipped,
+                "city": scenes[0].city if scenes else "",
+                "median_speed_mps": float(np.median(speeds)) if speeds else None,
+            }
+        )
     (out / SET_FILE).write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -193,8 +207,9 @@ class FoldResult:
     metrics: dict = field(default_factory=dict)  # model name -> pih eval summary
 
 
-def log_caches(real_dir: Path, cache_root: Path, cfg, progress: bool = True, max_drop_rate: float = 0.0,
-               drop_seed: int = 0) -> dict[str, Path]:
+def log_caches(
+    real_dir: Path, cache_root: Path, cfg, progress: bool = True, max_drop_rate: float = 0.0, drop_seed: int = 0
+) -> dict[str, Path]:
     """One feature cache per log of a real set (built once, reused by every fold); with
     ``max_drop_rate`` > 0, the future-blind map-drop augmentation caches of the same windows."""
     from pih.cache import build_cache
@@ -206,14 +221,28 @@ def log_caches(real_dir: Path, cache_root: Path, cfg, progress: bool = True, max
             continue
         c = cache_root / (entry["name"] + suffix)
         if not (c / "meta.json").is_file():
-            build_cache(real_dir / entry["name"], c, cfg, workers=2, progress=progress,
-                        max_drop_rate=max_drop_rate, drop_seed=drop_seed)
+            build_cache(
+                real_dir / entry["name"],
+                c,
+                cfg,
+                workers=2,
+                progress=progress,
+                max_drop_rate=max_drop_rate,
+                drop_seed=drop_seed,
+            )
         out[entry["name"]] = c
     return out
 
 
-def fine_tune(base_checkpoint: Path, train_caches: list[Path], synthetic_caches: list[Path], out_dir: Path,
-              recipe: FineTuneRecipe, progress: bool = True, augment_caches: list[Path] | None = None) -> Path:
+def fine_tune(
+    base_checkpoint: Path,
+    train_caches: list[Path],
+    synthetic_caches: list[Path],
+    out_dir: Path,
+    recipe: FineTuneRecipe,
+    progress: bool = True,
+    augment_caches: list[Path] | None = None,
+) -> Path:
     """Fine-tune ``base_checkpoint`` on real caches mixed with synthetic ones; returns model.pt.
 
     With ``recipe.map_drop_augment`` > 0, that share of the real samples is read from
@@ -227,10 +256,19 @@ def fine_tune(base_checkpoint: Path, train_caches: list[Path], synthetic_caches:
         raise PiHError(f"recipe {recipe.name}: map_drop_augment needs one augmentation cache per training cache")
     _, base_cfg, _ = load_model(base_checkpoint)
     cfg = dataclasses.replace(
-        base_cfg, steps=recipe.steps, batch_size=recipe.batch_size, lr=recipe.lr, min_lr=recipe.min_lr,
-        seed=recipe.seed, mix_share=recipe.synthetic_share, mirror_prob=recipe.mirror_prob,
-        map_drop_augment=recipe.map_drop_augment, init_checkpoint=str(base_checkpoint), val_every=10**9,
-        checkpoint_every=10**9)
+        base_cfg,
+        steps=recipe.steps,
+        batch_size=recipe.batch_size,
+        lr=recipe.lr,
+        min_lr=recipe.min_lr,
+        seed=recipe.seed,
+        mix_share=recipe.synthetic_share,
+        mirror_prob=recipe.mirror_prob,
+        map_drop_augment=recipe.map_drop_augment,
+        init_checkpoint=str(base_checkpoint),
+        val_every=10**9,
+        checkpoint_every=10**9,
+    )
     stamp = {"base": str(base_checkpoint), "recipe": asdict(recipe)}
     info = out_dir / "run.json"
     if (out_dir / "model.pt").is_file() and info.is_file():
@@ -240,9 +278,15 @@ def fine_tune(base_checkpoint: Path, train_caches: list[Path], synthetic_caches:
     import time
 
     t = time.perf_counter()
-    res = train(cfg, list(train_caches), out_dir, progress=progress, threads=recipe.threads,
-                mix_cache_path=list(synthetic_caches) if recipe.synthetic_share > 0 else None,
-                augment_cache_path=list(augment_caches) if recipe.map_drop_augment > 0 and augment_caches else None)
+    res = train(
+        cfg,
+        list(train_caches),
+        out_dir,
+        progress=progress,
+        threads=recipe.threads,
+        mix_cache_path=list(synthetic_caches) if recipe.synthetic_share > 0 else None,
+        augment_cache_path=list(augment_caches) if recipe.map_drop_augment > 0 and augment_caches else None,
+    )
     (out_dir / "last.pt").unlink(missing_ok=True)
     info.write_text(json.dumps({"wall_s": time.perf_counter() - t, **stamp}))
     assert res.checkpoint is not None
@@ -267,14 +311,25 @@ def pooled(folds: list[FoldResult], model: str) -> dict:
     n = sum(f.num_windows for f in folds if model in f.metrics)
     out: dict = {"num_scenes": n}
     for block in ("K6", "K1"):
-        out[block] = {k: sum(f.metrics[model][block][k] * f.num_windows for f in folds if model in f.metrics) / n
-                      for k in ("minADE", "minFDE", "MR", "brier_minFDE")}
+        out[block] = {
+            k: sum(f.metrics[model][block][k] * f.num_windows for f in folds if model in f.metrics) / n
+            for k in ("minADE", "minFDE", "MR", "brier_minFDE")
+        }
     return out
 
 
-def run_lolo(real_dir: Path, base_checkpoint: Path, synthetic_caches: list[Path], work: Path,
-             recipe: FineTuneRecipe, folds: list[str] | None = None, progress: bool = True,
-             with_base: bool = True, max_drop_rate: float = 0.1, drop_seed: int = 1) -> list[FoldResult]:
+def run_lolo(
+    real_dir: Path,
+    base_checkpoint: Path,
+    synthetic_caches: list[Path],
+    work: Path,
+    recipe: FineTuneRecipe,
+    folds: list[str] | None = None,
+    progress: bool = True,
+    with_base: bool = True,
+    max_drop_rate: float = 0.1,
+    drop_seed: int = 1,
+) -> list[FoldResult]:
     """Leave-one-log-out: per log, fine-tune on the others (plus synthetic) and score the held-out
     log; the synthetic-only base model and the constant-velocity baselines are scored beside it.
     A recipe with map-drop augmentation reads future-blind map-drop caches of the real windows
@@ -284,15 +339,25 @@ def run_lolo(real_dir: Path, base_checkpoint: Path, synthetic_caches: list[Path]
 
     _, base_cfg, _ = load_model(base_checkpoint)
     caches = log_caches(real_dir, work / "caches", base_cfg.model.features, progress=progress)
-    aug = (log_caches(real_dir, work / "caches", base_cfg.model.features, progress, max_drop_rate, drop_seed)
-           if recipe.map_drop_augment > 0 else None)
+    aug = (
+        log_caches(real_dir, work / "caches", base_cfg.model.features, progress, max_drop_rate, drop_seed)
+        if recipe.map_drop_augment > 0
+        else None
+    )
     names = [n for n in caches if folds is None or n in folds]
     base = Predictor.from_checkpoint(base_checkpoint)
     results = []
     for held in names:
         others = [caches[n] for n in caches if n != held]
-        ckpt = fine_tune(base_checkpoint, others, synthetic_caches, work / recipe.name / held, recipe, progress,
-                         augment_caches=[aug[n] for n in caches if n != held] if aug else None)
+        ckpt = fine_tune(
+            base_checkpoint,
+            others,
+            synthetic_caches,
+            work / recipe.name / held,
+            recipe,
+            progress,
+            augment_caches=[aug[n] for n in caches if n != held] if aug else None,
+        )
         tuned = Predictor.from_checkpoint(ckpt)
         models: dict[str, Predictor | str] = {recipe.name: tuned}
         if with_base:
@@ -302,21 +367,27 @@ def run_lolo(real_dir: Path, base_checkpoint: Path, synthetic_caches: list[Path]
         results.append(FoldResult(held, n, metrics))
         if progress:
             m = metrics[recipe.name]
-            tqdm.write(f"fold {held}: {n} windows, {recipe.name} K6 minFDE {m['K6']['minFDE']:.2f} "
-                       f"K1 minFDE {m['K1']['minFDE']:.2f}")
+            tqdm.write(
+                f"fold {held}: {n} windows, {recipe.name} K6 minFDE {m['K6']['minFDE']:.2f} "
+                f"K1 minFDE {m['K1']['minFDE']:.2f}"
+            )
     return results
 
 
 def lolo_table(folds: list[FoldResult], models: list[str]) -> str:
     """Markdown: K=6 and K=1 minADE/minFDE/MR per fold and pooled, one row per (fold, model)."""
-    head = ("| fold | windows | model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |\n"
-            "|---|---|---|---|---|---|---|---|---|\n")
+    head = (
+        "| fold | windows | model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
     rows = []
 
     def row(fold: str, n: int, name: str, m: dict) -> str:
         k6, k1 = m["K6"], m["K1"]
-        return (f"| {fold} | {n} | {name} | {k6['minADE']:.2f} | {k6['minFDE']:.2f} | {k6['MR']:.2f} | "
-                f"{k1['minADE']:.2f} | {k1['minFDE']:.2f} | {k1['MR']:.2f} |")
+        return (
+            f"| {fold} | {n} | {name} | {k6['minADE']:.2f} | {k6['minFDE']:.2f} | {k6['MR']:.2f} | "
+            f"{k1['minADE']:.2f} | {k1['minFDE']:.2f} | {k1['MR']:.2f} |"
+        )
 
     for f in folds:
         rows += [row(f.log, f.num_windows, name, f.metrics[name]) for name in models if name in f.metrics]

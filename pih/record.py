@@ -103,6 +103,7 @@ DROP_TIMELINE = "drop_rate"
 EDIT_TIMELINE = "edit"
 FPS = 10.0
 
+
 def drop_rate_sequence(rate: float) -> int:
     """Sequence value of a drop rate on the ``drop_rate`` timeline (per cent: 0.04 -> 4)."""
     return int(round(rate * 100))
@@ -244,13 +245,28 @@ def _log_layers(ctx: LogContext, stages: tuple[str, ...], *, per_frame: bool = F
 @logger("lanes")
 def _log_lanes(ctx: LogContext) -> None:
     rr, g = _rr(), ctx.map
-    ctx.rec.log(ctx.entity("lanes"), rr.LineStrips2D(
-        _strips(g.centerline_m, ctx.origin), radii=0.12, colors=lane_colors(g.is_intersection),
-        labels=[f"lane {int(i)}" for i in g.lane_id], show_labels=False, draw_order=draw_order("lanes")),
-        static=ctx.static)
-    ctx.rec.log(f"{ctx.root}/map/lane_boundaries", rr.LineStrips2D(
-        _strips(g.left_boundaries + g.right_boundaries, ctx.origin), radii=0.06, colors=LANE_BOUNDARY,
-        draw_order=draw_order("lane_boundaries")), static=ctx.static)
+    ctx.rec.log(
+        ctx.entity("lanes"),
+        rr.LineStrips2D(
+            _strips(g.centerline_m, ctx.origin),
+            radii=0.12,
+            colors=lane_colors(g.is_intersection),
+            labels=[f"lane {int(i)}" for i in g.lane_id],
+            show_labels=False,
+            draw_order=draw_order("lanes"),
+        ),
+        static=ctx.static,
+    )
+    ctx.rec.log(
+        f"{ctx.root}/map/lane_boundaries",
+        rr.LineStrips2D(
+            _strips(g.left_boundaries + g.right_boundaries, ctx.origin),
+            radii=0.06,
+            colors=LANE_BOUNDARY,
+            draw_order=draw_order("lane_boundaries"),
+        ),
+        static=ctx.static,
+    )
 
 
 @logger("lane_ids")
@@ -260,23 +276,46 @@ def _log_lane_ids(ctx: LogContext) -> None:
     n = len(g.lane_id)
     mid = local_xy(g.centerline_m[:, g.centerline_m.shape[1] // 2], ctx.origin) if n else np.zeros((0, 2), np.float32)
     rows = lane_label_rows(mid.astype(np.float64), np.zeros(2))
-    ctx.rec.log(ctx.entity("lane_ids"), rr.Points2D(
-        mid[rows].reshape(-1, 2), radii=0.15, colors=LANE_CENTRE, labels=[str(int(g.lane_id[r])) for r in rows],
-        show_labels=True, draw_order=draw_order("lane_ids")), static=ctx.static)
+    ctx.rec.log(
+        ctx.entity("lane_ids"),
+        rr.Points2D(
+            mid[rows].reshape(-1, 2),
+            radii=0.15,
+            colors=LANE_CENTRE,
+            labels=[str(int(g.lane_id[r])) for r in rows],
+            show_labels=True,
+            draw_order=draw_order("lane_ids"),
+        ),
+        static=ctx.static,
+    )
 
 
 @logger("drivable")
 def _log_drivable(ctx: LogContext) -> None:
-    ctx.rec.log(ctx.entity("drivable"), _rr().LineStrips2D(
-        _strips([_closed(p) for p in ctx.map.drivable_areas], ctx.origin), radii=0.08, colors=DRIVABLE,
-        draw_order=draw_order("drivable")), static=ctx.static)
+    ctx.rec.log(
+        ctx.entity("drivable"),
+        _rr().LineStrips2D(
+            _strips([_closed(p) for p in ctx.map.drivable_areas], ctx.origin),
+            radii=0.08,
+            colors=DRIVABLE,
+            draw_order=draw_order("drivable"),
+        ),
+        static=ctx.static,
+    )
 
 
 @logger("crosswalks")
 def _log_crosswalks(ctx: LogContext) -> None:
-    ctx.rec.log(ctx.entity("crosswalks"), _rr().LineStrips2D(
-        _strips([_closed(p) for p in ctx.map.crosswalks], ctx.origin), radii=0.1, colors=CROSSWALK,
-        draw_order=draw_order("crosswalks")), static=ctx.static)
+    ctx.rec.log(
+        ctx.entity("crosswalks"),
+        _rr().LineStrips2D(
+            _strips([_closed(p) for p in ctx.map.crosswalks], ctx.origin),
+            radii=0.1,
+            colors=CROSSWALK,
+            draw_order=draw_order("crosswalks"),
+        ),
+        static=ctx.static,
+    )
 
 
 @logger("agents", per_frame=True)
@@ -284,14 +323,28 @@ def _log_boxes(ctx: LogContext) -> None:
     """Oriented boxes of the agents valid at ``ctx.step`` (the target filled in the viewer: blue)."""
     b = agent_boxes(ctx.scene, ctx.step)
     corners = local_xy(b.corners_m(), ctx.origin)
-    ctx.rec.log(ctx.entity("agents"), _rr().LineStrips2D(
-        [np.concatenate([c, c[:1]]) for c in corners], radii=0.1, colors=pick(b.is_focal, FOCAL, AGENT),
-        labels=[f"{t} {tid}" + (" (focal)" if f else "") for t, tid, f in zip(b.object_type, b.track_id, b.is_focal)],
-        show_labels=False, draw_order=draw_order("agents")))
+    ctx.rec.log(
+        ctx.entity("agents"),
+        _rr().LineStrips2D(
+            [np.concatenate([c, c[:1]]) for c in corners],
+            radii=0.1,
+            colors=pick(b.is_focal, FOCAL, AGENT),
+            labels=[
+                f"{t} {tid}" + (" (focal)" if f else "") for t, tid, f in zip(b.object_type, b.track_id, b.is_focal)
+            ],
+            show_labels=False,
+            draw_order=draw_order("agents"),
+        ),
+    )
 
 
-def _log_track_part(ctx: LogContext, key: str, steps: np.ndarray, radius: tuple[float, float],
-                    colour: tuple[tuple[int, int, int], tuple[int, int, int]]) -> None:
+def _log_track_part(
+    ctx: LogContext,
+    key: str,
+    steps: np.ndarray,
+    radius: tuple[float, float],
+    colour: tuple[tuple[int, int, int], tuple[int, int, int]],
+) -> None:
     """``agents/<id>/<key>`` of every agent with >= 2 valid points at ``steps`` (focal: first
     radius and colour)."""
     rr, ag = _rr(), ctx.scene.agents
@@ -301,10 +354,18 @@ def _log_track_part(ctx: LogContext, key: str, steps: np.ndarray, radius: tuple[
             continue
         tid = str(ag.track_id[a])
         focal = a == ctx.scene.focal_index
-        ctx.rec.log(ctx.entity(key, track=tid), rr.LineStrips2D(
-            [local_xy(ag.position_m[a, steps][v], ctx.origin)], radii=radius[0] if focal else radius[1],
-            colors=colour[0] if focal else colour[1], labels=[f"{tid} {key}"], show_labels=False,
-            draw_order=draw_order(key)), static=ctx.static)
+        ctx.rec.log(
+            ctx.entity(key, track=tid),
+            rr.LineStrips2D(
+                [local_xy(ag.position_m[a, steps][v], ctx.origin)],
+                radii=radius[0] if focal else radius[1],
+                colors=colour[0] if focal else colour[1],
+                labels=[f"{tid} {key}"],
+                show_labels=False,
+                draw_order=draw_order(key),
+            ),
+            static=ctx.static,
+        )
         ctx.logged.add(tid)
 
 
@@ -325,21 +386,35 @@ def _lanes_label(row: np.ndarray) -> str:
 @logger("road_anchors")
 def _log_road_anchors(ctx: LogContext) -> None:
     g = ctx.geometry
-    ctx.rec.log(ctx.entity("road_anchors"), _rr().LineStrips2D(
-        _strips(g.road_anchors, ctx.origin), radii=0.15,
-        colors=_rgba(ROAD_ANCHOR, 0.35 + 0.65 * _relative(g.road_anchor_prob)),
-        labels=[f"road anchor p={pr:.3f} {_lanes_label(ln)}" for pr, ln in zip(g.road_anchor_prob, g.road_anchor_lanes)],
-        show_labels=False, draw_order=draw_order("road_anchors")))
+    ctx.rec.log(
+        ctx.entity("road_anchors"),
+        _rr().LineStrips2D(
+            _strips(g.road_anchors, ctx.origin),
+            radii=0.15,
+            colors=_rgba(ROAD_ANCHOR, 0.35 + 0.65 * _relative(g.road_anchor_prob)),
+            labels=[
+                f"road anchor p={pr:.3f} {_lanes_label(ln)}" for pr, ln in zip(g.road_anchor_prob, g.road_anchor_lanes)
+            ],
+            show_labels=False,
+            draw_order=draw_order("road_anchors"),
+        ),
+    )
 
 
 @logger("free_anchors")
 def _log_free_anchors(ctx: LogContext) -> None:
     g = ctx.geometry
-    ctx.rec.log(ctx.entity("free_anchors"), _rr().LineStrips2D(
-        _strips(g.free_anchors, ctx.origin), radii=0.06,
-        colors=_rgba(FREE_ANCHOR, 0.25 + 0.75 * _relative(g.free_anchor_prob)),
-        labels=[f"free-move anchor {i} p={pr:.3f}" for i, pr in enumerate(g.free_anchor_prob)],
-        show_labels=False, draw_order=draw_order("free_anchors")))
+    ctx.rec.log(
+        ctx.entity("free_anchors"),
+        _rr().LineStrips2D(
+            _strips(g.free_anchors, ctx.origin),
+            radii=0.06,
+            colors=_rgba(FREE_ANCHOR, 0.25 + 0.75 * _relative(g.free_anchor_prob)),
+            labels=[f"free-move anchor {i} p={pr:.3f}" for i, pr in enumerate(g.free_anchor_prob)],
+            show_labels=False,
+            draw_order=draw_order("free_anchors"),
+        ),
+    )
 
 
 @logger("paths")
@@ -347,21 +422,40 @@ def _log_paths(ctx: LogContext) -> None:
     """The top-L̄ lateral paths (coloured by p(P)) and their probabilities as a bar chart."""
     rr, g = _rr(), ctx.geometry
     path = ctx.entity("paths")
-    ctx.rec.log(path, rr.LineStrips2D(
-        _strips(g.paths, ctx.origin), radii=0.3, colors=path_colors(g),
-        labels=[f"P{i} {'road' if r else 'free'} p={pr:.2f}" for i, (pr, r) in enumerate(zip(g.path_prob, g.path_is_road))],
-        draw_order=draw_order("paths")))
+    ctx.rec.log(
+        path,
+        rr.LineStrips2D(
+            _strips(g.paths, ctx.origin),
+            radii=0.3,
+            colors=path_colors(g),
+            labels=[
+                f"P{i} {'road' if r else 'free'} p={pr:.2f}"
+                for i, (pr, r) in enumerate(zip(g.path_prob, g.path_is_road))
+            ],
+            draw_order=draw_order("paths"),
+        ),
+    )
     ctx.rec.log(path.rsplit("/", 1)[0] + "/probabilities", rr.BarChart(np.asarray(g.path_prob, dtype=np.float32)))
 
 
 @logger("goals")
 def _log_goals(ctx: LogContext) -> None:
     g = ctx.geometry
-    ctx.rec.log(ctx.entity("goals"), _rr().Points2D(
-        local_xy(g.goal_points.reshape(-1, 2), ctx.origin), radii=0.35, colors=goal_colors(g),
-        labels=[f"P{i} goal {j}: p(g|P)={gp:.3f} joint={gp * pp:.4f}"
-                for i, (pp, row) in enumerate(zip(g.path_prob, g.goal_prob)) for j, gp in enumerate(row)],
-        show_labels=False, draw_order=draw_order("goals")))
+    ctx.rec.log(
+        ctx.entity("goals"),
+        _rr().Points2D(
+            local_xy(g.goal_points.reshape(-1, 2), ctx.origin),
+            radii=0.35,
+            colors=goal_colors(g),
+            labels=[
+                f"P{i} goal {j}: p(g|P)={gp:.3f} joint={gp * pp:.4f}"
+                for i, (pp, row) in enumerate(zip(g.path_prob, g.goal_prob))
+                for j, gp in enumerate(row)
+            ],
+            show_labels=False,
+            draw_order=draw_order("goals"),
+        ),
+    )
 
 
 @logger("decoded")
@@ -371,14 +465,29 @@ def _log_decoded(ctx: LogContext) -> None:
     rr, g = _rr(), ctx.geometry
     dp = np.asarray(g.decoded_prob, dtype=np.float64)
     strips = _strips(g.decoded, ctx.origin)
-    ctx.rec.log(ctx.entity("decoded"), rr.LineStrips2D(
-        strips, radii=0.08, colors=_rgba(prob_colors(dp), 0.3 + 0.7 * _relative(dp)),
-        labels=[f"decoded {i} p={x:.4f} cluster {c}" for i, (x, c) in enumerate(zip(dp, g.decoded_cluster))],
-        show_labels=False, draw_order=draw_order("decoded")))
-    ctx.rec.log(f"{ctx.base or ctx.root}/pih/selector/clusters", rr.LineStrips2D(
-        strips, radii=0.1, colors=cluster_colors(g.decoded_cluster),
-        class_ids=np.asarray(g.decoded_cluster, dtype=np.uint16), labels=[f"cluster {c}" for c in g.decoded_cluster],
-        show_labels=False, draw_order=draw_order("clusters")))
+    ctx.rec.log(
+        ctx.entity("decoded"),
+        rr.LineStrips2D(
+            strips,
+            radii=0.08,
+            colors=_rgba(prob_colors(dp), 0.3 + 0.7 * _relative(dp)),
+            labels=[f"decoded {i} p={x:.4f} cluster {c}" for i, (x, c) in enumerate(zip(dp, g.decoded_cluster))],
+            show_labels=False,
+            draw_order=draw_order("decoded"),
+        ),
+    )
+    ctx.rec.log(
+        f"{ctx.base or ctx.root}/pih/selector/clusters",
+        rr.LineStrips2D(
+            strips,
+            radii=0.1,
+            colors=cluster_colors(g.decoded_cluster),
+            class_ids=np.asarray(g.decoded_cluster, dtype=np.uint16),
+            labels=[f"cluster {c}" for c in g.decoded_cluster],
+            show_labels=False,
+            draw_order=draw_order("clusters"),
+        ),
+    )
 
 
 @logger("final")
@@ -391,9 +500,17 @@ def _log_final(ctx: LogContext) -> None:
     labels = [f"#{k + 1} score {s:.3f}" for k, s in enumerate(g.scores)]
     path = ctx.entity("final")
     ctx.rec.log(path, rr.LineStrips2D(traj, radii=0.35, colors=colour, labels=labels, draw_order=order))
-    ctx.rec.log(f"{path}/endpoints", rr.Points2D(
-        np.array([t[-1] for t in traj], np.float32).reshape(-1, 2), radii=0.6, colors=colour, labels=labels,
-        show_labels=False, draw_order=order))
+    ctx.rec.log(
+        f"{path}/endpoints",
+        rr.Points2D(
+            np.array([t[-1] for t in traj], np.float32).reshape(-1, 2),
+            radii=0.6,
+            colors=colour,
+            labels=labels,
+            show_labels=False,
+            draw_order=order,
+        ),
+    )
 
 
 # ------------------------------------------------------------------------------------ scene logging
@@ -408,9 +525,16 @@ def log_dropped_lanes(rec, root: str, full: Scene, dropped: Scene, origin: np.nd
     """``root/map/dropped_lanes``: lanes of ``full`` that ``dropped`` no longer has. Returns their ids."""
     rr = _rr()
     gone = ~np.isin(full.lanes.lane_id, dropped.lanes.lane_id)
-    rec.log(f"{root}/map/dropped_lanes", rr.LineStrips2D(
-        _strips(full.lanes.centerline_m[gone], origin), radii=0.5, colors=LANE_DROPPED,
-        labels=[f"dropped lane {int(i)}" for i in full.lanes.lane_id[gone]], draw_order=draw_order("lanes_dropped")))
+    rec.log(
+        f"{root}/map/dropped_lanes",
+        rr.LineStrips2D(
+            _strips(full.lanes.centerline_m[gone], origin),
+            radii=0.5,
+            colors=LANE_DROPPED,
+            labels=[f"dropped lane {int(i)}" for i in full.lanes.lane_id[gone]],
+            draw_order=draw_order("lanes_dropped"),
+        ),
+    )
     return full.lanes.lane_id[gone]
 
 
@@ -446,8 +570,9 @@ def _scalar(rec, entity: str, value: float | None, name: str, styles: set[str] |
     rec.log(entity, _rr().Scalars(float(value)))
 
 
-def log_metrics(rec, base: str, prediction: Prediction, styles: set[str] | None = None,
-                series_prefix: str = "") -> dict | None:
+def log_metrics(
+    rec, base: str, prediction: Prediction, styles: set[str] | None = None, series_prefix: str = ""
+) -> dict | None:
     """``base/metrics/...``: this scene's metrics (K6, K1, lateral DE) as scalars at the current time."""
     m = scene_metrics(prediction)
     if m is None:
@@ -516,14 +641,28 @@ def _fmt_metrics(m: dict | None) -> str:
         return "no ground-truth future: no metrics"
     rows = []
     for block in (k for k in m if k.startswith("K")):
-        rows.append(f"| {block} | " + " | ".join(f"{m[block][x]:.3f}" for x in ("minADE", "minFDE", "MR", "brier_minFDE")) + " |")
+        rows.append(
+            f"| {block} | "
+            + " | ".join(f"{m[block][x]:.3f}" for x in ("minADE", "minFDE", "MR", "brier_minFDE"))
+            + " |"
+        )
     lat = ", ".join(f"{s} m: {v:.3f}" for s, (v, c) in m["lateral_DE"].items() if c)
-    return ("| | minADE | minFDE | MR | brier-minFDE |\n|---|---|---|---|---|\n" + "\n".join(rows)
-            + f"\n\nlateral DE: {lat or 'n/a'}")
+    return (
+        "| | minADE | minFDE | MR | brier-minFDE |\n|---|---|---|---|---|\n"
+        + "\n".join(rows)
+        + f"\n\nlateral DE: {lat or 'n/a'}"
+    )
 
 
-def describe(prediction: Prediction, origin: np.ndarray, *, model: str = "", note: str = "",
-             metrics: dict | None = None, sweep: list[tuple[float, int, dict | None]] | None = None) -> str:
+def describe(
+    prediction: Prediction,
+    origin: np.ndarray,
+    *,
+    model: str = "",
+    note: str = "",
+    metrics: dict | None = None,
+    sweep: list[tuple[float, int, dict | None]] | None = None,
+) -> str:
     """Markdown text of a scene and its prediction for the TextDocumentView."""
     s = prediction.scene
     ag = s.agents
@@ -549,8 +688,12 @@ def describe(prediction: Prediction, origin: np.ndarray, *, model: str = "", not
         lines += ["", "## Edits", note]
     lines += ["", "## Metrics", _fmt_metrics(metrics if metrics is not None else scene_metrics(prediction))]
     if sweep:
-        lines += ["", "## Map-drop sweep (drop_rate timeline, per cent)", "| rate | lanes dropped | K6 minFDE | K6 MR |",
-                  "|---|---|---|---|"]
+        lines += [
+            "",
+            "## Map-drop sweep (drop_rate timeline, per cent)",
+            "| rate | lanes dropped | K6 minFDE | K6 MR |",
+            "|---|---|---|---|",
+        ]
         for rate, n, m in sweep:
             k6 = next((m[k] for k in m if k.startswith("K") and k != "K1"), None) if m else None
             lines.append(f"| {rate:.0%} | {n} | " + (f"{k6['minFDE']:.3f} | {k6['MR']:.2f}" if k6 else "- | -") + " |")
@@ -578,14 +721,25 @@ def scene_tab(root: str, name: str, *, compare: bool = False, edits_log: bool = 
     if edits_log:
         side.append(rrb.TextLogView(origin="edits", name="edits"))
     return rrb.Horizontal(
-        rrb.Spatial2DView(origin=root, name="map", contents=["+ $origin/**", "- $origin/metrics/**",
-                                                              "- $origin/timings_ms/**", "- $origin/compare/metrics/**"]),
+        rrb.Spatial2DView(
+            origin=root,
+            name="map",
+            contents=[
+                "+ $origin/**",
+                "- $origin/metrics/**",
+                "- $origin/timings_ms/**",
+                "- $origin/compare/metrics/**",
+            ],
+        ),
         rrb.Vertical(*side, row_shares=[3, 2, 3] + ([2] if edits_log else [])),
-        column_shares=[3, 2], name=name)
+        column_shares=[3, 2],
+        name=name,
+    )
 
 
-def make_blueprint(tabs: list[tuple[str, str]], *, timeline: str = FRAME_TIMELINE, compare: bool = False,
-                   edits_log: bool = False):
+def make_blueprint(
+    tabs: list[tuple[str, str]], *, timeline: str = FRAME_TIMELINE, compare: bool = False, edits_log: bool = False
+):
     """Blueprint with one tab per (entity root, tab name); the time panel on ``timeline`` at 10 fps."""
     import rerun.blueprint as rrb
 
@@ -606,8 +760,15 @@ def _open(path: Path, app_id: str, blueprint=None):
     return rec
 
 
-def _record_scene(rec, root: str, prediction: Prediction, *, model: str = "", note: str = "",
-                  sweep: list[tuple[float, Prediction]] | None = None) -> None:
+def _record_scene(
+    rec,
+    root: str,
+    prediction: Prediction,
+    *,
+    model: str = "",
+    note: str = "",
+    sweep: list[tuple[float, Prediction]] | None = None,
+) -> None:
     """One scene as ``pih record`` writes it: static map and tracks, boxes over the ``frame``
     timeline, the prediction at the current frame and, given ``sweep`` [(rate, prediction)], the
     ``drop_rate`` timeline. Rate 0 (the plain prediction) is logged on both timelines."""
@@ -648,8 +809,12 @@ def _record_scene(rec, root: str, prediction: Prediction, *, model: str = "", no
             rows.append((rate, len(gone), log_metrics(rec, root, p, styles)))
             log_timings(rec, root, p, styles)
     rec.reset_time()
-    _log_text(rec, root, describe(prediction, origin, model=model, note=note, metrics=metrics, sweep=rows or None),
-              static=True)
+    _log_text(
+        rec,
+        root,
+        describe(prediction, origin, model=model, note=note, metrics=metrics, sweep=rows or None),
+        static=True,
+    )
 
 
 def _expand(scene_dirs: Iterable[Path | str], warn: Callable[[str], None]) -> list[Path]:
@@ -669,8 +834,15 @@ def _expand(scene_dirs: Iterable[Path | str], warn: Callable[[str], None]) -> li
     return out
 
 
-def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint: Path | str | None = None,
-                  drop_sweep: bool = False, *, progress: bool = True, seed: int = 0) -> Path:
+def record_scenes(
+    scene_dirs: Iterable[Path | str],
+    out: Path | str,
+    checkpoint: Path | str | None = None,
+    drop_sweep: bool = False,
+    *,
+    progress: bool = True,
+    seed: int = 0,
+) -> Path:
     """Write one recording of every readable scene of ``scene_dirs`` to ``out`` (``pih record``).
 
     Each entry is a scenario folder or a folder holding some. Unreadable scenes are reported on
@@ -707,8 +879,11 @@ def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint:
                 sweep = None
                 if drop_sweep:
                     fl = predictor.feature_config.future_steps
-                    sweep = [(r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
-                             for r in ROBUSTNESS_RATES if drop_rate_sequence(r) != 0]
+                    sweep = [
+                        (r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
+                        for r in ROBUSTNESS_RATES
+                        if drop_rate_sequence(r) != 0
+                    ]
             except PiHError as e:
                 warn(_skipped(d, e))
                 continue
@@ -723,8 +898,9 @@ def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint:
             _record_scene(rec, root, prediction, model=model, sweep=sweep)
             tabs.append((root, key))
         if rec is None:
-            raise DataFormatError(", ".join(str(d) for d in scene_dirs) or "(no scene folders)",
-                                  "no readable scene to record")
+            raise DataFormatError(
+                ", ".join(str(d) for d in scene_dirs) or "(no scene folders)", "no readable scene to record"
+            )
         rec.send_blueprint(make_blueprint(tabs), make_active=True, make_default=True)
         rec.disconnect()
         rec = None
@@ -736,8 +912,9 @@ def record_scenes(scene_dirs: Iterable[Path | str], out: Path | str, checkpoint:
     return out
 
 
-def record_prediction_file(prediction: Prediction, path: Path | str, edits_description: str, *,
-                           model: str = "") -> Path:
+def record_prediction_file(
+    prediction: Prediction, path: Path | str, edits_description: str, *, model: str = ""
+) -> Path:
     """A one-prediction recording of the current scene and its edits (the viewer's Record button).
 
     Laid out like one scene of ``pih record``: the (edited) map static, boxes on the ``frame``
@@ -780,8 +957,16 @@ class SceneRecorder:
         self._styles: set[str] = set()
         self._closed = False
 
-    def log_prediction(self, prediction: Prediction, edit_index: int, label: str,
-                       compare: Prediction | None = None, *, model: str = "", compare_model: str = "") -> None:
+    def log_prediction(
+        self,
+        prediction: Prediction,
+        edit_index: int,
+        label: str,
+        compare: Prediction | None = None,
+        *,
+        model: str = "",
+        compare_model: str = "",
+    ) -> None:
         rr = _rr()
         scene = prediction.scene
         root = scene_root(scene.scenario_id)
@@ -794,8 +979,11 @@ class SceneRecorder:
             rec.set_time(EDIT_TIMELINE, sequence=int(edit_index))
             if root not in {r for r, _ in self._tabs}:
                 self._tabs.append((root, str(scene.scenario_id)))
-                rec.send_blueprint(make_blueprint(self._tabs, timeline=EDIT_TIMELINE, compare=True, edits_log=True),
-                                   make_active=True, make_default=True)
+                rec.send_blueprint(
+                    make_blueprint(self._tabs, timeline=EDIT_TIMELINE, compare=True, edits_log=True),
+                    make_active=True,
+                    make_default=True,
+                )
             rec.log("edits", rr.TextLog(f"[{edit_index}] {scene.scenario_id}: {label}", level=rr.TextLogLevel.INFO))
             log_map(rec, root, scene, origin, static=False)
             agents = log_tracks(rec, root, scene, origin, static=False)

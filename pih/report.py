@@ -34,11 +34,19 @@ ABLATION = ("goal_only", "goal_only_temporal", "road_only", "full")
 DENSITY = ("fm28", "fm38", "fm48", "full")
 ROBUST = ("full", "road_only", "goal_only")
 LABELS = {
-    "full": "PiH (full)", "goal_only": "goal-only (TNT-like)", "goal_only_temporal": "goal-only + temporal MCG",
-    "road_only": "PiH w/o free-move (road-following only)", "free_only": "PiH free-move only",
-    "no_temporal": "PiH w/o temporal MCG", "fm28": "PiH, 28 free-move", "fm38": "PiH, 38 free-move",
-    "fm48": "PiH, 48 free-move", "cv": "constant velocity (K=1)", "cv-k6": "constant velocity, 6 variants",
-    "full_aug": "PiH (full), map-drop augmented", "road_only_aug": "PiH w/o free-move, map-drop augmented",
+    "full": "PiH (full)",
+    "goal_only": "goal-only (TNT-like)",
+    "goal_only_temporal": "goal-only + temporal MCG",
+    "road_only": "PiH w/o free-move (road-following only)",
+    "free_only": "PiH free-move only",
+    "no_temporal": "PiH w/o temporal MCG",
+    "fm28": "PiH, 28 free-move",
+    "fm38": "PiH, 38 free-move",
+    "fm48": "PiH, 48 free-move",
+    "cv": "constant velocity (K=1)",
+    "cv-k6": "constant velocity, 6 variants",
+    "full_aug": "PiH (full), map-drop augmented",
+    "road_only_aug": "PiH w/o free-move, map-drop augmented",
 }
 #: Suffix of the map-drop augmented runs (a departure from the paper's training, reported apart).
 AUG = "_aug"
@@ -144,8 +152,7 @@ def ensure_data(spec: DataSpec, work: Path, workers: int, log) -> Path:
     from pih.data import synth
 
     t = time.perf_counter()
-    synth.generate_dataset(spec.synth_n, spec.seed, out, map_path=Path(spec.map) if spec.map else None,
-                           workers=workers)
+    synth.generate_dataset(spec.synth_n, spec.seed, out, map_path=Path(spec.map) if spec.map else None, workers=workers)
     log(f"generated {spec.synth_n} synthetic scenes (seed {spec.seed}) in {time.perf_counter() - t:.0f} s -> {out}")
     return out
 
@@ -157,25 +164,45 @@ def ensure_cache(data: Path, work: Path, workers: int, log, max_drop_rate: float
     out = work / "cache" / (data.name + ("_mapdrop" if max_drop_rate > 0 else ""))
     if (out / "meta.json").is_file():
         meta = json.loads((out / "meta.json").read_text())
-        if (meta.get("source") == str(data) and meta.get("max_drop_rate", 0.0) == max_drop_rate
-                and (max_drop_rate == 0 or meta.get("drop_seed") == drop_seed)):
+        if (
+            meta.get("source") == str(data)
+            and meta.get("max_drop_rate", 0.0) == max_drop_rate
+            and (max_drop_rate == 0 or meta.get("drop_seed") == drop_seed)
+        ):
             return out
     t = time.perf_counter()
     n = build_cache(data, out, workers=workers, max_drop_rate=max_drop_rate, drop_seed=drop_seed)
-    log(f"cached features of {n} scenes" + (f" (map drop up to {max_drop_rate:.0%})" if max_drop_rate else "")
-        + f" in {time.perf_counter() - t:.0f} s -> {out}")
+    log(
+        f"cached features of {n} scenes"
+        + (f" (map drop up to {max_drop_rate:.0%})" if max_drop_rate else "")
+        + f" in {time.perf_counter() - t:.0f} s -> {out}"
+    )
     load_cache(out)
     return out
 
 
 def train_config(cfg: ReportConfig, variant: str, augment: bool = False) -> TrainConfig:
-    return TrainConfig(variant=variant, model=variant_config(variant), steps=cfg.steps, batch_size=cfg.batch_size,
-                       lr=cfg.lr, seed=cfg.seed, val_every=cfg.val_every,
-                       map_drop_augment=cfg.map_drop_augment if augment else 0.0)
+    return TrainConfig(
+        variant=variant,
+        model=variant_config(variant),
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        seed=cfg.seed,
+        val_every=cfg.val_every,
+        map_drop_augment=cfg.map_drop_augment if augment else 0.0,
+    )
 
 
-def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache: Path, work: Path, log,
-                   augment_cache: Path | None = None) -> dict:
+def ensure_trained(
+    cfg: ReportConfig,
+    variant: str,
+    train_cache: Path,
+    val_cache: Path,
+    work: Path,
+    log,
+    augment_cache: Path | None = None,
+) -> dict:
     """Train ``variant`` unless work/runs/<variant>/model.pt already holds the same config
     (work/runs_aug/<variant> when trained with ``augment_cache``).
 
@@ -190,14 +217,35 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
             info = json.loads(info_path.read_text())
             return {**info, "checkpoint": str(model_path), "history": payload["history"]}
         log(f"{variant}: existing run has another config; retraining")
-    resume = (run / "last.pt").is_file() and from_dict(TrainConfig, read_checkpoint(run / "last.pt")["train_config"]) == tc
-    log(f"training {variant}{' with map-drop augmentation' if augment_cache else ''}: {cfg.steps} steps "
-        f"x batch {cfg.batch_size} x {cfg.nproc} process(es)"
-        + (" (resuming)" if resume else ""))
+    resume = (run / "last.pt").is_file() and from_dict(
+        TrainConfig, read_checkpoint(run / "last.pt")["train_config"]
+    ) == tc
+    log(
+        f"training {variant}{' with map-drop augmentation' if augment_cache else ''}: {cfg.steps} steps "
+        f"x batch {cfg.batch_size} x {cfg.nproc} process(es)" + (" (resuming)" if resume else "")
+    )
     t = time.perf_counter()
-    args = ["train", "--cache", str(train_cache), "--val-cache", str(val_cache), "--out", str(run),
-            "--variant", variant, "--steps", str(cfg.steps), "--batch-size", str(cfg.batch_size), "--lr", str(cfg.lr),
-            "--seed", str(cfg.seed), "--val-every", str(cfg.val_every)]
+    args = [
+        "train",
+        "--cache",
+        str(train_cache),
+        "--val-cache",
+        str(val_cache),
+        "--out",
+        str(run),
+        "--variant",
+        variant,
+        "--steps",
+        str(cfg.steps),
+        "--batch-size",
+        str(cfg.batch_size),
+        "--lr",
+        str(cfg.lr),
+        "--seed",
+        str(cfg.seed),
+        "--val-every",
+        str(cfg.val_every),
+    ]
     if cfg.threads:
         args += ["--threads", str(cfg.threads)]
     if augment_cache is not None:
@@ -206,7 +254,16 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
         args.append("--resume")
     prev_wall = json.loads(info_path.read_text()).get("wall_s_partial", 0.0) if info_path.is_file() else 0.0
     if cfg.nproc > 1:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(cfg.nproc), "-m", "pih.cli", *args]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc-per-node",
+            str(cfg.nproc),
+            "-m",
+            "pih.cli",
+            *args,
+        ]
     else:
         cmd = [sys.executable, "-m", "pih.cli", *args]
     proc = subprocess.run(cmd)
@@ -215,8 +272,13 @@ def ensure_trained(cfg: ReportConfig, variant: str, train_cache: Path, val_cache
         run.mkdir(parents=True, exist_ok=True)
         info_path.write_text(json.dumps({"wall_s_partial": wall}))
         raise PiHError(f"training {variant} failed (exit {proc.returncode}); rerun `pih report` to resume it")
-    info = {"wall_s": wall, "steps": cfg.steps, "batch_size": cfg.batch_size, "nproc": cfg.nproc,
-            "machine": machine_description()}
+    info = {
+        "wall_s": wall,
+        "steps": cfg.steps,
+        "batch_size": cfg.batch_size,
+        "nproc": cfg.nproc,
+        "machine": machine_description(),
+    }
     info_path.write_text(json.dumps(info))
     log(f"trained {variant} in {wall / 60:.1f} min")
     payload = read_checkpoint(model_path)
@@ -244,7 +306,7 @@ def real_windows(real_root: Path, work: Path, log) -> Path | None:
         for log_dir in sensor:
             convert_sensor_log(log_dir, out / "sensor_windows", WindowConfig())
         fc = real_root / "forecasting"
-        for d in (find_scenes(fc) if fc.is_dir() else []):
+        for d in find_scenes(fc) if fc.is_dir() else []:
             if detect_format(d) != "av2":
                 continue
             shutil.copytree(d, out / "forecasting" / d.name, dirs_exist_ok=True)
@@ -309,8 +371,11 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
     sweep_aug = {}
     if aug_names:
         sweep_aug = {k: sweep_all[k] for k in [*cfg.augment_variants, *aug_names] if k in sweep_all}
-        plot_sweep(sweep_aug, out / "robustness_augmented.png",
-                   title=f"map-drop augmented training vs the paper's, {len(ss.scenes)} held-out scenes")
+        plot_sweep(
+            sweep_aug,
+            out / "robustness_augmented.png",
+            title=f"map-drop augmented training vs the paper's, {len(ss.scenes)} held-out scenes",
+        )
 
     real: dict[str, Any] = {}
     real_dir = real_windows(Path(cfg.real_data), work, log) if cfg.real_data else None
@@ -329,11 +394,21 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
         real["_num_scenes"] = len(rs.scenes)
     plot_training(runs, out / "training.png")
 
-    raw = {"config": to_dict(cfg), "machine": machine_description(), "num_test_scenes": len(ss.scenes),
-           "test_data": str(test_dir), "results": results, "robustness": sweep, "robustness_augmented": sweep_aug,
-           "real": real,
-           "runs": {v: {k: r[k] for k in ("wall_s", "steps", "batch_size", "nproc", "checkpoint")} for v, r in runs.items()},
-           "histories": {v: r["history"] for v, r in runs.items()}, "wall_s": time.perf_counter() - t_start}
+    raw = {
+        "config": to_dict(cfg),
+        "machine": machine_description(),
+        "num_test_scenes": len(ss.scenes),
+        "test_data": str(test_dir),
+        "results": results,
+        "robustness": sweep,
+        "robustness_augmented": sweep_aug,
+        "real": real,
+        "runs": {
+            v: {k: r[k] for k in ("wall_s", "steps", "batch_size", "nproc", "checkpoint")} for v, r in runs.items()
+        },
+        "histories": {v: r["history"] for v, r in runs.items()},
+        "wall_s": time.perf_counter() - t_start,
+    }
     write_json(raw, out / "results.json")
     (out / "report.md").write_text(render_markdown(cfg, raw, relative_increase, ROBUSTNESS_RATES))
     log(f"wrote {out / 'report.md'}")
@@ -365,26 +440,37 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     n = raw["num_test_scenes"]
 
     def train_note(vs) -> str:
-        parts = [f"{v}: {runs[v]['steps']} steps x {runs[v]['batch_size']} x {runs[v]['nproc']} proc, "
-                 f"{runs[v]['wall_s'] / 60:.0f} min" for v in vs if v in runs]
+        parts = [
+            f"{v}: {runs[v]['steps']} steps x {runs[v]['batch_size']} x {runs[v]['nproc']} proc, "
+            f"{runs[v]['wall_s'] / 60:.0f} min"
+            for v in vs
+            if v in runs
+        ]
         return "Training: " + "; ".join(parts) + "." if parts else ""
 
-    data_note = (f"Test data: `{raw['test_data']}` ({n} scenes, synthetic seed {cfg.test.seed}); trained on "
-                 f"{cfg.train.synth_n or cfg.train.path} scenes (seed {cfg.train.seed}), validated on "
-                 f"{cfg.val.synth_n or cfg.val.path} (seed {cfg.val.seed}); training seed {cfg.seed}; machine: {raw['machine']}.")
-    L = [f"# PiH report: {cfg.name}\n", cfg.description + "\n" if cfg.description else "",
-         f"Produced by `pih report --config <this config> --out <this folder>`; this run took "
-         f"{raw['wall_s'] / 60:.0f} min, reusing the runs it found already trained (each table lists the "
-         f"training wall time of its runs). {data_note}\n"]
+    data_note = (
+        f"Test data: `{raw['test_data']}` ({n} scenes, synthetic seed {cfg.test.seed}); trained on "
+        f"{cfg.train.synth_n or cfg.train.path} scenes (seed {cfg.train.seed}), validated on "
+        f"{cfg.val.synth_n or cfg.val.path} (seed {cfg.val.seed}); training seed {cfg.seed}; machine: {raw['machine']}."
+    )
+    L = [
+        f"# PiH report: {cfg.name}\n",
+        cfg.description + "\n" if cfg.description else "",
+        f"Produced by `pih report --config <this config> --out <this folder>`; this run took "
+        f"{raw['wall_s'] / 60:.0f} min, reusing the runs it found already trained (each table lists the "
+        f"training wall time of its runs). {data_note}\n",
+    ]
 
     L.append("## Table 1 — benchmark (K=6 unless noted)\n")
     L.append("| method | minADE | minFDE | MR | brier-minFDE | minADE K=1 | minFDE K=1 | MR K=1 |")
     L.append("|---|---|---|---|---|---|---|---|")
     for v in [x for x in TABLE1 if x in res] + list(BASELINES):
         r = res[v]
-        L.append(f"| {LABELS.get(v, v)} | {fmt(r['K6']['minADE'])} | {fmt(r['K6']['minFDE'])} | {fmt(r['K6']['MR'])} | "
-                 f"{fmt(r['K6']['brier_minFDE'])} | {fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} | "
-                 f"{fmt(r['K1']['MR'])} |")
+        L.append(
+            f"| {LABELS.get(v, v)} | {fmt(r['K6']['minADE'])} | {fmt(r['K6']['minFDE'])} | {fmt(r['K6']['MR'])} | "
+            f"{fmt(r['K6']['brier_minFDE'])} | {fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} | "
+            f"{fmt(r['K1']['MR'])} |"
+        )
     L.append("\n" + train_note(TABLE1) + " Constant-velocity rows need no training.\n")
 
     L.append("## Table 2 — lateral displacement error (m) at arc length\n")
@@ -394,7 +480,9 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     for v in [x for x in TABLE2 if x in res]:
         lat = res[v]["lateral_DE"]
         counts = [lat[k][1] for k in ("10", "20", "30", "40", "50")]
-        L.append(f"| {LABELS.get(v, v)} | " + " | ".join(fmt(lat[k][0], 2) for k in ("10", "20", "30", "40", "50")) + " |")
+        L.append(
+            f"| {LABELS.get(v, v)} | " + " | ".join(fmt(lat[k][0], 2) for k in ("10", "20", "30", "40", "50")) + " |"
+        )
     if counts:
         L.append("| samples | " + " | ".join(str(c) for c in counts) + " |")
     L.append("\n" + train_note(TABLE2) + "\n")
@@ -402,8 +490,12 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     L.append("## Table 3 — ablation\n")
     L.append("| temporal MCG | road-following | free-move | variant | minADE | minFDE | MR |")
     L.append("|---|---|---|---|---|---|---|")
-    flags = {"goal_only": ("", "", ""), "goal_only_temporal": ("✓", "", ""), "road_only": ("✓", "✓", ""),
-             "full": ("✓", "✓", "✓")}
+    flags = {
+        "goal_only": ("", "", ""),
+        "goal_only_temporal": ("✓", "", ""),
+        "road_only": ("✓", "✓", ""),
+        "full": ("✓", "✓", "✓"),
+    }
     for v in [x for x in ABLATION if x in res]:
         r = res[v]["K6"]
         L.append(f"| {' | '.join(flags[v])} | {v} | {fmt(r['minADE'])} | {fmt(r['minFDE'])} | {fmt(r['MR'])} |")
@@ -428,45 +520,59 @@ def render_markdown(cfg: ReportConfig, raw: dict, relative_increase, rates) -> s
     rel_fde = relative_increase(sweep, "minFDE")
     rel_ade = relative_increase(sweep, "minADE")
     for name, by_rate in sweep.items():
-        L.append(f"| {LABELS.get(name, name)} | " + " | ".join(fmt(by_rate[f'{r:.2f}']['K6']['minFDE']) for r in rates)
-                 + f" | {rel_ade[name][top]:+.2f} | {rel_fde[name][top]:+.2f} |")
+        L.append(
+            f"| {LABELS.get(name, name)} | "
+            + " | ".join(fmt(by_rate[f"{r:.2f}"]["K6"]["minFDE"]) for r in rates)
+            + f" | {rel_ade[name][top]:+.2f} | {rel_fde[name][top]:+.2f} |"
+        )
     L.append("")
 
     sweep_aug = raw.get("robustness_augmented") or {}
     if sweep_aug:
         aug = [v for v in sweep_aug if v.endswith(AUG)]
         L.append("## Beyond the paper — training with map-drop augmentation\n")
-        L.append(f"The paper trains on intact maps. Here {', '.join(v[:-len(AUG)] for v in aug)} were trained again "
-                 f"with the same budget, reading {cfg.map_drop_augment:.0%} of the training samples from a copy of the "
-                 f"training set whose maps are broken by the same protocol at a rate drawn per scene from "
-                 f"[2%, {cfg.augment_max_drop_rate:.0%}] (drop seed {cfg.augment_drop_seed}; the test drops use seed "
-                 f"{cfg.drop_seed}). Held-out results on the intact map and under the sweep:\n")
+        L.append(
+            f"The paper trains on intact maps. Here {', '.join(v[: -len(AUG)] for v in aug)} were trained again "
+            f"with the same budget, reading {cfg.map_drop_augment:.0%} of the training samples from a copy of the "
+            f"training set whose maps are broken by the same protocol at a rate drawn per scene from "
+            f"[2%, {cfg.augment_max_drop_rate:.0%}] (drop seed {cfg.augment_drop_seed}; the test drops use seed "
+            f"{cfg.drop_seed}). Held-out results on the intact map and under the sweep:\n"
+        )
         L.append("![robustness, augmented](robustness_augmented.png)\n")
-        L.append("| method | minADE | minFDE | MR | " + " | ".join(f"minFDE @ {r:.0%}" for r in rates)
-                 + " | minFDE +x @10% | MR +x @10% |")
+        L.append(
+            "| method | minADE | minFDE | MR | "
+            + " | ".join(f"minFDE @ {r:.0%}" for r in rates)
+            + " | minFDE +x @10% | MR +x @10% |"
+        )
         L.append("|---|---|---|---|" + "---|" * (len(rates) + 2))
         rel_fde_a = relative_increase(sweep_aug, "minFDE")
         rel_mr_a = relative_increase(sweep_aug, "MR")
         for name, by_rate in sweep_aug.items():
             r = res[name]["K6"]
-            L.append(f"| {LABELS.get(name, name)} | {fmt(r['minADE'])} | {fmt(r['minFDE'])} | {fmt(r['MR'])} | "
-                     + " | ".join(fmt(by_rate[f'{q:.2f}']['K6']['minFDE']) for q in rates)
-                     + f" | {rel_fde_a[name][top]:+.2f} | {rel_mr_a[name][top]:+.2f} |")
+            L.append(
+                f"| {LABELS.get(name, name)} | {fmt(r['minADE'])} | {fmt(r['minFDE'])} | {fmt(r['MR'])} | "
+                + " | ".join(fmt(by_rate[f"{q:.2f}"]["K6"]["minFDE"]) for q in rates)
+                + f" | {rel_fde_a[name][top]:+.2f} | {rel_mr_a[name][top]:+.2f} |"
+            )
         L.append("\n" + train_note(aug) + "\n")
 
     real = raw["real"]
     if real:
         L.append("## Real data — Argoverse 2 samples\n")
-        L.append(f"{real['_num_scenes']} real scenes: the windows cut from the two AV2 sensor logs "
-                 "(20 observed + 30 future steps, one per moving vehicle and start) and the AV2 forecasting scenario. "
-                 "Models trained on synthetic data only.\n")
+        L.append(
+            f"{real['_num_scenes']} real scenes: the windows cut from the two AV2 sensor logs "
+            "(20 observed + 30 future steps, one per moving vehicle and start) and the AV2 forecasting scenario. "
+            "Models trained on synthetic data only.\n"
+        )
         L.append("| method | minADE | minFDE | MR | minADE K=1 | minFDE K=1 |")
         L.append("|---|---|---|---|---|---|")
         for v, r in real.items():
             if v.startswith("_"):
                 continue
-            L.append(f"| {LABELS.get(v, v)} | {fmt(r['K6']['minADE'])} | {fmt(r['K6']['minFDE'])} | {fmt(r['K6']['MR'])} | "
-                     f"{fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} |")
+            L.append(
+                f"| {LABELS.get(v, v)} | {fmt(r['K6']['minADE'])} | {fmt(r['K6']['minFDE'])} | {fmt(r['K6']['MR'])} | "
+                f"{fmt(r['K1']['minADE'])} | {fmt(r['K1']['minFDE'])} |"
+            )
         L.append("")
     L.append("## Training curves\n\n![training](training.png)\n")
     return "\n".join(L)

@@ -82,18 +82,36 @@ class RealReportConfig:
 
     def base_report_config(self) -> ReportConfig:
         """The pretraining settings in the form the synthetic report's steps take."""
-        return ReportConfig(name=self.name, work_dir=self.work_dir, variants=self.variants, steps=self.steps,
-                            batch_size=self.batch_size, lr=self.lr, seed=self.seed, threads=self.threads,
-                            val_every=self.val_every, workers=self.workers, augment_variants=self.variants,
-                            map_drop_augment=self.map_drop_augment, augment_max_drop_rate=self.augment_max_drop_rate,
-                            augment_drop_seed=self.augment_drop_seed)
+        return ReportConfig(
+            name=self.name,
+            work_dir=self.work_dir,
+            variants=self.variants,
+            steps=self.steps,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            seed=self.seed,
+            threads=self.threads,
+            val_every=self.val_every,
+            workers=self.workers,
+            augment_variants=self.variants,
+            map_drop_augment=self.map_drop_augment,
+            augment_max_drop_rate=self.augment_max_drop_rate,
+            augment_drop_seed=self.augment_drop_seed,
+        )
 
     def recipe(self, name: str):
         from pih.realbench import FineTuneRecipe
 
-        return FineTuneRecipe(name=name, steps=self.ft_steps, batch_size=self.batch_size, lr=self.ft_lr,
-                              synthetic_share=self.ft_synthetic_share,
-                              seed=self.seed, threads=self.threads, **RECIPES[name])
+        return FineTuneRecipe(
+            name=name,
+            steps=self.ft_steps,
+            batch_size=self.batch_size,
+            lr=self.ft_lr,
+            synthetic_share=self.ft_synthetic_share,
+            seed=self.seed,
+            threads=self.threads,
+            **RECIPES[name],
+        )
 
 
 def load_real_config(raw: dict, path: Path) -> RealReportConfig:
@@ -134,8 +152,10 @@ def _speed_bins(real_dir: Path, folds: list, models: dict[str, dict[str, Predict
         out["count"].append(int(((sp >= lo) & (sp < hi)).sum()))
     for name, parts in rows.items():
         v = np.concatenate(parts)
-        out["K1_minFDE"][name] = [float(v[(sp >= lo) & (sp < hi)].mean()) if ((sp >= lo) & (sp < hi)).any() else None
-                                  for lo, hi in zip(edges[:-1], edges[1:])]
+        out["K1_minFDE"][name] = [
+            float(v[(sp >= lo) & (sp < hi)].mean()) if ((sp >= lo) & (sp < hi)).any() else None
+            for lo, hi in zip(edges[:-1], edges[1:])
+        ]
     return out
 
 
@@ -156,8 +176,9 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     train_cache = ensure_cache(train_dir, work, cfg.workers, log)
     val_cache = ensure_cache(val_dir, work, cfg.workers, log)
     aug_cache = ensure_cache(train_dir, work, cfg.workers, log, cfg.augment_max_drop_rate, cfg.augment_drop_seed)
-    pre = {v: ensure_trained(base_cfg, v, train_cache, val_cache, work, log, augment_cache=aug_cache)
-           for v in cfg.variants}
+    pre = {
+        v: ensure_trained(base_cfg, v, train_cache, val_cache, work, log, augment_cache=aug_cache) for v in cfg.variants
+    }
 
     real_dir = work / "real_set"
     if not (real_dir / SET_FILE).is_file():
@@ -166,11 +187,20 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         log(f"real set built in {time.perf_counter() - t:.0f} s -> {real_dir}")
     real_set = json.loads((real_dir / SET_FILE).read_text())
     lolo_work = work / "lolo"
-    caches = log_caches(real_dir, lolo_work / "caches",
-                        Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config, progress=progress)
-    aug_caches = log_caches(real_dir, lolo_work / "caches",
-                            Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
-                            progress=progress, max_drop_rate=cfg.augment_max_drop_rate, drop_seed=cfg.augment_drop_seed)
+    caches = log_caches(
+        real_dir,
+        lolo_work / "caches",
+        Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
+        progress=progress,
+    )
+    aug_caches = log_caches(
+        real_dir,
+        lolo_work / "caches",
+        Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
+        progress=progress,
+        max_drop_rate=cfg.augment_max_drop_rate,
+        drop_seed=cfg.augment_drop_seed,
+    )
 
     def synthetic_mix(recipe) -> list[Path]:
         """Synthetic scenes a fine-tune mixes in: with map-drop augmentation, plain and dropped alike."""
@@ -182,9 +212,15 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     bundle_recipe = cfg.recipe(cfg.bundle_recipe)
     for v in cfg.variants:
         t = time.perf_counter()
-        ck = fine_tune(Path(pre[v]["checkpoint"]), list(caches.values()), synthetic_mix(bundle_recipe),
-                       work / "bundle" / v, bundle_recipe, progress=progress,
-                       augment_caches=[aug_caches[n] for n in caches])
+        ck = fine_tune(
+            Path(pre[v]["checkpoint"]),
+            list(caches.values()),
+            synthetic_mix(bundle_recipe),
+            work / "bundle" / v,
+            bundle_recipe,
+            progress=progress,
+            augment_caches=[aug_caches[n] for n in caches],
+        )
         info = ck.parent / "run.json"
         wall = json.loads(info.read_text())["wall_s"] if info.is_file() else time.perf_counter() - t
         bundle[v] = {"checkpoint": str(ck), "wall_s": wall}
@@ -201,8 +237,10 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     synthetic = {n: score(m, feats) for n, m in models.items()}
     for b in BASELINES:
         synthetic[b] = score(b, feats)
-    sweeps = {mode: robustness_sweep(ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False,
-                                     drop_mode=mode) for mode in ("near-future", "off-route")}
+    sweeps = {
+        mode: robustness_sweep(ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False, drop_mode=mode)
+        for mode in ("near-future", "off-route")
+    }
     rel = {mode: relative_increase(sw) for mode, sw in sweeps.items()}
     pull = {n: route_pull(ss.scenes[:500], m, seed=cfg.drop_seed) for n, m in models.items()}
 
@@ -212,9 +250,17 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         t = time.perf_counter()
         log(f"leave-one-log-out with recipe {name}")
         recipe = cfg.recipe(name)
-        lolo[name] = run_lolo(real_dir, Path(pre[cfg.lolo_variant]["checkpoint"]), synthetic_mix(recipe), lolo_work,
-                              recipe, progress=progress, with_base=True, max_drop_rate=cfg.augment_max_drop_rate,
-                              drop_seed=cfg.augment_drop_seed)
+        lolo[name] = run_lolo(
+            real_dir,
+            Path(pre[cfg.lolo_variant]["checkpoint"]),
+            synthetic_mix(recipe),
+            lolo_work,
+            recipe,
+            progress=progress,
+            with_base=True,
+            max_drop_rate=cfg.augment_max_drop_rate,
+            drop_seed=cfg.augment_drop_seed,
+        )
         walls[name] = time.perf_counter() - t
     first = cfg.recipes[0]
     folds = lolo[first]
@@ -233,15 +279,25 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         per_fold_models[f.log] = {
             "synthetic-only": Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]),
             **{r: Predictor.from_checkpoint(lolo_work / r / f.log / "model.pt") for r in cfg.recipes},
-            "cv": "cv"}
+            "cv": "cv",
+        }
     bins = _speed_bins(real_dir, merged, per_fold_models)
 
-    raw = {"config": to_dict(cfg), "machine": machine_description(), "real_set": real_set,
-           "lolo": {"folds": [asdict(f) for f in merged], "pooled": pooled_all, "wall_s": walls},
-           "speed_bins": bins, "bundle": bundle, "synthetic": synthetic, "num_test_scenes": len(ss.scenes),
-           "robustness": sweeps, "robustness_relative": rel, "route_pull": pull,
-           "pretraining": {v: {k: r[k] for k in ("wall_s", "steps", "batch_size", "checkpoint")} for v, r in pre.items()},
-           "wall_s": time.perf_counter() - t_start}
+    raw = {
+        "config": to_dict(cfg),
+        "machine": machine_description(),
+        "real_set": real_set,
+        "lolo": {"folds": [asdict(f) for f in merged], "pooled": pooled_all, "wall_s": walls},
+        "speed_bins": bins,
+        "bundle": bundle,
+        "synthetic": synthetic,
+        "num_test_scenes": len(ss.scenes),
+        "robustness": sweeps,
+        "robustness_relative": rel,
+        "route_pull": pull,
+        "pretraining": {v: {k: r[k] for k in ("wall_s", "steps", "batch_size", "checkpoint")} for v, r in pre.items()},
+        "wall_s": time.perf_counter() - t_start,
+    }
     write_json(raw, out / "results.json")
     (out / "report.md").write_text(render_real_markdown(cfg, raw))
     log(f"wrote {out / 'report.md'}")
@@ -250,71 +306,124 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
 
 def _row(name: str, m: dict) -> str:
     k6, k1 = m["K6"], m["K1"]
-    return (f"| {name} | {k6['minADE']:.2f} | {k6['minFDE']:.2f} | {k6['MR']:.2f} | {k1['minADE']:.2f} | "
-            f"{k1['minFDE']:.2f} | {k1['MR']:.2f} |")
+    return (
+        f"| {name} | {k6['minADE']:.2f} | {k6['minFDE']:.2f} | {k6['MR']:.2f} | {k1['minADE']:.2f} | "
+        f"{k1['minFDE']:.2f} | {k1['MR']:.2f} |"
+    )
 
 
 def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
     from pih.realbench import FoldResult, lolo_table
 
-    L = [f"# PiH on real traffic: leave-one-log-out ({cfg.name})", "",
-         cfg.description, "",
-         f"Machine: {raw['machine']}. Whole study: {raw['wall_s'] / 60:.0f} min. "
-         f"Command: `pih report --config configs/report_{cfg.name}.toml --out reports/{cfg.name}`.", "",
-         "## The real set", "",
-         "Every real log under the data root, cut into 2 s + 3 s windows (stride 1 s; every vehicle that is tracked "
-         "over the whole window and travels at least 5 m is the target of one window). One log is one fold.", "",
-         "| log | source | city | windows | median target speed (m/s) |", "|---|---|---|---|---|"]
+    L = [
+        f"# PiH on real traffic: leave-one-log-out ({cfg.name})",
+        "",
+        cfg.description,
+        "",
+        f"Machine: {raw['machine']}. Whole study: {raw['wall_s'] / 60:.0f} min. "
+        f"Command: `pih report --config configs/report_{cfg.name}.toml --out reports/{cfg.name}`.",
+        "",
+        "## The real set",
+        "",
+        "Every real log under the data root, cut into 2 s + 3 s windows (stride 1 s; every vehicle that is tracked "
+        "over the whole window and travels at least 5 m is the target of one window). One log is one fold.",
+        "",
+        "| log | source | city | windows | median target speed (m/s) |",
+        "|---|---|---|---|---|",
+    ]
     for e in raw["real_set"]["logs"]:
         sp = "–" if e["median_speed_mps"] is None else f"{e['median_speed_mps']:.1f}"
         L.append(f"| {e['name']} | {e['source']} | {e['city']} | {e['windows']} | {sp} |")
     p = raw["lolo"]["pooled"]
     cv, cvk = p["cv"], p["cv-k6"]
-    L += ["", "## Pooled over held-out logs", "",
-          f"Each fold fine-tunes the synthetic-pretrained `{cfg.lolo_variant}` model on the other logs' windows "
-          f"({cfg.ft_steps} steps x {cfg.batch_size}, lr {cfg.ft_lr}, a {cfg.ft_synthetic_share:.0%} share of each batch "
-          "from the synthetic training set) and scores the held-out log. `synthetic-only` is the pretrained model "
-          "itself (it has seen no real data). Recipes: " + "; ".join(
-              f"`{r}` " + (", ".join(f"{k}={v}" for k, v in RECIPES[r].items()) or "as described")
-              for r in cfg.recipes) + ".", "",
-          "| model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |", "|---|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Pooled over held-out logs",
+        "",
+        f"Each fold fine-tunes the synthetic-pretrained `{cfg.lolo_variant}` model on the other logs' windows "
+        f"({cfg.ft_steps} steps x {cfg.batch_size}, lr {cfg.ft_lr}, a {cfg.ft_synthetic_share:.0%} share of each batch "
+        "from the synthetic training set) and scores the held-out log. `synthetic-only` is the pretrained model "
+        "itself (it has seen no real data). Recipes: "
+        + "; ".join(
+            f"`{r}` " + (", ".join(f"{k}={v}" for k, v in RECIPES[r].items()) or "as described") for r in cfg.recipes
+        )
+        + ".",
+        "",
+        "| model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, m in p.items():
         L.append(_row(name, m))
-    L += ["", "### What each step bought (pooled)", "",
-          "| model | K1 minFDE / cv | K6 minFDE / cv-k6 | K6 MR |", "|---|---|---|---|"]
+    L += [
+        "",
+        "### What each step bought (pooled)",
+        "",
+        "| model | K1 minFDE / cv | K6 minFDE / cv-k6 | K6 MR |",
+        "|---|---|---|---|",
+    ]
     for name, m in p.items():
         if name in BASELINES:
             continue
-        L.append(f"| {name} | {m['K1']['minFDE'] / cv['K1']['minFDE']:.2f} | "
-                 f"{m['K6']['minFDE'] / cvk['K6']['minFDE']:.2f} | {m['K6']['MR']:.2f} |")
+        L.append(
+            f"| {name} | {m['K1']['minFDE'] / cv['K1']['minFDE']:.2f} | "
+            f"{m['K6']['minFDE'] / cvk['K6']['minFDE']:.2f} | {m['K6']['MR']:.2f} |"
+        )
     b = raw["speed_bins"]
-    L += ["", "### K=1 minFDE by target speed (pooled held-out windows)", "",
-          "| model | " + " | ".join(f"{lo:g}–{hi:g} m/s ({n})" for lo, hi, n in
-                                  zip(b["edges"][:-1], b["edges"][1:], b["count"])) + " |",
-          "|---|" + "---|" * len(b["count"])]
+    L += [
+        "",
+        "### K=1 minFDE by target speed (pooled held-out windows)",
+        "",
+        "| model | "
+        + " | ".join(f"{lo:g}–{hi:g} m/s ({n})" for lo, hi, n in zip(b["edges"][:-1], b["edges"][1:], b["count"]))
+        + " |",
+        "|---|" + "---|" * len(b["count"]),
+    ]
     for name, vals in b["K1_minFDE"].items():
         L.append(f"| {name} | " + " | ".join("–" if v is None else f"{v:.2f}" for v in vals) + " |")
     folds = [FoldResult(**f) for f in raw["lolo"]["folds"]]
-    L += ["", "## Per fold", "", lolo_table(folds, ["synthetic-only", *cfg.recipes, *BASELINES]), "",
-          "## Synthetic test set and map-drop robustness", "",
-          f"{raw['num_test_scenes']} held-out synthetic scenes (seed {cfg.test.seed}).", "",
-          "| model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |", "|---|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Per fold",
+        "",
+        lolo_table(folds, ["synthetic-only", *cfg.recipes, *BASELINES]),
+        "",
+        "## Synthetic test set and map-drop robustness",
+        "",
+        f"{raw['num_test_scenes']} held-out synthetic scenes (seed {cfg.test.seed}).",
+        "",
+        "| model | K6 minADE | K6 minFDE | K6 MR | K1 minADE | K1 minFDE | K1 MR |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, m in raw["synthetic"].items():
         L.append(_row(name, m))
-    L += ["", "Relative increase of K6 minFDE at each drop rate. `near-future` is the evaluation protocol (lanes "
-          "near the ground-truth future); `off-route` drops lanes along a road-following route the agent does not "
-          "take. Training holes were placed blind to the future (`random` mode).", "",
-          "| model | mode | " + " | ".join(f"{float(r):.0%}" for r in next(iter(raw['robustness_relative']['near-future'].values()))) + " |",
-          "|---|---|" + "---|" * 6]
+    L += [
+        "",
+        "Relative increase of K6 minFDE at each drop rate. `near-future` is the evaluation protocol (lanes "
+        "near the ground-truth future); `off-route` drops lanes along a road-following route the agent does not "
+        "take. Training holes were placed blind to the future (`random` mode).",
+        "",
+        "| model | mode | "
+        + " | ".join(f"{float(r):.0%}" for r in next(iter(raw["robustness_relative"]["near-future"].values())))
+        + " |",
+        "|---|---|" + "---|" * 6,
+    ]
     for mode, rel in raw["robustness_relative"].items():
         for name, by_rate in rel.items():
             L.append(f"| {name} | {mode} | " + " | ".join(f"{v:+.2f}x" for v in by_rate.values()) + " |")
-    L += ["", "Off-route probe: probability mass of the final modes ending within 3 m of the dropped route, intact map "
-          "vs dropped (10 %, first 500 test scenes that have such a route). A positive pull would mean the model "
-          "steers toward holes.", "", "| model | scenes | intact | dropped | mean pull |", "|---|---|---|---|---|"]
+    L += [
+        "",
+        "Off-route probe: probability mass of the final modes ending within 3 m of the dropped route, intact map "
+        "vs dropped (10 %, first 500 test scenes that have such a route). A positive pull would mean the model "
+        "steers toward holes.",
+        "",
+        "| model | scenes | intact | dropped | mean pull |",
+        "|---|---|---|---|---|",
+    ]
     for name, r in raw["route_pull"].items():
-        L.append(f"| {name} | {r['num_scenes']} | {r['mass_near_route_intact']:.3f} | "
-                 f"{r['mass_near_route_dropped']:.3f} | {r['mean_pull']:+.3f} |")
+        L.append(
+            f"| {name} | {r['num_scenes']} | {r['mass_near_route_intact']:.3f} | "
+            f"{r['mass_near_route_dropped']:.3f} | {r['mean_pull']:+.3f} |"
+        )
     L += ["", "## Cost", ""]
     for v, r in raw["pretraining"].items():
         L.append(f"- pretraining `{v}`: {r['steps']} steps x {r['batch_size']}, {r['wall_s'] / 60:.1f} min")

@@ -39,15 +39,34 @@ RESULTS_VERSION = 1
 SPEED_WINDOW_S = 0.5
 DEFAULT_CACHE_DIR = Path("~/.cache/pih/results")
 
-METRIC_COLUMNS = ("minADE_K6", "minFDE_K6", "MR_K6", "brier_minFDE_K6",
-                  "minADE_K1", "minFDE_K1", "MR_K1", "brier_minFDE_K1")
+METRIC_COLUMNS = (
+    "minADE_K6",
+    "minFDE_K6",
+    "MR_K6",
+    "brier_minFDE_K6",
+    "minADE_K1",
+    "minFDE_K1",
+    "MR_K1",
+    "brier_minFDE_K1",
+)
 LATERAL_COLUMNS = tuple(f"lateral_DE_{s}" for s in LATERAL_ARC_LENGTHS_M)
 #: Every column of a row, in file order, with its Arrow type name.
 COLUMNS: tuple[tuple[str, str], ...] = (
-    ("scenario_id", "string"), ("path", "string"), ("format", "string"), ("city", "string"),
-    ("behaviour", "string"), ("target_id", "string"), ("target_type", "string"), ("target_speed_mps", "float64"),
-    *((c, "float64") for c in METRIC_COLUMNS), ("lateral_DE", "float64"), *((c, "float64") for c in LATERAL_COLUMNS),
-    ("top_score", "float64"), ("lanes_dropped", "int64"), ("model", "string"), ("drop_rate", "float64"),
+    ("scenario_id", "string"),
+    ("path", "string"),
+    ("format", "string"),
+    ("city", "string"),
+    ("behaviour", "string"),
+    ("target_id", "string"),
+    ("target_type", "string"),
+    ("target_speed_mps", "float64"),
+    *((c, "float64") for c in METRIC_COLUMNS),
+    ("lateral_DE", "float64"),
+    *((c, "float64") for c in LATERAL_COLUMNS),
+    ("top_score", "float64"),
+    ("lanes_dropped", "int64"),
+    ("model", "string"),
+    ("drop_rate", "float64"),
     ("error", "string"),
 )
 NUMERIC = {c for c, t in COLUMNS if t in ("float64", "int64")}
@@ -75,17 +94,29 @@ def target_speed(scene: Scene, window_s: float = SPEED_WINDOW_S) -> float:
 
 def _scene_info(scene: Scene, path: str) -> dict:
     ag, i = scene.agents, scene.focal_index
-    return {"scenario_id": scene.scenario_id, "path": path, "format": str(scene.extras.get("format", "") or ""),
-            "city": str(scene.city or ""), "behaviour": str(scene.extras.get("behaviour", "") or ""),
-            "target_id": str(ag.track_id[i]), "target_type": str(ag.object_type[i]),
-            "target_speed_mps": target_speed(scene)}
+    return {
+        "scenario_id": scene.scenario_id,
+        "path": path,
+        "format": str(scene.extras.get("format", "") or ""),
+        "city": str(scene.city or ""),
+        "behaviour": str(scene.extras.get("behaviour", "") or ""),
+        "target_id": str(ag.track_id[i]),
+        "target_type": str(ag.object_type[i]),
+        "target_speed_mps": target_speed(scene),
+    }
 
 
 def empty_row(path: str, error: str, model: str = "", drop_rate: float = 0.0, scenario_id: str = "") -> dict:
     """The row of a scene that could not be read or scored."""
     row: dict = {c: (float("nan") if t == "float64" else "") for c, t in COLUMNS}
-    row.update(scenario_id=scenario_id or Path(path).name, path=path, lanes_dropped=0, model=model,
-               drop_rate=float(drop_rate), error=error)
+    row.update(
+        scenario_id=scenario_id or Path(path).name,
+        path=path,
+        lanes_dropped=0,
+        model=model,
+        drop_rate=float(drop_rate),
+        error=error,
+    )
     return row
 
 
@@ -127,7 +158,9 @@ def _fill(row: dict, acc: MetricAccumulator, k: int, top: float) -> None:
     row["top_score"] = float(top)
 
 
-def _prepare(path: str, scene: Scene | str, cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, SceneFeatures | None]:
+def _prepare(
+    path: str, scene: Scene | str, cfg, name: str, drop_rate: float, seed: int
+) -> tuple[dict, SceneFeatures | None]:
     """(row, features or None) of one scene: its identity, the map-drop protocol at ``drop_rate``
     and the model's features; a scene that cannot be featurised or has no future is an error row."""
     from pih.features import scene_features
@@ -142,8 +175,11 @@ def _prepare(path: str, scene: Scene | str, cfg, name: str, drop_rate: float, se
             f = scene_features(seen, cfg)
     except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
         return empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id), None
-    row = {**empty_row(path, "", name, drop_rate), **_scene_info(scene, path),
-           "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes)}
+    row = {
+        **empty_row(path, "", name, drop_rate),
+        **_scene_info(scene, path),
+        "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes),
+    }
     if not f.has_future:
         row["error"] = f"no {cfg.future_steps}-step future to score"
         return row, None
@@ -173,9 +209,15 @@ def _feature_config(model: Predictor | str):
     return model.feature_config if isinstance(model, Predictor) else FeatureConfig()
 
 
-def score_scenes(items: Sequence[tuple[str, Scene | str]], model: Predictor | str, drop_rate: float = 0.0,
-                 seed: int = 0, sel: SelectorSettings = SelectorSettings(), batch_size: int = 32,
-                 lock: threading.Lock | None = None) -> list[dict]:
+def score_scenes(
+    items: Sequence[tuple[str, Scene | str]],
+    model: Predictor | str,
+    drop_rate: float = 0.0,
+    seed: int = 0,
+    sel: SelectorSettings = SelectorSettings(),
+    batch_size: int = 32,
+    lock: threading.Lock | None = None,
+) -> list[dict]:
     """One row per (path, scene or its read error), in order. Scenes are featurised after the
     map-drop protocol at ``drop_rate`` and scored in batches exactly as `pih eval` scores them;
     ``lock`` (if given) is held around each network call (the viewer shares its model). A scene
@@ -311,13 +353,18 @@ def model_fingerprint(model: Predictor | str) -> str:
     return "weights:" + h.hexdigest()
 
 
-def cache_key(paths: Sequence[str], model: Predictor | str, drop_rate: float, seed: int,
-              sel: SelectorSettings) -> str:
+def cache_key(paths: Sequence[str], model: Predictor | str, drop_rate: float, seed: int, sel: SelectorSettings) -> str:
     """The hash naming one cached result: scene sources, model, settings, row layout."""
-    payload = {"version": RESULTS_VERSION, "model": model_fingerprint(model), "drop_rate": float(drop_rate),
-               "seed": int(seed), "sel": asdict(sel), "drop_mode": "near-future",
-               "features": repr(model.feature_config) if isinstance(model, Predictor) else "",
-               "scenes": [source_fingerprint(p) for p in paths]}
+    payload = {
+        "version": RESULTS_VERSION,
+        "model": model_fingerprint(model),
+        "drop_rate": float(drop_rate),
+        "seed": int(seed),
+        "sel": asdict(sel),
+        "drop_mode": "near-future",
+        "features": repr(model.feature_config) if isinstance(model, Predictor) else "",
+        "scenes": [source_fingerprint(p) for p in paths],
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:40]
 
 
@@ -367,11 +414,18 @@ def _read(path: str) -> Scene | str:
         return _one_line(e)
 
 
-def per_scene_results(data: Path | str, model: Predictor | str, drop_rate: float = 0.0, seed: int = 0,
-                      limit: int | None = None, sel: SelectorSettings = SelectorSettings(),
-                      cache: Path | str | None | Literal[False] = None, progress: bool = False,
-                      on_progress: Callable[[int, int], None] | None = None,
-                      workers: int = 0) -> tuple[list[dict], bool]:
+def per_scene_results(
+    data: Path | str,
+    model: Predictor | str,
+    drop_rate: float = 0.0,
+    seed: int = 0,
+    limit: int | None = None,
+    sel: SelectorSettings = SelectorSettings(),
+    cache: Path | str | None | Literal[False] = None,
+    progress: bool = False,
+    on_progress: Callable[[int, int], None] | None = None,
+    workers: int = 0,
+) -> tuple[list[dict], bool]:
     """(rows, from cache) of every scene source under ``data`` (sorted, the first ``limit``).
     ``cache``: a folder, None for the default folder, False for no cache. ``workers`` > 1 reads and
     featurises in that many forked processes while this one runs the network (command-line use
@@ -399,8 +453,17 @@ def per_scene_results(data: Path | str, model: Predictor | str, drop_rate: float
     return rows, False
 
 
-def _score_paths(paths: list[str], model: Predictor | str, drop_rate: float, seed: int, sel: SelectorSettings,
-                 workers: int, bar, on_progress: Callable[[int, int], None] | None, batch_size: int = 64) -> list[dict]:
+def _score_paths(
+    paths: list[str],
+    model: Predictor | str,
+    drop_rate: float,
+    seed: int,
+    sel: SelectorSettings,
+    workers: int,
+    bar,
+    on_progress: Callable[[int, int], None] | None,
+    batch_size: int = 64,
+) -> list[dict]:
     """Rows of ``paths`` in order: reading and features stream from ``workers`` processes (or run
     here), the network scores each full batch as it arrives."""
     import functools

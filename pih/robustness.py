@@ -118,14 +118,25 @@ def route_pull(scenes: list, model, rate: float = 0.10, seed: int = 0, near_m: f
         before.append(masses[0])
         after.append(masses[1])
     b, a = np.asarray(before), np.asarray(after)
-    return {"rate": rate, "num_scenes": len(b), "mass_near_route_intact": float(b.mean()) if len(b) else float("nan"),
-            "mass_near_route_dropped": float(a.mean()) if len(a) else float("nan"),
-            "mean_pull": float((a - b).mean()) if len(b) else float("nan"),
-            "share_pulled": float(((a - b) > 0.05).mean()) if len(b) else float("nan")}
+    return {
+        "rate": rate,
+        "num_scenes": len(b),
+        "mass_near_route_intact": float(b.mean()) if len(b) else float("nan"),
+        "mass_near_route_dropped": float(a.mean()) if len(a) else float("nan"),
+        "mean_pull": float((a - b).mean()) if len(b) else float("nan"),
+        "share_pulled": float(((a - b) > 0.05).mean()) if len(b) else float("nan"),
+    }
 
 
-def run_robustness(data: Path, specs: list[str], out_dir: Path, seed: int = 0, limit: int | None = None,
-                   progress: bool = True, drop_mode: str = "near-future") -> dict:
+def run_robustness(
+    data: Path,
+    specs: list[str],
+    out_dir: Path,
+    seed: int = 0,
+    limit: int | None = None,
+    progress: bool = True,
+    drop_mode: str = "near-future",
+) -> dict:
     """Sweep, then write robustness.json, robustness.md and robustness.png into ``out_dir``.
 
     ``drop_mode`` picks where holes go (pih.scene.DROP_MODES); with ``off-route`` the result also
@@ -142,21 +153,38 @@ def run_robustness(data: Path, specs: list[str], out_dir: Path, seed: int = 0, l
         raise PiHError(f"two models are named {dup[0]!r}; label them as LABEL=PATH, e.g. {dup[0]}_aug=runs/x/model.pt")
     ss = load_scenes(data, limit, progress=progress)
     sweep = robustness_sweep(ss.scenes, models, seed=seed, progress=progress, drop_mode=drop_mode)
-    result: dict[str, Any] = {"data": str(data), "num_scenes": len(ss.scenes), "seed": seed, "rates": list(ROBUSTNESS_RATES),
-              "drop_mode": drop_mode, "models": [model_name(m) for m in models], "sweep": sweep,
-              "skipped": ss.skipped}
+    result: dict[str, Any] = {
+        "data": str(data),
+        "num_scenes": len(ss.scenes),
+        "seed": seed,
+        "rates": list(ROBUSTNESS_RATES),
+        "drop_mode": drop_mode,
+        "models": [model_name(m) for m in models],
+        "sweep": sweep,
+        "skipped": ss.skipped,
+    }
     pull_md = ""
     if drop_mode == "off-route":
-        result["route_pull"] = {model_name(m): route_pull(ss.scenes, m, seed=seed) for m in models if not isinstance(m, str)}
-        pull_md = "\n| model | scenes | mass near route, intact | dropped | mean pull |\n|---|---|---|---|---|\n" + "".join(
-            f"| {n} | {r['num_scenes']} | {r['mass_near_route_intact']:.3f} | {r['mass_near_route_dropped']:.3f} | "
-            f"{r['mean_pull']:+.3f} |\n" for n, r in result["route_pull"].items())
+        result["route_pull"] = {
+            model_name(m): route_pull(ss.scenes, m, seed=seed) for m in models if not isinstance(m, str)
+        }
+        pull_md = (
+            "\n| model | scenes | mass near route, intact | dropped | mean pull |\n|---|---|---|---|---|\n"
+            + "".join(
+                f"| {n} | {r['num_scenes']} | {r['mass_near_route_intact']:.3f} | {r['mass_near_route_dropped']:.3f} | "
+                f"{r['mean_pull']:+.3f} |\n"
+                for n, r in result["route_pull"].items()
+            )
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(result, out_dir / "robustness.json")
-    md = (f"# Map-drop robustness\n\nData: `{data}` ({len(ss.scenes)} scenes), map-drop seed {seed}, "
-          f"rates {', '.join(f'{r:.0%}' for r in ROBUSTNESS_RATES)}, drop mode `{drop_mode}`.\n" + sweep_table(sweep)
-          + pull_md
-          + "\n![robustness](robustness.png)\n")
+    md = (
+        f"# Map-drop robustness\n\nData: `{data}` ({len(ss.scenes)} scenes), map-drop seed {seed}, "
+        f"rates {', '.join(f'{r:.0%}' for r in ROBUSTNESS_RATES)}, drop mode `{drop_mode}`.\n"
+        + sweep_table(sweep)
+        + pull_md
+        + "\n![robustness](robustness.png)\n"
+    )
     (out_dir / "robustness.md").write_text(md)
     plot_sweep(sweep, out_dir / "robustness.png", title=f"{data} ({len(ss.scenes)} scenes)")
     return result

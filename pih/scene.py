@@ -171,9 +171,7 @@ class AgentTracks:
             vals = arr[self.valid]
             if not np.all(np.isfinite(vals)):
                 bad = np.argwhere(~np.isfinite(arr.reshape(a, t, -1)).all(-1) & self.valid)[0]
-                raise SceneError(
-                    f"{name} is not finite for track {self.track_id[bad[0]]} at timestep {bad[1]}"
-                )
+                raise SceneError(f"{name} is not finite for track {self.track_id[bad[0]]} at timestep {bad[1]}")
         _freeze(self.position_m, self.heading_rad, self.velocity_mps, self.valid, self.size_m)
 
     @property
@@ -227,8 +225,14 @@ class LaneGraph:
         _check_shape("right_boundary_m", self.right_boundary_m, (n, None, 3))
         _check_shape("left_boundary_valid", self.left_boundary_valid, self.left_boundary_m.shape[:2])
         _check_shape("right_boundary_valid", self.right_boundary_valid, self.right_boundary_m.shape[:2])
-        for name in ("is_intersection", "lane_type", "left_mark_type", "right_mark_type",
-                     "left_neighbor_id", "right_neighbor_id"):
+        for name in (
+            "is_intersection",
+            "lane_type",
+            "left_mark_type",
+            "right_mark_type",
+            "left_neighbor_id",
+            "right_neighbor_id",
+        ):
             _check_shape(name, getattr(self, name), (n,))
         _check_shape("successors_valid", self.successors_valid, self.successors.shape)
         _check_shape("predecessors_valid", self.predecessors_valid, self.predecessors.shape)
@@ -251,8 +255,15 @@ class LaneGraph:
         ):
             missing = set(arr[mask].tolist()) - ids
             _check(not missing, f"{name} ids {sorted(missing)[:5]} point at lanes absent from the graph")
-        _freeze(self.centerline_m, self.left_boundary_m, self.right_boundary_m, self.successors,
-                self.predecessors, self.successors_valid, self.predecessors_valid)
+        _freeze(
+            self.centerline_m,
+            self.left_boundary_m,
+            self.right_boundary_m,
+            self.successors,
+            self.predecessors,
+            self.successors_valid,
+            self.predecessors_valid,
+        )
 
     @property
     def num_lanes(self) -> int:
@@ -296,8 +307,21 @@ class LaneGraph:
 
         lb, lbv = pad_polylines([as3(b) for b in left_boundaries], 3)
         rb, rbv = pad_polylines([as3(b) for b in right_boundaries], 3)
-        return LaneGraph.from_padded(lane_id, lb, lbv, rb, rbv, is_intersection, lane_type, successors, predecessors,
-                                     left_neighbor_id, right_neighbor_id, left_mark_type, right_mark_type)
+        return LaneGraph.from_padded(
+            lane_id,
+            lb,
+            lbv,
+            rb,
+            rbv,
+            is_intersection,
+            lane_type,
+            successors,
+            predecessors,
+            left_neighbor_id,
+            right_neighbor_id,
+            left_mark_type,
+            right_mark_type,
+        )
 
     @staticmethod
     def from_padded(
@@ -320,14 +344,17 @@ class LaneGraph:
         n = len(lane_id)
         lb, lbv, rb, rbv = left_boundary_m, left_boundary_valid, right_boundary_m, right_boundary_valid
         short = (lbv.sum(1) < 2) | (rbv.sum(1) < 2)  # [N]
-        finite = (np.where(lbv[..., None], np.isfinite(lb), True).all((1, 2))
-                  & np.where(rbv[..., None], np.isfinite(rb), True).all((1, 2)))  # [N]
+        finite = np.where(lbv[..., None], np.isfinite(lb), True).all((1, 2)) & np.where(
+            rbv[..., None], np.isfinite(rb), True
+        ).all((1, 2))  # [N]
         for k in np.flatnonzero(short | ~finite)[:1]:
             _check(not short[k], f"lane {lane_id[k]} has a boundary of < 2 points")
             _check(False, f"lane {lane_id[k]} boundary is not finite")
         lb, rb = np.where(lbv[..., None], lb, 0.0), np.where(rbv[..., None], rb, 0.0)
-        centre = 0.5 * (resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
-                        + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS))  # [N, CENTERLINE_POINTS, 2]
+        centre = 0.5 * (
+            resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
+            + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS)
+        )  # [N, CENTERLINE_POINTS, 2]
 
         def pad_ids(rows: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
             s = max([len(r) for r in rows] + [1])
@@ -357,8 +384,12 @@ class LaneGraph:
             successors_valid=succ_v,
             predecessors=pred,
             predecessors_valid=pred_v,
-            left_neighbor_id=np.asarray([NO_LANE if x is None else x for x in left_neighbor_id], dtype=np.int64).reshape(n),
-            right_neighbor_id=np.asarray([NO_LANE if x is None else x for x in right_neighbor_id], dtype=np.int64).reshape(n),
+            left_neighbor_id=np.asarray(
+                [NO_LANE if x is None else x for x in left_neighbor_id], dtype=np.int64
+            ).reshape(n),
+            right_neighbor_id=np.asarray(
+                [NO_LANE if x is None else x for x in right_neighbor_id], dtype=np.int64
+            ).reshape(n),
         )
 
     def select(self, keep: np.ndarray) -> LaneGraph:
@@ -417,8 +448,11 @@ class MapAreas:
         _check_shape("drivable_area_valid", self.drivable_area_valid, self.drivable_area_m.shape[:2])
         for e in ("edge1", "edge2"):
             _check_shape(f"crosswalk_{e}_m", getattr(self, f"crosswalk_{e}_m"), (w, None, 3))
-            _check_shape(f"crosswalk_{e}_valid", getattr(self, f"crosswalk_{e}_valid"),
-                         getattr(self, f"crosswalk_{e}_m").shape[:2])
+            _check_shape(
+                f"crosswalk_{e}_valid",
+                getattr(self, f"crosswalk_{e}_valid"),
+                getattr(self, f"crosswalk_{e}_m").shape[:2],
+            )
 
     @staticmethod
     def build(
@@ -438,10 +472,13 @@ class MapAreas:
         e2, e2v = pad_polylines([as3(v[1]) for v in crosswalks.values()], 3)
         return MapAreas(
             drivable_area_id=np.asarray(list(drivable_areas), dtype=np.int64),
-            drivable_area_m=da, drivable_area_valid=dav,
+            drivable_area_m=da,
+            drivable_area_valid=dav,
             crosswalk_id=np.asarray(list(crosswalks), dtype=np.int64),
-            crosswalk_edge1_m=e1, crosswalk_edge1_valid=e1v,
-            crosswalk_edge2_m=e2, crosswalk_edge2_valid=e2v,
+            crosswalk_edge1_m=e1,
+            crosswalk_edge1_valid=e1v,
+            crosswalk_edge2_m=e2,
+            crosswalk_edge2_valid=e2v,
         )
 
 
@@ -470,8 +507,10 @@ class Scene:
         _check_shape("timestamps_ns", self.timestamps_ns, (t,))
         _check(0 < self.num_observed <= t, f"num_observed={self.num_observed} outside 1..{t}")
         _check(0 <= self.focal_index < self.agents.num_agents, f"focal index {self.focal_index} out of range")
-        _check(bool(self.agents.valid[self.focal_index, self.current_step]),
-               f"focal track {self.focal_track_id} is not valid at the current step {self.current_step}")
+        _check(
+            bool(self.agents.valid[self.focal_index, self.current_step]),
+            f"focal track {self.focal_track_id} is not valid at the current step {self.current_step}",
+        )
 
     @property
     def current_step(self) -> int:
@@ -518,7 +557,7 @@ def lanes_near_points(lanes: LaneGraph, points_m: np.ndarray, radius_m: float) -
     p = np.asarray(points_m, dtype=np.float64)[:, None, None, :]  # [Q, 1, 1, 2]
     t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # [Q, N, C-1]
     d = np.linalg.norm(a + t[..., None] * ab - p, axis=-1)
-    return (d.min(axis=(0, 2)) <= radius_m)
+    return d.min(axis=(0, 2)) <= radius_m
 
 
 #: Map-drop protocol constants (docs/design.md: Evaluation): radius around the ground-truth future and
@@ -545,7 +584,9 @@ def _candidate_route_lanes(scene: Scene) -> list[np.ndarray]:
     from pih.geometry import Frame2D
 
     ag = scene.agents
-    frame = Frame2D(ag.position_m[scene.focal_index, scene.current_step], ag.heading_rad[scene.focal_index, scene.current_step])
+    frame = Frame2D(
+        ag.position_m[scene.focal_index, scene.current_step], ag.heading_rad[scene.focal_index, scene.current_step]
+    )
     rf = road_following_candidates(scene.lanes, frame, AnchorConfig())
     if rf.fallback:
         return []
@@ -575,8 +616,14 @@ def drop_pool(scene: Scene, mode: str, future_len: int = 30, radius_m: float = D
     raise SceneError(f"unknown drop mode {mode!r}; choose one of {', '.join(DROP_MODES)}")
 
 
-def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int = 30,
-                      radius_m: float = DROP_RADIUS_M, mode: str = "near-future") -> np.ndarray:
+def map_drop_lane_ids(
+    scene: Scene,
+    drop_rate: float,
+    seed: int,
+    future_len: int = 30,
+    radius_m: float = DROP_RADIUS_M,
+    mode: str = "near-future",
+) -> np.ndarray:
     """Lane ids the map-drop protocol removes at ``drop_rate`` (docs/design.md, Evaluation).
 
     From the pool of ``mode`` (default: the lanes passing within ``radius_m`` of the focal agent's
@@ -599,8 +646,14 @@ def map_drop_lane_ids(scene: Scene, drop_rate: float, seed: int, future_len: int
     return np.sort(scene.lanes.lane_id[chosen])
 
 
-def drop_map(scene: Scene, drop_rate: float, seed: int, future_len: int = 30, radius_m: float = DROP_RADIUS_M,
-             mode: str = "near-future") -> Scene:
+def drop_map(
+    scene: Scene,
+    drop_rate: float,
+    seed: int,
+    future_len: int = 30,
+    radius_m: float = DROP_RADIUS_M,
+    mode: str = "near-future",
+) -> Scene:
     """The scene after the map-drop protocol at ``drop_rate`` (see :func:`map_drop_lane_ids`)."""
     return without_lanes(scene, map_drop_lane_ids(scene, drop_rate, seed, future_len, radius_m, mode))
 
@@ -625,7 +678,9 @@ def transform_scene(scene: Scene, rotation_rad: float, translation_m: tuple[floa
         ag,
         position_m=np.where(v[..., None], tf2(ag.position_m), 0.0),
         velocity_mps=np.where(v[..., None], ag.velocity_mps @ rot.T, 0.0),
-        heading_rad=np.where(v, np.arctan2(np.sin(ag.heading_rad + rotation_rad), np.cos(ag.heading_rad + rotation_rad)), 0.0),
+        heading_rad=np.where(
+            v, np.arctan2(np.sin(ag.heading_rad + rotation_rad), np.cos(ag.heading_rad + rotation_rad)), 0.0
+        ),
     )
     ln = scene.lanes
     lanes = dataclasses.replace(

@@ -56,8 +56,13 @@ def evaluate_cache(model: PiH, cache: FeatureCache, limit: int, batch_size: int 
             idx = slice(start, min(n, start + batch_size))
             batch = batch_from_arrays(cache.arrays, idx)
             out = model(batch)
-            acc.add(out.trajectories.numpy(), out.scores.numpy(), out.trajectory_valid.numpy(),
-                    batch.future_xy.numpy(), batch.future_valid.numpy())
+            acc.add(
+                out.trajectories.numpy(),
+                out.scores.numpy(),
+                out.trajectory_valid.numpy(),
+                batch.future_xy.numpy(),
+                batch.future_valid.numpy(),
+            )
     model.train()
     return acc.summary()
 
@@ -75,9 +80,17 @@ class TrainResult:
     model: PiH
 
 
-def mixed_batch(cache: FeatureCache, augment: FeatureCache | None, share: float, idx: np.ndarray,
-                step: int, seed: int, mix: FeatureCache | None = None, mix_share: float = 0.0,
-                mirror_prob: float = 0.0) -> PiHBatch:
+def mixed_batch(
+    cache: FeatureCache,
+    augment: FeatureCache | None,
+    share: float,
+    idx: np.ndarray,
+    step: int,
+    seed: int,
+    mix: FeatureCache | None = None,
+    mix_share: float = 0.0,
+    mirror_prob: float = 0.0,
+) -> PiHBatch:
     """The batch of ``idx``; with an augmentation cache, each sample comes from it with
     probability ``share``; with a mix cache, each sample is replaced by a random sample of it with
     probability ``mix_share``; then each is mirrored with probability ``mirror_prob``. All draws
@@ -167,15 +180,27 @@ def load_caches(paths: list[Path]) -> FeatureCache:
         if c.feature_config != cfg:
             raise PiHError(f"{p}: cache was built with another FeatureConfig than {paths[0]}")
     arrays = {n: ConcatArray([c.arrays[n] for c in caches]) for n in BATCH_FIELDS}
-    return FeatureCache(path=Path(paths[0]), arrays=arrays, feature_config=cfg,  # type: ignore[arg-type]
-                        scenario_ids=sum((c.scenario_ids for c in caches), []),
-                        behaviours=sum((c.behaviours for c in caches), []))
+    return FeatureCache(
+        path=Path(paths[0]),
+        arrays=arrays,  # type: ignore[arg-type]
+        feature_config=cfg,
+        scenario_ids=sum((c.scenario_ids for c in caches), []),
+        behaviours=sum((c.behaviours for c in caches), []),
+    )
 
 
-def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, val_cache_path: Path | None = None,
-          resume: bool = False, progress: bool = True, threads: int | None = None,
-          stop_at: int | None = None, augment_cache_path: Path | list[Path] | None = None,
-          mix_cache_path: Path | list[Path] | None = None) -> TrainResult:
+def train(
+    cfg: TrainConfig,
+    train_cache_path: Path | list[Path],
+    out_dir: Path,
+    val_cache_path: Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    threads: int | None = None,
+    stop_at: int | None = None,
+    augment_cache_path: Path | list[Path] | None = None,
+    mix_cache_path: Path | list[Path] | None = None,
+) -> TrainResult:
     """Train a model; the final weights-only checkpoint is ``out_dir/model.pt``.
 
     ``out_dir/last.pt`` holds the full training state (optimiser, scheduler) for --resume.
@@ -239,7 +264,9 @@ def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, 
         anchors = torch.zeros(cfg.model.num_free_move, m, 2)
         if rank == 0:
             try:
-                anchors = torch.from_numpy(fit_free_move_anchors(free_move_paths(cache), cfg.model.num_free_move, cfg.seed))
+                anchors = torch.from_numpy(
+                    fit_free_move_anchors(free_move_paths(cache), cfg.model.num_free_move, cfg.seed)
+                )
             except ValueError as e:
                 raise PiHError(f"{train_cache_path}: cannot fit free-move anchors: {e}") from None
         if distributed:
@@ -269,11 +296,18 @@ def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, 
 
     def save(path: Path, with_state: bool) -> None:
         if rank == 0:
-            save_checkpoint(path, model, cfg, step, history, optimizer if with_state else None,
-                            scheduler if with_state else None)
+            save_checkpoint(
+                path, model, cfg, step, history, optimizer if with_state else None, scheduler if with_state else None
+            )
 
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"train {cfg.variant}", unit="step",
-               disable=not progress or rank != 0, dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=step,
+        desc=f"train {cfg.variant}",
+        unit="step",
+        disable=not progress or rank != 0,
+        dynamic_ncols=True,
+    )
     t_last, samples_since = time.perf_counter(), 0
     throughput = 0.0
     running: dict[str, float] = {}
@@ -281,8 +315,9 @@ def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, 
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     while step < end:
         idx = step_indices(cache.num_scenes, step, cfg.batch_size, world, rank, cfg.seed)
-        batch: PiHBatch = mixed_batch(cache, augment, cfg.map_drop_augment, idx, step, cfg.seed, mix, cfg.mix_share,
-                                      cfg.mirror_prob).to(device)
+        batch: PiHBatch = mixed_batch(
+            cache, augment, cfg.map_drop_augment, idx, step, cfg.seed, mix, cfg.mix_share, cfg.mirror_prob
+        ).to(device)
         losses = step_module(batch)
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
@@ -298,13 +333,17 @@ def train(cfg: TrainConfig, train_cache_path: Path | list[Path], out_dir: Path, 
         if now - t_last > 5.0 or step == cfg.steps:
             throughput = samples_since / (now - t_last)
             t_last, samples_since = now, 0
-        bar.set_postfix(loss=f"{running['total']:.3f}", samples_s=f"{throughput:.0f}", lr=f"{scheduler.get_last_lr()[0]:.1e}")
+        bar.set_postfix(
+            loss=f"{running['total']:.3f}", samples_s=f"{throughput:.0f}", lr=f"{scheduler.get_last_lr()[0]:.1e}"
+        )
         bar.update(1)
         if val_cache is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
             metrics = evaluate_cache(model, val_cache, cfg.val_scenes)
             history.append({"step": step, "loss": dict(running), "val": metrics, "samples_per_s": throughput})
-            bar.write(f"step {step}: val minADE {metrics['K6']['minADE']:.3f} minFDE {metrics['K6']['minFDE']:.3f} "
-                      f"MR {metrics['K6']['MR']:.3f} (K=6, {metrics['num_scenes']} scenes)")
+            bar.write(
+                f"step {step}: val minADE {metrics['K6']['minADE']:.3f} minFDE {metrics['K6']['minFDE']:.3f} "
+                f"MR {metrics['K6']['MR']:.3f} (K=6, {metrics['num_scenes']} scenes)"
+            )
         if step % cfg.checkpoint_every == 0 or step == end:
             save(last_path, with_state=True)
     bar.close()

@@ -27,8 +27,9 @@ def straight_lanes(length_m: float = 100.0, pieces: int = 4, width_m: float = 3.
     return LaneGraph.build(ids, lefts, rights, [False] * len(ids), ["VEHICLE"] * len(ids), succ, pred, ln, rn)
 
 
-def straight_scene(speed_mps: float = 10.0, steps: int = 50, observed: int = 20, neighbours: int = 2,
-                   lanes: LaneGraph | None = None) -> Scene:
+def straight_scene(
+    speed_mps: float = 10.0, steps: int = 50, observed: int = 20, neighbours: int = 2, lanes: LaneGraph | None = None
+) -> Scene:
     """Focal vehicle at constant speed along y = 0 (current position x = 0), plus neighbours."""
     t = np.arange(steps) - (observed - 1)
     a = 1 + neighbours
@@ -41,10 +42,22 @@ def straight_scene(speed_mps: float = 10.0, steps: int = 50, observed: int = 20,
     vel[0, :, 0] = speed_mps
     vel[1:, :, 0] = 8.0
     agents = AgentTracks(
-        track_id=np.array([f"a{i}" for i in range(a)]), object_type=np.array(["vehicle"] * a),
-        object_category=np.array([3] + [2] * (a - 1)), position_m=pos, heading_rad=np.zeros((a, steps)),
-        velocity_mps=vel, valid=np.ones((a, steps), dtype=bool), size_m=np.tile([4.5, 2.0], (a, 1)),
+        track_id=np.array([f"a{i}" for i in range(a)]),
+        object_type=np.array(["vehicle"] * a),
+        object_category=np.array([3] + [2] * (a - 1)),
+        position_m=pos,
+        heading_rad=np.zeros((a, steps)),
+        velocity_mps=vel,
+        valid=np.ones((a, steps), dtype=bool),
+        size_m=np.tile([4.5, 2.0], (a, 1)),
     )
-    return Scene(scenario_id="straight", city="test", timestamps_ns=np.arange(steps, dtype=np.int64) * 100_000_000,
-                 num_observed=observed, focal_index=0, agents=agents, lanes=lanes or straight_lanes(),
-                 areas=MapAreas.build())
+    return Scene(
+        scenario_id="straight",
+        city="test",
+        timestamps_ns=np.arange(steps, dtype=np.int64) * 100_000_000,
+        num_observed=observed,
+        focal_index=0,
+        agents=agents,
+        lanes=lanes or straight_lanes(),
+        areas=MapAreas.build(),
+    )

@@ -13,6 +13,7 @@ from tests.helpers import straight_scene
 
 def fork_lanes() -> LaneGraph:
     """An approach lane that forks into a straight lane and a left turn (quarter circle r=15)."""
+
     def strip(center):
         d = np.gradient(center, axis=0)
         n = np.stack([-d[:, 1], d[:, 0]], -1) / np.linalg.norm(d, axis=-1, keepdims=True)
@@ -25,8 +26,17 @@ def fork_lanes() -> LaneGraph:
     north = np.stack([np.full(8, 35.0), np.linspace(15, 75, 8)], -1)
     lines = [approach, straight, turn, north]
     lb, rb = zip(*[strip(c) for c in lines])
-    return LaneGraph.build([1, 2, 3, 4], list(lb), list(rb), [False, False, True, False], ["VEHICLE"] * 4,
-                           [[2, 3], [], [4], []], [[], [1], [1], [3]], [None] * 4, [None] * 4)
+    return LaneGraph.build(
+        [1, 2, 3, 4],
+        list(lb),
+        list(rb),
+        [False, False, True, False],
+        ["VEHICLE"] * 4,
+        [[2, 3], [], [4], []],
+        [[], [1], [1], [3]],
+        [None] * 4,
+        [None] * 4,
+    )
 
 
 def test_fork_gives_a_straight_and_a_left_path():

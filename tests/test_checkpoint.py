@@ -41,8 +41,10 @@ class _WritesMarker:
 
 
 def _crafted(path: Path, marker: Path) -> Path:
-    torch.save({"format": FORMAT, "version": VERSION, "train_config": {}, "state_dict": {},
-                "extra": _WritesMarker(marker)}, path)
+    torch.save(
+        {"format": FORMAT, "version": VERSION, "train_config": {}, "state_dict": {}, "extra": _WritesMarker(marker)},
+        path,
+    )
     return path
 
 
@@ -64,8 +66,21 @@ def test_crafted_pickle_is_refused_and_never_runs(tmp_path):
 def test_pih_eval_refuses_a_crafted_checkpoint(tmp_path):
     marker = tmp_path / "marker"
     ckpt = _crafted(tmp_path / "evil.pt", marker)
-    r = subprocess.run([sys.executable, "-m", "pih.cli", "eval", "--data", str(SAMPLE_SCENES / "synth_101_000000"),
-                        "--checkpoint", str(ckpt)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pih.cli",
+            "eval",
+            "--data",
+            str(SAMPLE_SCENES / "synth_101_000000"),
+            "--checkpoint",
+            str(ckpt),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 2, r.stderr
     lines = [x for x in r.stderr.strip().splitlines() if not x.startswith("pih: warning")]
     assert len(lines) == 1 and lines[0].startswith("pih: error: ") and "refusing to load" in lines[0], r.stderr
@@ -90,8 +105,14 @@ def test_training_state_and_numpy_history_load_weights_only(tmp_path):
         p.grad = torch.zeros_like(p)
     opt.step()
     sched.step()
-    history = [{"step": np.int64(3), "loss": {"total": np.float32(1.5)}, "val": {"K6": {"minADE": np.float64(2.0)}},
-                "arr": np.arange(3)}]
+    history = [
+        {
+            "step": np.int64(3),
+            "loss": {"total": np.float32(1.5)},
+            "val": {"K6": {"minADE": np.float64(2.0)}},
+            "arr": np.arange(3),
+        }
+    ]
     save_checkpoint(tmp_path / "last.pt", model, cfg, 3, history, opt, sched)
     torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=True)
     payload = read_checkpoint(tmp_path / "last.pt")

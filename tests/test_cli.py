@@ -32,10 +32,13 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
     bad.mkdir()
     (bad / "scenario_x.parquet").write_text("garbage")
     (bad / "log_map_archive_x.json").write_text("{}")
-    for args in (("scenes", "info", str(tmp_path / "missing")), ("scenes", "info", str(bad), "--json"),
-                 ("eval", "--data", str(bad), "--checkpoint", str(tmp_path / "none.pt")),
-                 ("eval", "--data", str(SAMPLE_SCENES), "--baseline", "nope"),
-                 ("eval", "--data", str(SAMPLE_SCENES), "--baseline", "cv", "--drop-rate", "5")):
+    for args in (
+        ("scenes", "info", str(tmp_path / "missing")),
+        ("scenes", "info", str(bad), "--json"),
+        ("eval", "--data", str(bad), "--checkpoint", str(tmp_path / "none.pt")),
+        ("eval", "--data", str(SAMPLE_SCENES), "--baseline", "nope"),
+        ("eval", "--data", str(SAMPLE_SCENES), "--baseline", "cv", "--drop-rate", "5"),
+    ):
         r = run(*args)
         assert r.returncode == 2, (args, r.stdout, r.stderr)
         lines = [x for x in r.stderr.strip().splitlines() if not x.startswith("pih: warning")]

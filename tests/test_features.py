@@ -111,7 +111,7 @@ def test_smoothed_kinematics_hand_worked():
     from pih.kinematics import smoothed_kinematics
 
     t = np.arange(6) * 0.1
-    pos = np.stack([2.0 * t ** 2 * 5, np.zeros(6)], -1)[None]  # x = 10 t^2: v = 20 t, a = 20
+    pos = np.stack([2.0 * t**2 * 5, np.zeros(6)], -1)[None]  # x = 10 t^2: v = 20 t, a = 20
     valid = np.ones((1, 6), dtype=bool)
     vel, acc = smoothed_kinematics(pos, valid, 0.1)
     # Step 4 (t = 0.4): k = 3, v = (x(0.4) - x(0.1)) / 0.3 = (1.6 - 0.1) / 0.3 = 5.0 (the 0.25 s mean).

@@ -41,7 +41,8 @@ def test_every_variant_runs_end_to_end(variant):
         assert out.anchors.shape[1] == 0 and out.decoded.shape[1] == 1 and out.decoded.shape[2] == 20
     else:
         expected_l = {"road": 16, "free": variant_config(variant).num_free_move}.get(
-            VARIANTS[variant].get("lateral"), 16 + variant_config(variant).num_free_move)
+            VARIANTS[variant].get("lateral"), 16 + variant_config(variant).num_free_move
+        )
         assert out.anchors.shape == (3, expected_l, 30, 2)
         assert out.decoded.shape[:3] == (3, 4, 5)
         torch.testing.assert_close(out.lateral_prob.sum(-1), torch.ones(3))

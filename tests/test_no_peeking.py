@@ -23,8 +23,18 @@ from pih.features import scene_features
 from tests.conftest import FORECASTING, SENSOR_LOGS
 from tests.helpers import straight_scene
 
-INPUTS = ("x_tar", "x_tar_valid", "x_obs", "x_obs_valid", "obs_agent_index", "x_road", "x_road_valid",
-          "road_paths", "road_paths_valid", "road_fallback")
+INPUTS = (
+    "x_tar",
+    "x_tar_valid",
+    "x_obs",
+    "x_obs_valid",
+    "obs_agent_index",
+    "x_road",
+    "x_road_valid",
+    "road_paths",
+    "road_paths_valid",
+    "road_fallback",
+)
 
 
 def assert_same_inputs(a, b) -> None:
@@ -50,7 +60,9 @@ def test_feature_builder_reads_no_future_sample():
     rng = np.random.default_rng(0)
     moved = dataclasses.replace(
         ag,
-        position_m=np.where((fut[None] & ag.valid)[..., None], ag.position_m + rng.normal(0, 3, ag.position_m.shape), ag.position_m),
+        position_m=np.where(
+            (fut[None] & ag.valid)[..., None], ag.position_m + rng.normal(0, 3, ag.position_m.shape), ag.position_m
+        ),
         velocity_mps=np.where((fut[None] & ag.valid)[..., None], ag.velocity_mps * -2.0, ag.velocity_mps),
         heading_rad=np.where(fut[None] & ag.valid, ag.heading_rad + 1.0, ag.heading_rad),
     )
@@ -89,8 +101,9 @@ def test_sensor_log_windows_read_no_future_sample(tmp_path):
     assert_same_inputs(win, other)
     # The stored velocity at the current step is past-only as well (the log reader's own fix).
     f = win.focal_index
-    np.testing.assert_array_equal(win.agents.velocity_mps[:, : win.num_observed],
-                                  other.agents.velocity_mps[:, : win.num_observed])
+    np.testing.assert_array_equal(
+        win.agents.velocity_mps[:, : win.num_observed], other.agents.velocity_mps[:, : win.num_observed]
+    )
     assert not np.allclose(win.agents.position_m[f, -1], other.agents.position_m[f, -1])
 
 
@@ -118,8 +131,12 @@ def test_synthetic_scene_reads_no_future_sample():
     scene = synth.generate_scene(5, 0, behaviour="left_turn")
     ag = scene.agents
     fut = (np.arange(ag.num_timesteps) > scene.current_step)[None] & ag.valid
-    moved = scene.replace(agents=dataclasses.replace(
-        ag, position_m=np.where(fut[..., None], ag.position_m + 2.0, ag.position_m),
-        velocity_mps=np.where(fut[..., None], 0.0, ag.velocity_mps)))
+    moved = scene.replace(
+        agents=dataclasses.replace(
+            ag,
+            position_m=np.where(fut[..., None], ag.position_m + 2.0, ag.position_m),
+            velocity_mps=np.where(fut[..., None], 0.0, ag.velocity_mps),
+        )
+    )
     assert_same_inputs(scene, moved)
     assert_future_moved(scene, moved)

@@ -63,8 +63,17 @@ def _tiny_real_set(root: Path) -> Path:
         for i in range(4):
             s = synth.generate_scene(i, 10 + k, behaviour="lane_keep").replace(scenario_id=f"{name}_{i}")
             write_scenario(s, real / name)
-        logs.append({"name": name, "source": "test", "paths": [], "windows": 4, "skipped": [], "city": "x",
-                     "median_speed_mps": 0.0})
+        logs.append(
+            {
+                "name": name,
+                "source": "test",
+                "paths": [],
+                "windows": 4,
+                "skipped": [],
+                "city": "x",
+                "median_speed_mps": 0.0,
+            }
+        )
     (real / SET_FILE).write_text(json.dumps({"root": "", "logs": logs}))
     return real
 
@@ -79,8 +88,13 @@ def test_lolo_end_to_end_on_a_tiny_set(tmp_path):
     syn = tmp_path / "syn_cache"
     build_cache(real / "log-a", syn, workers=1, progress=False)
     model = dataclasses.replace(variant_config("full"), num_free_move=3)
-    base = train(TrainConfig(model=model, steps=2, batch_size=2, val_every=10**6), syn, tmp_path / "base",
-                 progress=False, threads=1).checkpoint
+    base = train(
+        TrainConfig(model=model, steps=2, batch_size=2, val_every=10**6),
+        syn,
+        tmp_path / "base",
+        progress=False,
+        threads=1,
+    ).checkpoint
     recipe = FineTuneRecipe(name="ft", steps=2, batch_size=2, synthetic_share=0.5, mirror_prob=0.5, threads=1)
     folds = run_lolo(real, base, [syn], tmp_path / "work", recipe, progress=False)
     assert [f.log for f in folds] == ["log-a", "log-b", "log-c"]
@@ -101,6 +115,7 @@ def test_log_names_from_file_names_are_safe_folder_names(tmp_path):
     names = [l.name for l in discover_real_logs(tmp_path)]
     assert names and all(n and "/" not in n and " " not in n and ";" not in n and ".." not in n for n in names)
 
+
 def test_fine_tune_with_map_drop_reads_dropped_real_windows_and_reruns_on_a_new_base(tmp_path):
     from pih.cache import build_cache, load_cache
     from pih.checkpoint import TrainConfig, read_checkpoint, variant_config
@@ -120,17 +135,39 @@ def test_fine_tune_with_map_drop_reads_dropped_real_windows_and_reruns_on_a_new_
     a, b = load_cache(plain["log-a"]), load_cache(dropped["log-a"])
     assert a.scenario_ids == b.scenario_ids  # the same windows ...
     assert not np.array_equal(np.asarray(a.arrays["x_road_valid"]), np.asarray(b.arrays["x_road_valid"]))  # ... holed
-    recipe = FineTuneRecipe(name="ft_drop", steps=2, batch_size=2, synthetic_share=0.5, map_drop_augment=0.5,
-                            threads=1)
+    recipe = FineTuneRecipe(name="ft_drop", steps=2, batch_size=2, synthetic_share=0.5, map_drop_augment=0.5, threads=1)
     with pytest.raises(PiHError, match="one augmentation cache per training cache"):
         fine_tune(base, [plain["log-a"], plain["log-b"]], [syn], tmp_path / "ft", recipe, progress=False)
-    ck = fine_tune(base, [plain["log-a"], plain["log-b"]], [syn], tmp_path / "ft", recipe, progress=False,
-                   augment_caches=[dropped["log-a"], dropped["log-b"]])
+    ck = fine_tune(
+        base,
+        [plain["log-a"], plain["log-b"]],
+        [syn],
+        tmp_path / "ft",
+        recipe,
+        progress=False,
+        augment_caches=[dropped["log-a"], dropped["log-b"]],
+    )
     assert read_checkpoint(ck)["train_config"]["map_drop_augment"] == 0.5
     first = ck.stat().st_mtime_ns
-    assert fine_tune(base, [plain["log-a"]], [syn], tmp_path / "ft", dataclasses.replace(recipe, map_drop_augment=0.0),
-                     progress=False) == ck and ck.stat().st_mtime_ns != first  # another recipe: trained again
+    assert (
+        fine_tune(
+            base,
+            [plain["log-a"]],
+            [syn],
+            tmp_path / "ft",
+            dataclasses.replace(recipe, map_drop_augment=0.0),
+            progress=False,
+        )
+        == ck
+        and ck.stat().st_mtime_ns != first
+    )  # another recipe: trained again
     second = ck.stat().st_mtime_ns
-    fine_tune(base, [plain["log-a"]], [syn], tmp_path / "ft", dataclasses.replace(recipe, map_drop_augment=0.0),
-              progress=False)
+    fine_tune(
+        base,
+        [plain["log-a"]],
+        [syn],
+        tmp_path / "ft",
+        dataclasses.replace(recipe, map_drop_augment=0.0),
+        progress=False,
+    )
     assert ck.stat().st_mtime_ns == second  # same base and recipe: reused

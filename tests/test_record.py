@@ -31,10 +31,26 @@ from pih.scene import drop_map, map_drop_lane_ids  # noqa: E402
 
 from .conftest import SAMPLE_SCENES, read_quiet  # noqa: E402
 
-STAGES = ("pih/anchors/road_following", "pih/anchors/free_move", "pih/lateral/paths", "pih/lateral/probabilities",
-          "pih/longitudinal/goals", "pih/decoder/trajectories", "pih/selector/clusters", "pih/prediction")
-SCENE_ENTITIES = ("map/lanes", "map/drivable_areas", "map/crosswalks", "map/lane_boundaries", "agents/boxes",
-                  "description", "metrics/K6/minFDE", "metrics/K1/minADE") + STAGES
+STAGES = (
+    "pih/anchors/road_following",
+    "pih/anchors/free_move",
+    "pih/lateral/paths",
+    "pih/lateral/probabilities",
+    "pih/longitudinal/goals",
+    "pih/decoder/trajectories",
+    "pih/selector/clusters",
+    "pih/prediction",
+)
+SCENE_ENTITIES = (
+    "map/lanes",
+    "map/drivable_areas",
+    "map/crosswalks",
+    "map/lane_boundaries",
+    "agents/boxes",
+    "description",
+    "metrics/K6/minFDE",
+    "metrics/K1/minADE",
+) + STAGES
 
 
 @pytest.fixture(autouse=True)
@@ -72,8 +88,12 @@ class Readback:
             for chunk in reader.stream(store=bp):
                 d = _pydict(chunk.to_record_batch())
                 if "ViewBlueprint:class_identifier" in d:
-                    self.views.append({"class": d["ViewBlueprint:class_identifier"][-1][0],
-                                       "origin": d["ViewBlueprint:space_origin"][-1][0]})
+                    self.views.append(
+                        {
+                            "class": d["ViewBlueprint:class_identifier"][-1][0],
+                            "origin": d["ViewBlueprint:space_origin"][-1][0],
+                        }
+                    )
                 if "TimePanelBlueprint:timeline" in d:
                     self.time_panel = d["TimePanelBlueprint:timeline"][-1][0]
 
@@ -219,7 +239,9 @@ def test_scene_recorder_edit_timeline(tmp_path, scene_dirs, predictor):
     assert rb.values(f"{root}/compare/pih/prediction", "edit") == {0}
     assert rb.values(f"{root}/compare", "edit") == {1}, "the compare subtree is cleared when it goes away"
     assert [r["TextLog:text"][0] for _, _, r in rb.rows["/edits"]] == [
-        f"[0] {scene.scenario_id}: initial", f"[1] {scene.scenario_id}: dropped lanes"]
+        f"[0] {scene.scenario_id}: initial",
+        f"[1] {scene.scenario_id}: dropped lanes",
+    ]
     assert_prediction_logged(rb, root, first, edit=0)
     assert_prediction_logged(rb, root, edited, edit=1)
     assert len(rb.at(f"{root}/map/lanes", edit=1)["LineStrips2D:strips"]) == edited.scene.lanes.num_lanes

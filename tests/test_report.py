@@ -37,10 +37,20 @@ def test_bad_config(tmp_path):
 @pytest.mark.slow
 def test_tiny_report_end_to_end(tmp_path):
     cfg = ReportConfig(
-        name="tiny", work_dir=str(tmp_path / "work"), variants=("full", "road_only", "goal_only"),
-        train=DataSpec(name="train", synth_n=90, seed=11), val=DataSpec(name="val", synth_n=8, seed=12),
-        test=DataSpec(name="test", synth_n=10, seed=13), real_data=str(SHARED) if SHARED.is_dir() else "",
-        steps=2, batch_size=4, val_every=2, workers=1, threads=1, augment_variants=("road_only",))
+        name="tiny",
+        work_dir=str(tmp_path / "work"),
+        variants=("full", "road_only", "goal_only"),
+        train=DataSpec(name="train", synth_n=90, seed=11),
+        val=DataSpec(name="val", synth_n=8, seed=12),
+        test=DataSpec(name="test", synth_n=10, seed=13),
+        real_data=str(SHARED) if SHARED.is_dir() else "",
+        steps=2,
+        batch_size=4,
+        val_every=2,
+        workers=1,
+        threads=1,
+        augment_variants=("road_only",),
+    )
     raw = run_report(cfg, tmp_path / "out", progress=False)
     md = (tmp_path / "out" / "report.md").read_text()
     for heading in ("Table 1", "Table 2", "Table 3", "Table 4", "Figure 4"):

@@ -34,15 +34,25 @@ def _m(fde: float) -> dict:
 def test_markdown_quotes_ratios_against_constant_velocity():
     cfg = RealReportConfig(data="x", recipes=("ft",))
     models = {"synthetic-only": _m(2.0), "ft": _m(1.0), "cv": _m(4.0), "cv-k6": _m(2.0)}
-    raw = {"machine": "test", "wall_s": 60.0,
-           "real_set": {"logs": [{"name": "a", "source": "s", "city": "c", "windows": 10, "median_speed_mps": 3.0}]},
-           "lolo": {"pooled": models, "folds": [{"log": "a", "num_windows": 10, "metrics": models}], "wall_s": {"ft": 6.0}},
-           "speed_bins": {"edges": [0.0, 2.0, float("inf")], "count": [4, 6], "K1_minFDE": {"ft": [1.0, None]}},
-           "synthetic": {"ft": _m(1.2)}, "num_test_scenes": 3,
-           "robustness_relative": {"near-future": {"ft": {f"{r:.2f}": 0.1 for r in (0, .02, .04, .06, .08, .1)}}},
-           "route_pull": {"ft": {"num_scenes": 2, "mass_near_route_intact": 0.2, "mass_near_route_dropped": 0.1,
-                                 "mean_pull": -0.1}},
-           "pretraining": {"full": {"steps": 3, "batch_size": 2, "wall_s": 60.0}}, "bundle": {"full": {"wall_s": 6.0}}}
+    raw = {
+        "machine": "test",
+        "wall_s": 60.0,
+        "real_set": {"logs": [{"name": "a", "source": "s", "city": "c", "windows": 10, "median_speed_mps": 3.0}]},
+        "lolo": {
+            "pooled": models,
+            "folds": [{"log": "a", "num_windows": 10, "metrics": models}],
+            "wall_s": {"ft": 6.0},
+        },
+        "speed_bins": {"edges": [0.0, 2.0, float("inf")], "count": [4, 6], "K1_minFDE": {"ft": [1.0, None]}},
+        "synthetic": {"ft": _m(1.2)},
+        "num_test_scenes": 3,
+        "robustness_relative": {"near-future": {"ft": {f"{r:.2f}": 0.1 for r in (0, 0.02, 0.04, 0.06, 0.08, 0.1)}}},
+        "route_pull": {
+            "ft": {"num_scenes": 2, "mass_near_route_intact": 0.2, "mass_near_route_dropped": 0.1, "mean_pull": -0.1}
+        },
+        "pretraining": {"full": {"steps": 3, "batch_size": 2, "wall_s": 60.0}},
+        "bundle": {"full": {"wall_s": 6.0}},
+    }
     md = render_real_markdown(cfg, raw)
     assert "| ft | 0.25 | 0.50 | 0.10 |" in md  # K1 2.0 / cv 8.0; K6 1.0 / cv-k6 2.0
     assert "| synthetic-only | 0.50 | 1.00 | 0.10 |" in md

@@ -145,8 +145,24 @@ def _other_checkpoint(src, dst):
 def test_cli_per_scene_file_and_one_line_errors(few_scenes, tmp_path):
     out = tmp_path / "rows.parquet"
     env = {**os.environ, "PIH_RESULTS_CACHE": str(tmp_path / "cache")}
-    r = subprocess.run(PIH + ["eval", "--data", str(few_scenes), "--baseline", "cv-k6", "--per-scene", str(out),
-                              "--json", str(tmp_path / "m.json")], capture_output=True, text=True, env=env, timeout=300)
+    r = subprocess.run(
+        PIH
+        + [
+            "eval",
+            "--data",
+            str(few_scenes),
+            "--baseline",
+            "cv-k6",
+            "--per-scene",
+            str(out),
+            "--json",
+            str(tmp_path / "m.json"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     rows = read_rows(out)
     import json
@@ -154,9 +170,12 @@ def test_cli_per_scene_file_and_one_line_errors(few_scenes, tmp_path):
     pooled = json.loads((tmp_path / "m.json").read_text())
     assert len(rows) == 4 and pooled["num_scenes"] == 4
     assert np.mean([x["minFDE_K6"] for x in rows]) == pytest.approx(pooled["K6"]["minFDE"])
-    for args in (["--data", str(tmp_path / "missing"), "--per-scene", str(out)],
-                 ["--data", str(few_scenes), "--per-scene", str(tmp_path / "rows.csv")]):
-        r = subprocess.run(PIH + ["eval", "--baseline", "cv"] + args, capture_output=True, text=True, env=env,
-                           timeout=300)
+    for args in (
+        ["--data", str(tmp_path / "missing"), "--per-scene", str(out)],
+        ["--data", str(few_scenes), "--per-scene", str(tmp_path / "rows.csv")],
+    ):
+        r = subprocess.run(
+            PIH + ["eval", "--baseline", "cv"] + args, capture_output=True, text=True, env=env, timeout=300
+        )
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("pih: error: "), r.stderr

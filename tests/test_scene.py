@@ -38,8 +38,17 @@ def test_focal_must_be_valid_at_current_step():
 
 def test_dangling_successor_is_rejected():
     with pytest.raises(SceneError, match="successor ids \\[999\\]"):
-        LaneGraph.build([1], [np.array([[0, 1], [10, 1]])], [np.array([[0, -1], [10, -1]])], [False], ["VEHICLE"],
-                        [[999]], [[]], [None], [None])
+        LaneGraph.build(
+            [1],
+            [np.array([[0, 1], [10, 1]])],
+            [np.array([[0, -1], [10, -1]])],
+            [False],
+            ["VEHICLE"],
+            [[999]],
+            [[]],
+            [None],
+            [None],
+        )
 
 
 def test_without_lanes_removes_lanes_and_every_reference():
@@ -110,8 +119,11 @@ def _future_moved(scene, dy: float):
 
     ag = scene.agents
     fut = (np.arange(ag.num_timesteps) > scene.current_step)[None] & ag.valid
-    return scene.replace(agents=dataclasses.replace(
-        ag, position_m=np.where(fut[..., None], ag.position_m + np.array([0.0, dy]), ag.position_m)))
+    return scene.replace(
+        agents=dataclasses.replace(
+            ag, position_m=np.where(fut[..., None], ag.position_m + np.array([0.0, dy]), ag.position_m)
+        )
+    )
 
 
 def test_random_drop_mode_is_blind_to_the_future():

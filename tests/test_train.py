@@ -36,8 +36,17 @@ def tiny_cache(tmp_path_factory):
 def cfg(steps: int = 6, variant: str = "full") -> TrainConfig:
     # 4 free-move anchors: the tiny set has only 7 moving paths to cluster.
     model = dataclasses.replace(variant_config(variant), num_free_move=4)
-    return TrainConfig(variant=variant, model=model, steps=steps, batch_size=2, lr=1e-3, seed=0,
-                       val_every=3, val_scenes=4, checkpoint_every=2)
+    return TrainConfig(
+        variant=variant,
+        model=model,
+        steps=steps,
+        batch_size=2,
+        lr=1e-3,
+        seed=0,
+        val_every=3,
+        val_scenes=4,
+        checkpoint_every=2,
+    )
 
 
 def test_cache_contents(tiny_cache):
@@ -60,7 +69,9 @@ def test_resume_continues_exactly(tiny_cache, tmp_path):
     part = train(cfg(), tiny_cache, tmp_path / "b", val_cache_path=tiny_cache, progress=False, threads=1, stop_at=3)
     assert part.checkpoint is None and part.step == 3
     assert read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 3
-    resumed = train(cfg(), tiny_cache, tmp_path / "b", val_cache_path=tiny_cache, resume=True, progress=False, threads=1)
+    resumed = train(
+        cfg(), tiny_cache, tmp_path / "b", val_cache_path=tiny_cache, resume=True, progress=False, threads=1
+    )
     assert resumed.step == 6
     a, b = full.model.state_dict(), resumed.model.state_dict()
     for k in a:
@@ -101,9 +112,18 @@ def test_bad_checkpoints(tmp_path):
 @pytest.mark.slow
 def test_distributed_two_processes_end_with_identical_weights(tiny_cache, tmp_path):
     torchrun = Path(sys.executable).with_name("torchrun")
-    cmd = [str(torchrun) if torchrun.exists() else sys.executable] + ([] if torchrun.exists() else ["-m", "torch.distributed.run"])
-    cmd += ["--nproc-per-node", "2", "--master-port", "29533", str(Path(__file__).with_name("ddp_worker.py")),
-            str(tiny_cache), str(tmp_path)]
+    cmd = [str(torchrun) if torchrun.exists() else sys.executable] + (
+        [] if torchrun.exists() else ["-m", "torch.distributed.run"]
+    )
+    cmd += [
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29533",
+        str(Path(__file__).with_name("ddp_worker.py")),
+        str(tiny_cache),
+        str(tmp_path),
+    ]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -140,8 +160,13 @@ def test_map_drop_augmentation_cache_and_mixing(tiny_cache, tmp_path):
     with pytest.raises(PiHError, match="augmentation cache"):
         train(dataclasses.replace(cfg(), map_drop_augment=0.5), tiny_cache, tmp_path / "r", progress=False)
     with pytest.raises(PiHError, match="outside 0..1"):
-        train(dataclasses.replace(cfg(), map_drop_augment=1.5), tiny_cache, tmp_path / "r", progress=False,
-              augment_cache_path=tmp_path / "aug")
+        train(
+            dataclasses.replace(cfg(), map_drop_augment=1.5),
+            tiny_cache,
+            tmp_path / "r",
+            progress=False,
+            augment_cache_path=tmp_path / "aug",
+        )
 
 
 # ------------------------------------------------------------- fine-tuning, mixing, mirroring
@@ -153,18 +178,22 @@ def _mirror_scene(scene):
 
     ag = scene.agents
     flip = np.array([1.0, -1.0])
-    agents = dataclasses.replace(ag, position_m=ag.position_m * flip, velocity_mps=ag.velocity_mps * flip,
-                                 heading_rad=-ag.heading_rad)
+    agents = dataclasses.replace(
+        ag, position_m=ag.position_m * flip, velocity_mps=ag.velocity_mps * flip, heading_rad=-ag.heading_rad
+    )
     ln = scene.lanes
     f3 = np.array([1.0, -1.0, 1.0])
     lanes = LaneGraph.build(
         ln.lane_id.tolist(),
         [b[v] * f3 for b, v in zip(ln.right_boundary_m, ln.right_boundary_valid)],
         [b[v] * f3 for b, v in zip(ln.left_boundary_m, ln.left_boundary_valid)],
-        ln.is_intersection.tolist(), ln.lane_type.tolist(),
+        ln.is_intersection.tolist(),
+        ln.lane_type.tolist(),
         [r[m].tolist() for r, m in zip(ln.successors, ln.successors_valid)],
         [r[m].tolist() for r, m in zip(ln.predecessors, ln.predecessors_valid)],
-        [None if x < 0 else int(x) for x in ln.right_neighbor_id], [None if x < 0 else int(x) for x in ln.left_neighbor_id])
+        [None if x < 0 else int(x) for x in ln.right_neighbor_id],
+        [None if x < 0 else int(x) for x in ln.left_neighbor_id],
+    )
     return scene.replace(agents=agents, lanes=lanes)
 
 
@@ -201,8 +230,9 @@ def test_concat_caches_read_rows_of_each(tiny_cache):
 def test_fine_tune_starts_from_the_checkpoint_and_keeps_its_anchors(tiny_cache, tmp_path):
     base = train(cfg(steps=2), tiny_cache, tmp_path / "base", progress=False, threads=1)
     base_model, _, _ = load_model(base.checkpoint)
-    tuned_cfg = dataclasses.replace(cfg(steps=2), init_checkpoint=str(base.checkpoint), lr=1e-9, min_lr=1e-9,
-                                    mix_share=0.5, mirror_prob=0.5)
+    tuned_cfg = dataclasses.replace(
+        cfg(steps=2), init_checkpoint=str(base.checkpoint), lr=1e-9, min_lr=1e-9, mix_share=0.5, mirror_prob=0.5
+    )
     tuned = train(tuned_cfg, tiny_cache, tmp_path / "tuned", mix_cache_path=tiny_cache, progress=False, threads=1)
     torch.testing.assert_close(tuned.model.free_move_anchors, base_model.free_move_anchors)
     for (n, a), (_, b) in zip(tuned.model.state_dict().items(), base_model.state_dict().items()):
@@ -210,5 +240,10 @@ def test_fine_tune_starts_from_the_checkpoint_and_keeps_its_anchors(tiny_cache, 
     with pytest.raises(PiHError, match="mix cache"):
         train(dataclasses.replace(cfg(steps=2), mix_share=0.5), tiny_cache, tmp_path / "x", progress=False, threads=1)
     with pytest.raises(PiHError, match="another model config"):
-        train(dataclasses.replace(cfg(steps=2, variant="road_only"), init_checkpoint=str(base.checkpoint)), tiny_cache,
-              tmp_path / "y", progress=False, threads=1)
+        train(
+            dataclasses.replace(cfg(steps=2, variant="road_only"), init_checkpoint=str(base.checkpoint)),
+            tiny_cache,
+            tmp_path / "y",
+            progress=False,
+            threads=1,
+        )

@@ -38,8 +38,20 @@ from viewer.session.common import CAMERA_FOV_RAD
 from viewer.session.recording import SESSION_QUEUE, SESSION_RECORDING_MAX_MB, SessionRecorder, _record_module
 
 #: Re-exported: the session's pieces live in viewer/session/, the layer registry in pih.display.
-__all__ = ["LAYERS", "SESSION_QUEUE", "SESSION_RECORDING_MAX_MB", "ClientSession", "SessionRecorder", "UpdateTiming",
-           "ViewerApp", "_record_module", "has_full_future", "multi_mode_key", "observed_steps", "serve"]
+__all__ = [
+    "LAYERS",
+    "SESSION_QUEUE",
+    "SESSION_RECORDING_MAX_MB",
+    "ClientSession",
+    "SessionRecorder",
+    "UpdateTiming",
+    "ViewerApp",
+    "_record_module",
+    "has_full_future",
+    "multi_mode_key",
+    "observed_steps",
+    "serve",
+]
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -65,12 +77,21 @@ class ViewerApp:
     it down. ``sessions`` maps client ids to sessions; ``wait_for_session`` helps tests.
     """
 
-    def __init__(self, scenes_dir: Path | str, checkpoint: Path | str | None = None,
-                 compare_checkpoint: Path | str | None = None, host: str = "127.0.0.1", port: int = 8080,
-                 record_dir: Path | str = "recordings", session_recording: bool = True,
-                 torch_threads: int | None = 1, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
-                 scenes_table: bool = True, results_cache: Path | str | None | Literal[False] = None,
-                 table_page_size: int = TABLE_PAGE_SIZE) -> None:
+    def __init__(
+        self,
+        scenes_dir: Path | str,
+        checkpoint: Path | str | None = None,
+        compare_checkpoint: Path | str | None = None,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        record_dir: Path | str = "recordings",
+        session_recording: bool = True,
+        torch_threads: int | None = 1,
+        session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
+        scenes_table: bool = True,
+        results_cache: Path | str | None | Literal[False] = None,
+        table_page_size: int = TABLE_PAGE_SIZE,
+    ) -> None:
         self.catalog = SceneCatalog(scenes_dir)
         # Batch-1 inference is a few ms of small matmuls: one intra-op thread is as fast and,
         # on a busy 2-core machine, avoids OpenMP spin-waits that turned 15 ms into 500 ms.
@@ -175,15 +196,17 @@ class ViewerApp:
             torch.set_num_threads(self.torch_threads)
         if self.session_recording:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-            self.recorder = SessionRecorder(self.record_dir / f"session_{stamp}.rrd",
-                                            max_bytes=int(self.session_recording_max_mb * 2**20))
+            self.recorder = SessionRecorder(
+                self.record_dir / f"session_{stamp}.rrd", max_bytes=int(self.session_recording_max_mb * 2**20)
+            )
             if self.recorder.error:
                 self.recorder_note = f"session recording off: {self.recorder.error}"
         self.guard = ConnectionGuard(self.host)
         try:
             with guarded(self.guard):
-                server = _quiet(lambda: viser.ViserServer(host=self.host, port=self.port, label="PiH viewer",
-                                                          verbose=False))
+                server = _quiet(
+                    lambda: viser.ViserServer(host=self.host, port=self.port, label="PiH viewer", verbose=False)
+                )
                 self.server = server
         except RuntimeError:
             if self.server is not None:
@@ -193,8 +216,9 @@ class ViewerApp:
         self.port = server.get_port()
         self.guard.port = self.port
         self._disable_sharing(server, _messages)
-        server.gui.configure_theme(show_share_button=False, control_width="large", show_logo=False,
-                                   brand_color=(22, 120, 72))
+        server.gui.configure_theme(
+            show_share_button=False, control_width="large", show_logo=False, brand_color=(22, 120, 72)
+        )
         server.scene.set_up_direction("+z")
         server.initial_camera.up = (0.0, 1.0, 0.0)
         server.initial_camera.position = (0.0, 0.0, 200.0)
@@ -253,7 +277,7 @@ class ViewerApp:
         broken = sum(1 for e in self.catalog.entries if e.error)
         bad = f", {broken} unreadable" if broken else ""
         rec = f", session recording {self.recorder.path}" if self.recorder and not self.recorder.error else ""
-        return (f"PiH viewer on {self.url} ({len(self.catalog)} scenes{bad}, model {self.model_desc}{cmp}{rec})")
+        return f"PiH viewer on {self.url} ({len(self.catalog)} scenes{bad}, model {self.model_desc}{cmp}{rec})"
 
     def _on_connect(self, client) -> None:
         try:
@@ -273,14 +297,18 @@ class ViewerApp:
         if s is not None:
             s.closed = True
 
-    def wait_for_session(self, timeout: float = 30.0, client_id: int | None = None,
-                         exclude: set[int] | frozenset[int] = frozenset()) -> ClientSession:
+    def wait_for_session(
+        self, timeout: float = 30.0, client_id: int | None = None, exclude: set[int] | frozenset[int] = frozenset()
+    ) -> ClientSession:
         """The newest ready session (of ``client_id``, or not in ``exclude``), waiting for it."""
         t_end = time.monotonic() + timeout
         with self._session_event:
             while True:
-                ready = [s for cid, s in self.sessions.items()
-                         if (client_id is None or cid == client_id) and cid not in exclude and s.ready]
+                ready = [
+                    s
+                    for cid, s in self.sessions.items()
+                    if (client_id is None or cid == client_id) and cid not in exclude and s.ready
+                ]
                 if ready:
                     return ready[-1]
                 left = t_end - time.monotonic()
@@ -296,8 +324,9 @@ class ViewerApp:
         files change."""
         path = self.catalog.entries[index].path
         try:
-            files = tuple(sorted((f.name, st.st_mtime_ns, st.st_size) for f in path.iterdir()
-                                 if f.is_file() for st in [f.stat()]))
+            files = tuple(
+                sorted((f.name, st.st_mtime_ns, st.st_size) for f in path.iterdir() if f.is_file() for st in [f.stat()])
+            )
         except OSError:
             files = ()
         return (str(path), files)
@@ -364,20 +393,36 @@ class ViewerApp:
 # ------------------------------------------------------------------------------ entry point
 
 
-def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_checkpoint: Path | str | None = None,
-          host: str = "127.0.0.1", port: int = 8080, record_dir: Path | str = "recordings",
-          session_recording: bool = True, session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
-          scenes_table: bool = True, results_cache: Path | str | None = None) -> None:
+def serve(
+    scenes_dir: Path | str,
+    checkpoint: Path | str | None = None,
+    compare_checkpoint: Path | str | None = None,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    record_dir: Path | str = "recordings",
+    session_recording: bool = True,
+    session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
+    scenes_table: bool = True,
+    results_cache: Path | str | None = None,
+) -> None:
     """Run the viewer until Ctrl-C or SIGTERM (both close the session recording cleanly, with
     its footer). Bad checkpoints / scene folders raise PiHError (one line)."""
     import signal
     import socket
     import sys
 
-    app = ViewerApp(scenes_dir, checkpoint=checkpoint, compare_checkpoint=compare_checkpoint, host=host, port=port,
-                    record_dir=record_dir, session_recording=session_recording,
-                    session_recording_max_mb=session_recording_max_mb, scenes_table=scenes_table,
-                    results_cache=results_cache)
+    app = ViewerApp(
+        scenes_dir,
+        checkpoint=checkpoint,
+        compare_checkpoint=compare_checkpoint,
+        host=host,
+        port=port,
+        record_dir=record_dir,
+        session_recording=session_recording,
+        session_recording_max_mb=session_recording_max_mb,
+        scenes_table=scenes_table,
+        results_cache=results_cache,
+    )
 
     def on_term(signum, frame):
         raise KeyboardInterrupt  # SIGTERM (kill, systemd, docker stop) ends the viewer like Ctrl-C
@@ -390,10 +435,17 @@ def serve(scenes_dir: Path | str, checkpoint: Path | str | None = None, compare_
         print(app.banner(), flush=True)
         if host not in LOCAL_HOSTS:
             assert app.guard is not None  # set by app.start()
-            where = (f"from other machines open http://{socket.gethostname()}:{app.port}/?token={app.guard.token}; "
-                     if host in WILDCARD_HOSTS else "")
-            print(f"pih: warning: bound to {host}: {where}anyone who can reach this port and knows the URL's "
-                  "token can use the viewer (plain http: the token travels unencrypted)", file=sys.stderr, flush=True)
+            where = (
+                f"from other machines open http://{socket.gethostname()}:{app.port}/?token={app.guard.token}; "
+                if host in WILDCARD_HOSTS
+                else ""
+            )
+            print(
+                f"pih: warning: bound to {host}: {where}anyone who can reach this port and knows the URL's "
+                "token can use the viewer (plain http: the token travels unencrypted)",
+                file=sys.stderr,
+                flush=True,
+            )
         for note in (app.compare_note, app.recorder_note, app.catalog.index_note):
             if note:
                 print(f"pih: warning: {note}", file=sys.stderr, flush=True)

@@ -56,7 +56,7 @@ def _resolved_under(root: Path, path: Path) -> Path:
     the time); any symlink among those components falls back to the full resolve."""
     base, full = str(root), str(path)
     p = base
-    for part in full[len(base):].strip(os.sep).split(os.sep):
+    for part in full[len(base) :].strip(os.sep).split(os.sep):
         p = os.path.join(p, part)
         if os.path.islink(p):
             return path.resolve()
@@ -91,8 +91,15 @@ class SceneCatalog:
         for d in dirs:
             name = str(d)[prefix:].replace(os.sep, "/") if d != self.root else d.name
             m = meta.get(d.name, {})
-            self.entries.append(SceneEntry(d, name, str(m.get("title", "") or ""), str(m.get("description", "") or ""),
-                                           str(m.get("behaviour", "") or "")))
+            self.entries.append(
+                SceneEntry(
+                    d,
+                    name,
+                    str(m.get("title", "") or ""),
+                    str(m.get("description", "") or ""),
+                    str(m.get("behaviour", "") or ""),
+                )
+            )
         for d in linked_out:
             self.entries.append(SceneEntry(d, d.relative_to(self.root).as_posix(), error=LINKED_OUT))
         self._cache: OrderedDict[int, Scene] = OrderedDict()

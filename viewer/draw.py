@@ -71,26 +71,47 @@ class NodeSpec:
     args: dict = field(default_factory=dict)
 
 
-def segments_node(name: str, points: np.ndarray, colors: np.ndarray | Sequence[int], thickness: float) -> NodeSpec | None:
+def segments_node(
+    name: str, points: np.ndarray, colors: np.ndarray | Sequence[int], thickness: float
+) -> NodeSpec | None:
     """A line-segments node ([N, 2, 3] float32 points, uint8 colours, screen-space thickness)."""
     if len(points) == 0:
         return None
     colors = np.asarray(colors, dtype=np.uint8)
     if colors.ndim == 2:  # per segment -> per segment end
         colors = np.repeat(colors[:, None, :], 2, axis=1)
-    return NodeSpec(name, "segments", dict(points=np.ascontiguousarray(points, dtype=np.float32), colors=colors,
-                                           thickness=float(thickness), thickness_units="screen"))
+    return NodeSpec(
+        name,
+        "segments",
+        dict(
+            points=np.ascontiguousarray(points, dtype=np.float32),
+            colors=colors,
+            thickness=float(thickness),
+            thickness_units="screen",
+        ),
+    )
 
 
-def points_node(name: str, xy: np.ndarray, z: float, colors: np.ndarray | Sequence[int], size_m: float,
-                shape: str = "circle") -> NodeSpec | None:
+def points_node(
+    name: str, xy: np.ndarray, z: float, colors: np.ndarray | Sequence[int], size_m: float, shape: str = "circle"
+) -> NodeSpec | None:
     if len(xy) == 0:
         return None
     pts = np.empty((len(xy), 3), np.float32)
     pts[:, :2] = xy
     pts[:, 2] = z
-    return NodeSpec(name, "points", dict(points=pts, colors=np.asarray(colors, dtype=np.uint8), point_size=float(size_m),
-                                         point_shape=shape, precision="float32", point_shading="flat"))
+    return NodeSpec(
+        name,
+        "points",
+        dict(
+            points=pts,
+            colors=np.asarray(colors, dtype=np.uint8),
+            point_size=float(size_m),
+            point_shape=shape,
+            precision="float32",
+            point_shading="flat",
+        ),
+    )
 
 
 def mesh_node(name: str, vertices_xy: np.ndarray, faces: np.ndarray, z: float, color: Sequence[int]) -> NodeSpec | None:
@@ -99,14 +120,29 @@ def mesh_node(name: str, vertices_xy: np.ndarray, faces: np.ndarray, z: float, c
     v = np.empty((len(vertices_xy), 3), np.float32)
     v[:, :2] = vertices_xy
     v[:, 2] = z
-    return NodeSpec(name, "mesh", dict(vertices=v, faces=np.asarray(faces, np.uint32), color=tuple(int(c) for c in color),
-                                       side="double", flat_shading=True, cast_shadow=False, receive_shadow=False))
+    return NodeSpec(
+        name,
+        "mesh",
+        dict(
+            vertices=v,
+            faces=np.asarray(faces, np.uint32),
+            color=tuple(int(c) for c in color),
+            side="double",
+            flat_shading=True,
+            cast_shadow=False,
+            receive_shadow=False,
+        ),
+    )
 
 
-def label_node(name: str, text: str, xy: np.ndarray, z: float = Z["labels"], scale: float = 0.8,
-               anchor: str = "bottom-left") -> NodeSpec:
-    return NodeSpec(name, "label", dict(text=text, position=(float(xy[0]), float(xy[1]), float(z)),
-                                        font_screen_scale=scale, anchor=anchor))
+def label_node(
+    name: str, text: str, xy: np.ndarray, z: float = Z["labels"], scale: float = 0.8, anchor: str = "bottom-left"
+) -> NodeSpec:
+    return NodeSpec(
+        name,
+        "label",
+        dict(text=text, position=(float(xy[0]), float(xy[1]), float(z)), font_screen_scale=scale, anchor=anchor),
+    )
 
 
 def polyline_segments(lines: Sequence[np.ndarray], z: float) -> tuple[np.ndarray, np.ndarray]:
@@ -178,8 +214,13 @@ def thin(line: np.ndarray, max_points: int) -> np.ndarray:
     return out if np.array_equal(out[-1], line[-1]) else np.concatenate([out, line[-1:]])
 
 
-def bound_polygons(polys: Sequence[np.ndarray], what: str, notes: list[str],
-                   max_points: int = MAX_POLYGON_POINTS, max_total: int = MAX_AREA_POINTS) -> list[np.ndarray]:
+def bound_polygons(
+    polys: Sequence[np.ndarray],
+    what: str,
+    notes: list[str],
+    max_points: int = MAX_POLYGON_POINTS,
+    max_total: int = MAX_AREA_POINTS,
+) -> list[np.ndarray]:
     """Re-centred polygons within the caps: each thinned to ``max_points``, then the nearest to
     the origin kept until ``max_total`` points; what was cut is appended to ``notes``."""
     polys = [np.asarray(p, dtype=np.float64) for p in polys if len(p)]
@@ -237,15 +278,20 @@ class SceneDrawing:
         #: What the caps (MAX_*) left out or simplified, for the UI; empty for ordinary scenes.
         self.notes: list[str] = []
         self.lane_id = np.asarray(g.lane_id, dtype=np.int64)
-        self.centerline = (np.asarray(g.centerline_m, dtype=np.float64) - o) if len(self.lane_id) else np.zeros((0, 2, 2))
+        self.centerline = (
+            (np.asarray(g.centerline_m, dtype=np.float64) - o) if len(self.lane_id) else np.zeros((0, 2, 2))
+        )
         self.is_intersection = np.asarray(g.is_intersection, dtype=bool)
         left, right = list(g.left_boundaries), list(g.right_boundaries)
         if len(self.lane_id) > MAX_LANES:
             near = np.nan_to_num(np.linalg.norm(self.centerline, axis=-1), nan=np.inf).min(-1)
             rows = np.sort(np.argsort(near, kind="stable")[:MAX_LANES])
             self.notes.append(f"showing the {MAX_LANES} lanes nearest the focal agent of {len(self.lane_id)}")
-            self.lane_id, self.centerline, self.is_intersection = self.lane_id[rows], self.centerline[rows], \
-                self.is_intersection[rows]
+            self.lane_id, self.centerline, self.is_intersection = (
+                self.lane_id[rows],
+                self.centerline[rows],
+                self.is_intersection[rows],
+            )
             left, right = [left[r] for r in rows], [right[r] for r in rows]
         long_b = sum(len(b) > MAX_POLYLINE_POINTS for b in left + right)
         if long_b:
@@ -318,7 +364,11 @@ class SceneDrawing:
     # -------------------------------------------------------------- layers
 
     def lanes(self, dropped: set[int] | frozenset[int]) -> list[NodeSpec]:
-        drop_rows = np.isin(self.lane_id, np.fromiter(dropped, np.int64, len(dropped))) if dropped else np.zeros(len(self.lane_id), bool)
+        drop_rows = (
+            np.isin(self.lane_id, np.fromiter(dropped, np.int64, len(dropped)))
+            if dropped
+            else np.zeros(len(self.lane_id), bool)
+        )
         keep_b = ~drop_rows[self.boundary_owner] if len(self.boundary_owner) else np.zeros(0, bool)
         keep_c = ~drop_rows[self.centre_owner] if len(self.centre_owner) else np.zeros(0, bool)
         pts = np.concatenate([self.boundary_segments[keep_b], self.centre_segments[keep_c]])
@@ -333,15 +383,29 @@ class SceneDrawing:
             out.append(segments_node(node("lanes") + "_dropped", dash, LANE_DROPPED, 2.5))
         return [n for n in out if n is not None]
 
-    def lane_ids(self, dropped: set[int] | frozenset[int], centre: np.ndarray, radius_m: float = 45.0,
-                 limit: int = 50, min_gap_m: float = 7.0) -> list[NodeSpec]:
+    def lane_ids(
+        self,
+        dropped: set[int] | frozenset[int],
+        centre: np.ndarray,
+        radius_m: float = 45.0,
+        limit: int = 50,
+        min_gap_m: float = 7.0,
+    ) -> list[NodeSpec]:
         """Lane-id labels at lane midpoints within ``radius_m`` of ``centre``, nearest first,
         skipping any label closer than ``min_gap_m`` to one already placed (no clutter)."""
         out = []
         for r in lane_label_rows(self.lane_mid, centre, radius_m, limit, min_gap_m):
             lid = int(self.lane_id[r])
-            out.append(label_node(node("lane_ids", str(lid)), f"{lid}{' ✕' if lid in dropped else ''}",
-                                  self.lane_mid[r], z=Z["lane_ids"], scale=0.55, anchor="center-center"))
+            out.append(
+                label_node(
+                    node("lane_ids", str(lid)),
+                    f"{lid}{' ✕' if lid in dropped else ''}",
+                    self.lane_mid[r],
+                    z=Z["lane_ids"],
+                    scale=0.55,
+                    anchor="center-center",
+                )
+            )
         return out
 
     def drivable_nodes(self) -> list[NodeSpec]:
@@ -377,8 +441,10 @@ class SceneDrawing:
         ag = self.scene.agents
         lo = max(0, step + 1 - self.obs_steps)
         v = ag.valid[:, lo : step + 1]
-        return [(str(ag.track_id[a]), ag.position_m[a, lo : step + 1][v[a]] - self.origin, a == focal)
-                for a in np.flatnonzero(v.sum(1) >= 2)]
+        return [
+            (str(ag.track_id[a]), ag.position_m[a, lo : step + 1][v[a]] - self.origin, a == focal)
+            for a in np.flatnonzero(v.sum(1) >= 2)
+        ]
 
     def future_at(self, step: int | None = None, focal: int | None = None) -> np.ndarray:
         """[F', 2] re-centred ground-truth future of ``focal`` after ``step`` (valid steps only)."""
@@ -446,8 +512,10 @@ class SceneDrawing:
         segs, _ = polyline_segments([future], Z["future_gt"])
         if len(segs) == 0:
             return []
-        out = [segments_node(node("future_gt"), segs[::2], FUTURE_GT, 3.0),
-               points_node(node("future_gt") + "_end", future[-1:], Z["future_gt"], FUTURE_GT, 0.6)]
+        out = [
+            segments_node(node("future_gt"), segs[::2], FUTURE_GT, 3.0),
+            points_node(node("future_gt") + "_end", future[-1:], Z["future_gt"], FUTURE_GT, 0.6),
+        ]
         return [n for n in out if n is not None]
 
 
@@ -503,15 +571,24 @@ def decoded_nodes(g: StageGeometry, origin: np.ndarray) -> list[NodeSpec]:
     return [n] if n else []
 
 
-def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = LAYER["final"].node, color=FULL,
-                tag: str = "", z: float = Z["final"], merge_m: float = 2.5) -> list[NodeSpec]:
+def final_nodes(
+    g: StageGeometry,
+    origin: np.ndarray,
+    root: str = LAYER["final"].node,
+    color=FULL,
+    tag: str = "",
+    z: float = Z["final"],
+    merge_m: float = 2.5,
+) -> list[NodeSpec]:
     """The K final trajectories (thick), their end points, and their score labels."""
     if len(g.trajectories) == 0:
         return []
     xy = _xy(g.trajectories, origin)
     segs = array_segments(xy, z)
-    out = [segments_node(f"{root}/trajectories", segs, color, 4.0),
-           points_node(f"{root}/endpoints", xy[:, -1], z, color, 0.6)]
+    out = [
+        segments_node(f"{root}/trajectories", segs, color, 4.0),
+        points_node(f"{root}/endpoints", xy[:, -1], z, color, 0.6),
+    ]
     # One label per group of end points closer than ``merge_m`` (scores joined, best first), so
     # that clustered modes do not stack unreadable labels on top of each other.
     groups: list[tuple[np.ndarray, list[float]]] = []
@@ -525,6 +602,13 @@ def final_nodes(g: StageGeometry, origin: np.ndarray, root: str = LAYER["final"]
             groups.append((end, [float(g.scores[k])]))
     for rank, (end, scores) in enumerate(groups):
         # The compared model's labels sit left of its end points, the full model's right of them.
-        out.append(label_node(f"{root}/labels/{rank}", tag + " / ".join(f"{v:.2f}" for v in scores), end, scale=0.7,
-                              anchor="center-right" if tag.startswith("road") else "center-left"))
+        out.append(
+            label_node(
+                f"{root}/labels/{rank}",
+                tag + " / ".join(f"{v:.2f}" for v in scores),
+                end,
+                scale=0.7,
+                anchor="center-right" if tag.startswith("road") else "center-left",
+            )
+        )
     return [n for n in out if n is not None]

@@ -150,17 +150,20 @@ class ConnectionGuard:
         if why is not None:
             self.refused += 1
             self.last_refusal = why
-            body = (f"PiH viewer: refused ({why}). Open the URL printed at start-up "
-                    "(it carries ?token=...).\n").encode()
-            return Response(http.HTTPStatus.FORBIDDEN, "Forbidden",
-                            Headers({"Content-Type": "text/plain; charset=utf-8", "Content-Length": str(len(body))}),
-                            body)
+            body = (
+                f"PiH viewer: refused ({why}). Open the URL printed at start-up (it carries ?token=...).\n"
+            ).encode()
+            return Response(
+                http.HTTPStatus.FORBIDDEN,
+                "Forbidden",
+                Headers({"Content-Type": "text/plain; charset=utf-8", "Content-Length": str(len(body))}),
+                body,
+            )
         response = inner(connection, request) if inner is not None else None
         _, from_query = self._token_of(request)
         if response is not None and from_query:
             # The page, opened with ?token=: hand the token to its websocket as a cookie.
-            response.headers["Set-Cookie"] = (f"{self.cookie_name}={self.token}; Path=/; HttpOnly; "
-                                              "SameSite=Strict")
+            response.headers["Set-Cookie"] = f"{self.cookie_name}={self.token}; Path=/; HttpOnly; SameSite=Strict"
         if response is not None:
             response.headers["Cache-Control"] = "no-store"
             response.headers["Referrer-Policy"] = "no-referrer"  # the token is in the page URL
@@ -194,5 +197,7 @@ def guarded(guard: ConnectionGuard):
         finally:
             ws_server.serve = original  # type: ignore[misc]
     if not guard.installed:
-        raise RuntimeError("viewer: could not install the connection guard on viser's server "
-                           "(viser changed how it starts websockets); refusing to serve unguarded")
+        raise RuntimeError(
+            "viewer: could not install the connection guard on viser's server "
+            "(viser changed how it starts websockets); refusing to serve unguarded"
+        )

@@ -60,7 +60,8 @@ def measure(app, client, session, edits: int = 20, timeout_s: float = 30.0) -> d
         return float(np.median(xs)) if xs else None
 
     return {
-        "edits": len(timings), "fresh_predictions": len(fresh),
+        "edits": len(timings),
+        "fresh_predictions": len(fresh),
         "median_total_ms": med([t.total_ms for t in timings]),
         "p90_total_ms": float(np.percentile([t.total_ms for t in timings], 90)),
         "max_total_ms": float(max(t.total_ms for t in timings)),

@@ -142,4 +142,3 @@ def _final(v: dict) -> list[NodeSpec]:
 def missing() -> list[str]:
     """Keys of registered layers without a drawer (a test keeps this empty)."""
     return [lay.key for lay in LAYERS if lay.key not in DRAWERS]
-

@@ -23,8 +23,18 @@ import numpy as np
 from viewer.mdsafe import md_code, md_text
 
 #: Metric columns taken from a pih.results row (main model; the compare model's get ``cmp_``).
-METRICS = ("minADE_K6", "minFDE_K6", "MR_K6", "brier_minFDE_K6", "minADE_K1", "minFDE_K1", "MR_K1",
-           "lateral_DE", "top_score", "lanes_dropped")
+METRICS = (
+    "minADE_K6",
+    "minFDE_K6",
+    "MR_K6",
+    "brier_minFDE_K6",
+    "minADE_K1",
+    "minFDE_K1",
+    "MR_K1",
+    "lateral_DE",
+    "top_score",
+    "lanes_dropped",
+)
 SCENE_COLUMNS = ("scenario_id", "city", "behaviour", "target_type", "target_speed_mps")
 
 #: Sort choices: label -> (column, descending by default). NaN / pending / failed rows go last.
@@ -48,8 +58,12 @@ SORTS: dict[str, tuple[str, bool]] = {
 }
 #: Threshold choices: label -> column; a row passes when its value >= the threshold.
 THRESHOLDS: dict[str, str] = {
-    "minFDE K6": "minFDE_K6", "minADE K6": "minADE_K6", "minFDE K1": "minFDE_K1", "lateral DE": "lateral_DE",
-    "regression (compare − main minFDE)": "d_minFDE", "target speed": "target_speed_mps",
+    "minFDE K6": "minFDE_K6",
+    "minADE K6": "minADE_K6",
+    "minFDE K1": "minFDE_K1",
+    "lateral DE": "lateral_DE",
+    "regression (compare − main minFDE)": "d_minFDE",
+    "target speed": "target_speed_mps",
 }
 ALL = "all"
 
@@ -168,8 +182,11 @@ def options(rows: Sequence[dict], key: str) -> list[str]:
 def pooled(rows: Sequence[dict], prefix: str = "") -> dict | None:
     """Means over the scored rows of one model (``prefix`` "" or "cmp_"): n, minADE/minFDE/MR
     at K6 and K1, brier-minFDE K6 and lateral DE (mean of the rows that have one)."""
-    good = [r for r in rows if r.get("state") == "done" and not r.get("error")
-            and math.isfinite(_num(r.get(f"{prefix}minFDE_K6")))]
+    good = [
+        r
+        for r in rows
+        if r.get("state") == "done" and not r.get("error") and math.isfinite(_num(r.get(f"{prefix}minFDE_K6")))
+    ]
     if not good:
         return None
     out: dict[str, float] = {"n": len(good)}
@@ -180,8 +197,9 @@ def pooled(rows: Sequence[dict], prefix: str = "") -> dict | None:
     return out
 
 
-def histogram(rows: Sequence[dict], column: str = "minFDE_K6", bins: int = 12,
-              prefixes: Sequence[str] = ("",)) -> tuple[np.ndarray, list[np.ndarray]]:
+def histogram(
+    rows: Sequence[dict], column: str = "minFDE_K6", bins: int = 12, prefixes: Sequence[str] = ("",)
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """(bin edges, counts per prefix) of ``column`` over the done rows, shared edges."""
     vals = {p: np.asarray([_num(r.get(f"{p}{column}")) for r in rows if r.get("state") == "done"]) for p in prefixes}
     vals = {p: v[np.isfinite(v)] for p, v in vals.items()}
@@ -225,10 +243,17 @@ def page_markdown(page: TablePage, compare: bool) -> str:
         elif r.get("error"):
             err = md_text(str(r["error"])[:90])
             cells = [f"{rank}", f"{sid} ⚠ {err}", md_text(r.get("behaviour", "")), "–", "–", "–"] + (
-                ["–"] if compare else [])
+                ["–"] if compare else []
+            )
         else:
-            cells = [f"{rank}", sid, md_text(r.get("behaviour", "") or "–"), _f(r.get("minFDE_K6")),
-                     "miss" if _num(r.get("MR_K6")) >= 0.5 else "", _f(r.get("top_score"))]
+            cells = [
+                f"{rank}",
+                sid,
+                md_text(r.get("behaviour", "") or "–"),
+                _f(r.get("minFDE_K6")),
+                "miss" if _num(r.get("MR_K6")) >= 0.5 else "",
+                _f(r.get("top_score")),
+            ]
             if compare:
                 cells.append(_f(r.get("d_minFDE"), 1))
         lines.append("| " + " | ".join(cells) + " |")
@@ -241,9 +266,15 @@ def summary_markdown(main: dict | None, cmp: dict | None, main_name: str, cmp_na
         return "_No scene scored yet._"
     head = "| pooled | " + " | ".join(md_text(n) for n, _ in cols) + " |\n|---|" + "---:|" * len(cols)
     rows = [head, "| scenes | " + " | ".join(str(c["n"]) if c else "–" for _, c in cols) + " |"]
-    for label, key in (("minADE K6", "minADE_K6"), ("minFDE K6", "minFDE_K6"), ("MR K6", "MR_K6"),
-                       ("brier-minFDE K6", "brier_minFDE_K6"), ("minFDE K1", "minFDE_K1"), ("MR K1", "MR_K1"),
-                       ("lateral DE", "lateral_DE")):
+    for label, key in (
+        ("minADE K6", "minADE_K6"),
+        ("minFDE K6", "minFDE_K6"),
+        ("MR K6", "MR_K6"),
+        ("brier-minFDE K6", "brier_minFDE_K6"),
+        ("minFDE K1", "minFDE_K1"),
+        ("MR K1", "MR_K1"),
+        ("lateral DE", "lateral_DE"),
+    ):
         rows.append(f"| {label} | " + " | ".join(_f(c.get(key)) if c else "–" for _, c in cols) + " |")
     return "\n".join(rows)
 
@@ -261,13 +292,28 @@ class ScenesTable:
     chunk (from the fill thread). Reading (``rows()``, ``progress``) never waits for scoring.
     """
 
-    def __init__(self, entries: Sequence[tuple[int, str, str]], scorer: Callable[[list[int]], list[dict]],
-                 load: Callable[[], list[dict] | None] | None = None, save: Callable[[list[dict]], None] | None = None,
-                 chunk: int = 4, pause_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        entries: Sequence[tuple[int, str, str]],
+        scorer: Callable[[list[int]], list[dict]],
+        load: Callable[[], list[dict] | None] | None = None,
+        save: Callable[[list[dict]], None] | None = None,
+        chunk: int = 4,
+        pause_s: float = 0.0,
+    ) -> None:
         self._rows: list[dict] = []
         for index, name, err in entries:
-            r = {"index": int(index), "name": name, "scenario_id": "", "city": "", "behaviour": "", "target_type": "",
-                 "target_speed_mps": math.nan, "error": err or "", "state": "failed" if err else "pending"}
+            r = {
+                "index": int(index),
+                "name": name,
+                "scenario_id": "",
+                "city": "",
+                "behaviour": "",
+                "target_type": "",
+                "target_speed_mps": math.nan,
+                "error": err or "",
+                "state": "failed" if err else "pending",
+            }
             r.update({m: math.nan for m in METRICS})
             r["d_minFDE"] = math.nan
             self._rows.append(r)

@@ -19,9 +19,18 @@ from pathlib import Path
 import numpy as np
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
 
 
 def chromium_path() -> str | None:
@@ -43,8 +52,13 @@ def browser_page(url: str, width: int = 1600, height: int = 900):
     try:
         with sync_playwright() as pw:
             ctx = pw.chromium.launch_persistent_context(
-                profile, executable_path=exe, headless=True, args=CHROMIUM_ARGS,
-                viewport={"width": width, "height": height}, device_scale_factor=1)
+                profile,
+                executable_path=exe,
+                headless=True,
+                args=CHROMIUM_ARGS,
+                viewport={"width": width, "height": height},
+                device_scale_factor=1,
+            )
             try:
                 page = ctx.pages[0] if ctx.pages else ctx.new_page()
                 page.goto(url, wait_until="domcontentloaded", timeout=60_000)
@@ -75,8 +89,9 @@ def grab(page, clip: dict | None = None) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
-def wait_settled(page, clip: dict | None = None, timeout_s: float = 90.0, still_s: float = 1.5,
-                 min_std: float = 3.0) -> np.ndarray:
+def wait_settled(
+    page, clip: dict | None = None, timeout_s: float = 90.0, still_s: float = 1.5, min_std: float = 3.0
+) -> np.ndarray:
     """Poll screenshots until the image is non-blank and unchanged for ``still_s``; returns it."""
     t_end = time.monotonic() + timeout_s
     last = grab(page, clip)

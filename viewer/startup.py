@@ -36,8 +36,13 @@ def measure(scenes: Path, fill_s: float, results_cache: bool = True, timeout_s: 
     from viewer.headless import HeadlessClient
 
     t0 = time.perf_counter()
-    app = ViewerApp(scenes, port=0, session_recording=False, record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-")),
-                    results_cache=None if results_cache else False)
+    app = ViewerApp(
+        scenes,
+        port=0,
+        session_recording=False,
+        record_dir=Path(tempfile.mkdtemp(prefix="pih-rec-")),
+        results_cache=None if results_cache else False,
+    )
     t_catalog = time.perf_counter() - t0
     app.start()
     client = HeadlessClient(app.url)
@@ -54,8 +59,12 @@ def measure(scenes: Path, fill_s: float, results_cache: bool = True, timeout_s: 
         table = app.table
         filled = table.done_count if table is not None else 0
         return {
-            "scenes": len(app.catalog), "catalog_s": round(t_catalog, 2), "first_scene_drawn_s": round(t_first, 2),
-            "rss_mb_at_first_scene": round(rss_first, 0), "fill_s": fill_s, "table_rows_filled": filled,
+            "scenes": len(app.catalog),
+            "catalog_s": round(t_catalog, 2),
+            "first_scene_drawn_s": round(t_first, 2),
+            "rss_mb_at_first_scene": round(rss_first, 0),
+            "fill_s": fill_s,
+            "table_rows_filled": filled,
             "rss_mb_after_fill": round(rss_mb(), 0),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0),
         }

@@ -219,8 +219,9 @@ def _parse_xml(path: Path):
             raise DataFormatError(path, "XML declares a DTD or entities (refused)")
         return ET.fromstring(data)
     except DefusedXmlException as e:
-        raise DataFormatError(path, f"XML declares a DTD, entities or external references (refused: "
-                              f"{e.__class__.__name__})") from None
+        raise DataFormatError(
+            path, f"XML declares a DTD, entities or external references (refused: {e.__class__.__name__})"
+        ) from None
     except ET.ParseError as e:
         raise DataFormatError(path, f"not well-formed XML ({e})") from None
     except OSError as e:
@@ -354,17 +355,31 @@ def _load_city_map(resolved: str, mtime_ns: int, size: int) -> CityMap:
     count = np.array([len(r) for r in rows], dtype=np.int64)
     start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
     out = CityMap(
-        path=path, lane_id=np.asarray(lane_ids, dtype=np.int64), points_m=xy[np.concatenate(rows)],
-        lane_start=start, lane_count=count, is_intersection=np.asarray(inter, dtype=bool),
-        has_traffic_control=np.asarray(control, dtype=bool), turn_direction=np.asarray(turn, dtype=str),
+        path=path,
+        lane_id=np.asarray(lane_ids, dtype=np.int64),
+        points_m=xy[np.concatenate(rows)],
+        lane_start=start,
+        lane_count=count,
+        is_intersection=np.asarray(inter, dtype=bool),
+        has_traffic_control=np.asarray(control, dtype=bool),
+        turn_direction=np.asarray(turn, dtype=str),
         successors=tuple(keep_known(s, lid) for s, lid in zip(succ_raw, lane_ids)),
         predecessors=tuple(keep_known(p, lid) for p, lid in zip(pred_raw, lane_ids)),
         left_neighbor_id=np.asarray([one(x) for x in ln_raw], dtype=np.int64),
         right_neighbor_id=np.asarray([one(x) for x in rn_raw], dtype=np.int64),
         dangling=dangling,
     )
-    for arr in (out.lane_id, out.points_m, out.lane_start, out.lane_count, out.is_intersection,
-                out.has_traffic_control, out.turn_direction, out.left_neighbor_id, out.right_neighbor_id):
+    for arr in (
+        out.lane_id,
+        out.points_m,
+        out.lane_start,
+        out.lane_count,
+        out.is_intersection,
+        out.has_traffic_control,
+        out.turn_direction,
+        out.left_neighbor_id,
+        out.right_neighbor_id,
+    ):
         arr.flags.writeable = False
     return out
 
@@ -385,7 +400,7 @@ def lanes_near(city: CityMap, points_m: np.ndarray, radius_m: float = CROP_RADIU
     cand = np.flatnonzero(((nodes >= lo) & (nodes <= hi)).all(-1))
     near_node = np.zeros(len(nodes), dtype=bool)
     for a in range(0, len(cand), 4096):
-        c = cand[a:a + 4096]
+        c = cand[a : a + 4096]
         d2 = ((nodes[c, None, :] - cells[None]) ** 2).sum(-1)  # [n, cells]
         near_node[c] = (d2 <= r * r).any(-1)
     return np.logical_or.reduceat(near_node, city.lane_start)
@@ -401,7 +416,7 @@ def crop_lanes(city: CityMap, keep: np.ndarray) -> tuple[LaneGraph, dict]:
     for i in rows:
         lid = int(city.lane_id[i])
         s, n = int(city.lane_start[i]), int(city.lane_count[i])
-        left, right = offset_boundaries(city.points_m[s:s + n], LANE_HALF_WIDTH_M)
+        left, right = offset_boundaries(city.points_m[s : s + n], LANE_HALF_WIDTH_M)
         ids.append(lid)
         lefts.append(left)
         rights.append(right)
@@ -411,12 +426,16 @@ def crop_lanes(city: CityMap, keep: np.ndarray) -> tuple[LaneGraph, dict]:
         ln.append(a if a in kept else None)
         rn.append(b if b in kept else None)
     try:
-        lanes = LaneGraph.build(ids, lefts, rights, city.is_intersection[rows].tolist(), ["VEHICLE"] * len(ids),
-                                succ, pred, ln, rn)
+        lanes = LaneGraph.build(
+            ids, lefts, rights, city.is_intersection[rows].tolist(), ["VEHICLE"] * len(ids), succ, pred, ln, rn
+        )
     except SceneError as e:
         raise DataFormatError(city.path, str(e)) from None
-    turns = {int(city.lane_id[i]): str(city.turn_direction[i]) for i in rows
-             if str(city.turn_direction[i]) not in ("NONE", "")}
+    turns = {
+        int(city.lane_id[i]): str(city.turn_direction[i])
+        for i in rows
+        if str(city.turn_direction[i]) not in ("NONE", "")
+    }
     control = [int(city.lane_id[i]) for i in rows if city.has_traffic_control[i]]
     return lanes, {"lane_turn_direction": turns, "lane_traffic_control": control}
 
@@ -428,8 +447,13 @@ def _no_lanes() -> LaneGraph:
 # ---------------------------------------------------------------------------------- headings
 
 
-def past_headings(pos: np.ndarray, valid: np.ndarray, current_step: int,
-                  min_move_m: float = HEADING_MIN_MOVE_M, lookback: int = HEADING_LOOKBACK) -> np.ndarray:
+def past_headings(
+    pos: np.ndarray,
+    valid: np.ndarray,
+    current_step: int,
+    min_move_m: float = HEADING_MIN_MOVE_M,
+    lookback: int = HEADING_LOOKBACK,
+) -> np.ndarray:
     """[A, T] headings from positions only, no observed step reading a sample after
     ``current_step`` (the rule: module docstring, "Headings"). ``pos`` [A, T, 2], ``valid`` [A, T]."""
     pos = np.asarray(pos, dtype=np.float64)
@@ -498,8 +522,9 @@ def _read_rows(path: Path) -> tuple[dict[str, list[str]], list[int]]:
             if not row or all(not x.strip() for x in row):
                 continue
             if len(row) != len(header):
-                raise DataFormatError(path, f"line {reader.line_num} has {len(row)} fields, the header "
-                                      f"{len(header)} (truncated file?)")
+                raise DataFormatError(
+                    path, f"line {reader.line_num} has {len(row)} fields, the header {len(header)} (truncated file?)"
+                )
             for c, j in where.items():
                 cols[c].append(row[j].strip())
             lines.append(reader.line_num)
@@ -535,8 +560,11 @@ def read_sequence(path: Path | str, map_dir: Path | str | None = None) -> Scene:
     times = np.unique(t_sec)
     n_t = len(times)
     if n_t < NUM_OBSERVED:
-        raise DataFormatError(path, f"{n_t} timestamps, fewer than the {NUM_OBSERVED} observed steps "
-                              f"(an Argoverse 1 sequence has {NUM_TIMESTEPS})")
+        raise DataFormatError(
+            path,
+            f"{n_t} timestamps, fewer than the {NUM_OBSERVED} observed steps "
+            f"(an Argoverse 1 sequence has {NUM_TIMESTEPS})",
+        )
     if n_t > NUM_TIMESTEPS:
         raise DataFormatError(path, f"{n_t} timestamps, more than the {NUM_TIMESTEPS} of an Argoverse 1 sequence")
     step = np.searchsorted(times, t_sec)
@@ -555,7 +583,9 @@ def read_sequence(path: Path | str, map_dir: Path | str | None = None) -> Scene:
     valid[agent, step] = True
     types = np.empty(a, dtype=object)
     types[agent] = otype
-    mixed = np.flatnonzero(np.bincount(agent, minlength=a) != np.bincount(agent, weights=(otype == types[agent]), minlength=a))
+    mixed = np.flatnonzero(
+        np.bincount(agent, minlength=a) != np.bincount(agent, weights=(otype == types[agent]), minlength=a)
+    )
     if len(mixed):
         raise DataFormatError(path, f"track {ids[mixed[0]]} has more than one OBJECT_TYPE")
     agents_ = np.flatnonzero(types == "AGENT")
@@ -576,13 +606,24 @@ def read_sequence(path: Path | str, map_dir: Path | str | None = None) -> Scene:
     category[types == "AV"] = CATEGORY_SCORED
     category[focal] = CATEGORY_FOCAL
     agents = AgentTracks(
-        track_id=ids.astype(str), object_type=np.full(a, "vehicle"), object_category=category,
-        position_m=pos, heading_rad=past_headings(pos, valid, cur),
-        velocity_mps=backward_velocity(pos, valid, timestamps), valid=valid, size_m=np.full((a, 2), np.nan),
+        track_id=ids.astype(str),
+        object_type=np.full(a, "vehicle"),
+        object_category=category,
+        position_m=pos,
+        heading_rad=past_headings(pos, valid, cur),
+        velocity_mps=backward_velocity(pos, valid, timestamps),
+        valid=valid,
+        size_m=np.full((a, 2), np.nan),
     )
 
-    extras: dict = {"format": name, "city_name": city_code, "map": None, "map_id": 0, "slice_id": path.stem,
-                    "av_id": next((str(ids[i]) for i in range(a) if types[i] == "AV"), None)}
+    extras: dict = {
+        "format": name,
+        "city_name": city_code,
+        "map": None,
+        "map_id": 0,
+        "slice_id": path.stem,
+        "av_id": next((str(ids[i]) for i in range(a) if types[i] == "AV"), None),
+    }
     lanes = _no_lanes()
     folder = resolve_map_dir(map_dir)
     map_path = find_city_map(folder, city_code) if folder is not None else None
@@ -599,9 +640,16 @@ def read_sequence(path: Path | str, map_dir: Path | str | None = None) -> Scene:
         extras.update(lane_extras, map=map_path.name)
     try:
         return Scene(
-            scenario_id=safe_id(path.stem), city=CITY_NAMES.get(city_code.upper(), city_code.lower()),
-            timestamps_ns=timestamps, num_observed=NUM_OBSERVED, focal_index=focal, agents=agents, lanes=lanes,
-            areas=MapAreas.build(), description=f"Argoverse 1 sequence {path.stem}", extras=extras,
+            scenario_id=safe_id(path.stem),
+            city=CITY_NAMES.get(city_code.upper(), city_code.lower()),
+            timestamps_ns=timestamps,
+            num_observed=NUM_OBSERVED,
+            focal_index=focal,
+            agents=agents,
+            lanes=lanes,
+            areas=MapAreas.build(),
+            description=f"Argoverse 1 sequence {path.stem}",
+            extras=extras,
         )
     except SceneError as e:
         raise DataFormatError(path, str(e)) from None
@@ -615,5 +663,18 @@ def read(path: Path | str, map_dir: Path | str | None = None) -> Scene:
     return read_sequence(path, map_dir)
 
 
-__all__ = ["name", "detect", "find", "read", "read_sequence", "read_city_map", "find_city_map",
-           "resolve_map_dir", "lanes_near", "crop_lanes", "past_headings", "is_sequence_csv", "CityMap"]
+__all__ = [
+    "name",
+    "detect",
+    "find",
+    "read",
+    "read_sequence",
+    "read_city_map",
+    "find_city_map",
+    "resolve_map_dir",
+    "lanes_near",
+    "crop_lanes",
+    "past_headings",
+    "is_sequence_csv",
+    "CityMap",
+]

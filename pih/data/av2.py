@@ -30,9 +30,24 @@ from pih.scene import (
 )
 
 SCENARIO_COLUMNS = (
-    "observed", "track_id", "object_type", "object_category", "timestep", "position_x",
-    "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp",
-    "end_timestamp", "num_timestamps", "focal_track_id", "city", "map_id", "slice_id",
+    "observed",
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "scenario_id",
+    "start_timestamp",
+    "end_timestamp",
+    "num_timestamps",
+    "focal_track_id",
+    "city",
+    "map_id",
+    "slice_id",
 )
 #: Optional columns this project adds (AV2 readers ignore them): agent box size when known.
 SIZE_COLUMNS = ("length_m", "width_m")
@@ -138,8 +153,7 @@ def read_map(path: Path | str) -> MapData:
             return None
         return int(x)
 
-    cols: dict[str, list] = {k: [] for k in (
-        "inter", "type", "succ", "pred", "ln", "rn", "lm", "rm")}
+    cols: dict[str, list] = {k: [] for k in ("inter", "type", "succ", "pred", "ln", "rn", "lm", "rm")}
     # Every boundary point of the map in one array (one numpy call, not one per boundary).
     flat: list[tuple] = []
     counts: list[int] = []
@@ -172,11 +186,13 @@ def read_map(path: Path | str) -> MapData:
     n_pts = np.asarray(counts)
     start = np.concatenate([[0], np.cumsum(n_pts)])
     finite = np.isfinite(pts).all(1)
-    for k in np.flatnonzero((n_pts < 2) | ~np.logical_and.reduceat(np.append(finite, True), start[:-1])
-                            if len(pts) else n_pts < 2):
+    for k in np.flatnonzero(
+        (n_pts < 2) | ~np.logical_and.reduceat(np.append(finite, True), start[:-1]) if len(pts) else n_pts < 2
+    ):
         what = f"lane {ids[k // 2]} {('left', 'right')[k % 2]}_lane_boundary"
-        raise DataFormatError(path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else
-                              f"{what} has non-finite coordinates")
+        raise DataFormatError(
+            path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else f"{what} has non-finite coordinates"
+        )
     # Scatter into padded [N, P, 3] boundaries: boundary b of lane b // 2, left when b is even.
     owner = np.repeat(np.arange(len(counts)), n_pts)  # [sum P] boundary of each point
     slot = np.arange(len(pts)) - start[owner]  # [sum P] index within its boundary
@@ -190,22 +206,39 @@ def read_map(path: Path | str) -> MapData:
         v[owner[mine] // 2, slot[mine]] = True
         padded[side] = (b, v)
     if dangling:
-        warnings.warn(f"{path}: dropped {dangling} lane references to lanes absent from the map",
-                      DataRepairWarning, stacklevel=2)
+        warnings.warn(
+            f"{path}: dropped {dangling} lane references to lanes absent from the map", DataRepairWarning, stacklevel=2
+        )
     try:
-        lanes = LaneGraph.from_padded(ids, *padded["left"], *padded["right"], cols["inter"], cols["type"],
-                                      cols["succ"], cols["pred"], cols["ln"], cols["rn"], cols["lm"], cols["rm"])
+        lanes = LaneGraph.from_padded(
+            ids,
+            *padded["left"],
+            *padded["right"],
+            cols["inter"],
+            cols["type"],
+            cols["succ"],
+            cols["pred"],
+            cols["ln"],
+            cols["rn"],
+            cols["lm"],
+            cols["rm"],
+        )
     except SceneError as e:
         raise DataFormatError(path, str(e)) from None
 
     areas_raw = data.get("drivable_areas") or {}
     cross_raw = data.get("pedestrian_crossings") or {}
     try:
-        drivable = {int(v.get("id", k)): _points(v["area_boundary"], path, f"drivable area {k}")
-                    for k, v in areas_raw.items()}
-        cross = {int(v.get("id", k)): (_points(v["edge1"], path, f"crossing {k}"),
-                                       _points(v["edge2"], path, f"crossing {k}"))
-                 for k, v in cross_raw.items()}
+        drivable = {
+            int(v.get("id", k)): _points(v["area_boundary"], path, f"drivable area {k}") for k, v in areas_raw.items()
+        }
+        cross = {
+            int(v.get("id", k)): (
+                _points(v["edge1"], path, f"crossing {k}"),
+                _points(v["edge2"], path, f"crossing {k}"),
+            )
+            for k, v in cross_raw.items()
+        }
     except (KeyError, TypeError, ValueError) as e:
         raise DataFormatError(path, f"malformed drivable area or crossing ({e})") from None
     return MapData(lanes=lanes, areas=MapAreas.build(drivable, cross))
@@ -243,9 +276,11 @@ def map_to_json(lanes: LaneGraph, areas: MapAreas) -> dict:
     }
     cross = {
         str(int(i)): {"id": int(i), "edge1": pts(e1), "edge2": pts(e2)}
-        for i, e1, e2 in zip(areas.crosswalk_id,
-                             unpad(areas.crosswalk_edge1_m, areas.crosswalk_edge1_valid),
-                             unpad(areas.crosswalk_edge2_m, areas.crosswalk_edge2_valid))
+        for i, e1, e2 in zip(
+            areas.crosswalk_id,
+            unpad(areas.crosswalk_edge1_m, areas.crosswalk_edge1_valid),
+            unpad(areas.crosswalk_edge2_m, areas.crosswalk_edge2_valid),
+        )
     }
     return {"drivable_areas": drivable, "lane_segments": lane_segments, "pedestrian_crossings": cross}
 
@@ -351,18 +386,32 @@ def read_scenario(folder: Path | str) -> Scene:
         raise DataFormatError(parquet, f"focal track {focal} has no rows")
     start_ns = float(df["start_timestamp"][0])
     end_ns = float(df["end_timestamp"][0])
-    timestamps = np.round(np.linspace(start_ns, end_ns, num_t)).astype(np.int64) if num_t > 1 else np.array([int(start_ns)])
+    timestamps = (
+        np.round(np.linspace(start_ns, end_ns, num_t)).astype(np.int64) if num_t > 1 else np.array([int(start_ns)])
+    )
 
     map_data = read_map(map_path)
     try:
         agents = AgentTracks(
-            track_id=uniq.astype(str), object_type=obj_type.astype(str), object_category=category,
-            position_m=pos, heading_rad=head, velocity_mps=vel, valid=valid, size_m=size,
+            track_id=uniq.astype(str),
+            object_type=obj_type.astype(str),
+            object_category=category,
+            position_m=pos,
+            heading_rad=head,
+            velocity_mps=vel,
+            valid=valid,
+            size_m=size,
         )
         return Scene(
-            scenario_id=str(df["scenario_id"][0]), city=str(df["city"][0]), timestamps_ns=timestamps,
-            num_observed=num_observed, focal_index=int(hits[0]), agents=agents, lanes=map_data.lanes,
-            areas=map_data.areas, description=description,
+            scenario_id=str(df["scenario_id"][0]),
+            city=str(df["city"][0]),
+            timestamps_ns=timestamps,
+            num_observed=num_observed,
+            focal_index=int(hits[0]),
+            agents=agents,
+            lanes=map_data.lanes,
+            areas=map_data.areas,
+            description=description,
             extras={**extras, "map_id": int(df["map_id"][0]), "slice_id": str(df["slice_id"][0])},
         )
     except SceneError as e:
@@ -377,8 +426,11 @@ def write_scenario(scene: Scene, out_root: Path | str) -> Path:
     from pih.paths import is_safe_name
 
     if not is_safe_name(scene.scenario_id):  # the id names the folder and files: it must not move them
-        raise DataFormatError(out_root, f"scenario id {scene.scenario_id!r} is not a safe file name "
-                              "(only A-Z a-z 0-9 _ . - allowed; pih.paths.safe_name makes one)")
+        raise DataFormatError(
+            out_root,
+            f"scenario id {scene.scenario_id!r} is not a safe file name "
+            "(only A-Z a-z 0-9 _ . - allowed; pih.paths.safe_name makes one)",
+        )
     folder = Path(out_root) / scene.scenario_id
     folder.mkdir(parents=True, exist_ok=True)
     ag = scene.agents
@@ -423,17 +475,36 @@ def write_scenario(scene: Scene, out_root: Path | str) -> Path:
 
 #: Sensor-log cuboid categories and the forecasting object type they become.
 SENSOR_CATEGORY_TYPES: dict[str, str] = {
-    "REGULAR_VEHICLE": "vehicle", "LARGE_VEHICLE": "vehicle", "BOX_TRUCK": "vehicle",
-    "TRUCK": "vehicle", "TRUCK_CAB": "vehicle", "VEHICULAR_TRAILER": "vehicle",
-    "ARTICULATED_BUS": "bus", "BUS": "bus", "SCHOOL_BUS": "bus",
-    "PEDESTRIAN": "pedestrian", "STROLLER": "pedestrian", "WHEELCHAIR": "pedestrian",
+    "REGULAR_VEHICLE": "vehicle",
+    "LARGE_VEHICLE": "vehicle",
+    "BOX_TRUCK": "vehicle",
+    "TRUCK": "vehicle",
+    "TRUCK_CAB": "vehicle",
+    "VEHICULAR_TRAILER": "vehicle",
+    "ARTICULATED_BUS": "bus",
+    "BUS": "bus",
+    "SCHOOL_BUS": "bus",
+    "PEDESTRIAN": "pedestrian",
+    "STROLLER": "pedestrian",
+    "WHEELCHAIR": "pedestrian",
     "OFFICIAL_SIGNALER": "pedestrian",
-    "BICYCLIST": "cyclist", "BICYCLE": "riderless_bicycle", "MOTORCYCLIST": "motorcyclist",
-    "MOTORCYCLE": "motorcyclist", "WHEELED_RIDER": "cyclist", "WHEELED_DEVICE": "cyclist",
-    "BOLLARD": "static", "CONSTRUCTION_CONE": "construction", "CONSTRUCTION_BARREL": "construction",
-    "SIGN": "static", "STOP_SIGN": "static", "MESSAGE_BOARD_TRAILER": "static",
-    "MOBILE_PEDESTRIAN_CROSSING_SIGN": "static", "TRAFFIC_LIGHT_TRAILER": "static",
-    "DOG": "unknown", "ANIMAL": "unknown", "RAILED_VEHICLE": "vehicle",
+    "BICYCLIST": "cyclist",
+    "BICYCLE": "riderless_bicycle",
+    "MOTORCYCLIST": "motorcyclist",
+    "MOTORCYCLE": "motorcyclist",
+    "WHEELED_RIDER": "cyclist",
+    "WHEELED_DEVICE": "cyclist",
+    "BOLLARD": "static",
+    "CONSTRUCTION_CONE": "construction",
+    "CONSTRUCTION_BARREL": "construction",
+    "SIGN": "static",
+    "STOP_SIGN": "static",
+    "MESSAGE_BOARD_TRAILER": "static",
+    "MOBILE_PEDESTRIAN_CROSSING_SIGN": "static",
+    "TRAFFIC_LIGHT_TRAILER": "static",
+    "DOG": "unknown",
+    "ANIMAL": "unknown",
+    "RAILED_VEHICLE": "vehicle",
 }
 EGO_TRACK_ID = "ego"
 
@@ -442,11 +513,14 @@ def _rotmat_from_quat(qw, qx, qy, qz) -> np.ndarray:
     """[..., 3, 3] rotation matrices of unit quaternions."""
     n = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
-    return np.stack([
-        np.stack([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)], -1),
-        np.stack([2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)], -1),
-        np.stack([2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)], -1),
+            np.stack([2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)], -1),
+            np.stack([2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)], -1),
+        ],
+        -2,
+    )
 
 
 @dataclass(frozen=True)
@@ -473,8 +547,24 @@ def read_sensor_log(log_dir: Path | str) -> SensorLog:
     pose_path = log_dir / "city_SE3_egovehicle.feather"
     ann = _read_table(ann_path, "feather")
     poses = _read_table(pose_path, "feather")
-    _require_columns(ann, ann_path, ("timestamp_ns", "track_uuid", "category", "length_m", "width_m",
-                                     "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"))
+    _require_columns(
+        ann,
+        ann_path,
+        (
+            "timestamp_ns",
+            "track_uuid",
+            "category",
+            "length_m",
+            "width_m",
+            "qw",
+            "qx",
+            "qy",
+            "qz",
+            "tx_m",
+            "ty_m",
+            "tz_m",
+        ),
+    )
     _require_columns(poses, pose_path, ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"))
     maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
     if not maps:
@@ -529,12 +619,16 @@ def read_sensor_log(log_dir: Path | str) -> SensorLog:
     types = np.array([SENSOR_CATEGORY_TYPES.get(c, "unknown") for c in cat] + ["vehicle"], dtype=str)
     vel = backward_velocity(pos, valid, timestamps)
     agents = AgentTracks(
-        track_id=np.array(list(uuids) + [EGO_TRACK_ID], dtype=str), object_type=types,
-        object_category=np.ones(n_a + 1, dtype=np.int64), position_m=pos, heading_rad=head,
-        velocity_mps=vel, valid=valid, size_m=size,
+        track_id=np.array(list(uuids) + [EGO_TRACK_ID], dtype=str),
+        object_type=types,
+        object_category=np.ones(n_a + 1, dtype=np.int64),
+        position_m=pos,
+        heading_rad=head,
+        velocity_mps=vel,
+        valid=valid,
+        size_m=size,
     )
-    return SensorLog(log_id=log_dir.name, city=city, timestamps_ns=timestamps, agents=agents,
-                     map=read_map(maps[0]))
+    return SensorLog(log_id=log_dir.name, city=city, timestamps_ns=timestamps, agents=agents, map=read_map(maps[0]))
 
 
 @dataclass(frozen=True)
@@ -555,8 +649,15 @@ def cut_windows(log: SensorLog, cfg: WindowConfig = WindowConfig()) -> list[Scen
     from pih.data.windows import cut_track_windows
 
     return cut_track_windows(
-        log.log_id[:8], log.city, log.timestamps_ns, log.agents, log.map.lanes, log.map.areas, cfg,
-        description=f"AV2 sensor log {log.log_id}", extras={"map_id": 0, "slice_id": log.log_id},
+        log.log_id[:8],
+        log.city,
+        log.timestamps_ns,
+        log.agents,
+        log.map.lanes,
+        log.map.areas,
+        cfg,
+        description=f"AV2 sensor log {log.log_id}",
+        extras={"map_id": 0, "slice_id": log.log_id},
         step_word="sweeps",
     )
 

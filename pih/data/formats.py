@@ -56,8 +56,9 @@ def _av2_find(root: Path) -> list[Path]:
 
 
 def _av2_select(files: list[str]) -> list[str]:
-    return list({os.path.dirname(p) for p in files
-                 if os.path.basename(p).startswith("scenario_") and p.endswith(".parquet")})
+    return list(
+        {os.path.dirname(p) for p in files if os.path.basename(p).startswith("scenario_") and p.endswith(".parquet")}
+    )
 
 
 #: Every format PiH reads, tried in this order by :func:`detect_format`.

@@ -59,10 +59,20 @@ name = "scenarionet"
 
 #: ScenarioNet track types -> pih.scene.AGENT_TYPES (anything else: unknown).
 TRACK_TYPES: dict[str, str] = {
-    "VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "cyclist", "BICYCLE": "cyclist",
-    "MOTORCYCLIST": "motorcyclist", "MOTORCYCLE": "motorcyclist", "BUS": "bus",
-    "TRAFFIC_CONE": "construction", "TRAFFIC_BARRIER": "construction", "CONSTRUCTION": "construction",
-    "TRAFFIC_LIGHT": "static", "TRAFFIC_SIGN": "static", "STATIC": "static", "OTHER": "unknown",
+    "VEHICLE": "vehicle",
+    "PEDESTRIAN": "pedestrian",
+    "CYCLIST": "cyclist",
+    "BICYCLE": "cyclist",
+    "MOTORCYCLIST": "motorcyclist",
+    "MOTORCYCLE": "motorcyclist",
+    "BUS": "bus",
+    "TRAFFIC_CONE": "construction",
+    "TRAFFIC_BARRIER": "construction",
+    "CONSTRUCTION": "construction",
+    "TRAFFIC_LIGHT": "static",
+    "TRAFFIC_SIGN": "static",
+    "STATIC": "static",
+    "OTHER": "unknown",
     "UNSET": "unknown",
 }
 #: Files that sit beside scenario files in a ScenarioNet dataset and are not scenarios.
@@ -110,8 +120,22 @@ def _safe_globals() -> dict[tuple[str, str], object]:
         obj = getattr(npd, attr)
         if isinstance(obj, type) and issubclass(obj, np.dtype):
             allowed[("numpy.dtypes", attr)] = obj
-    for attr in ("dict", "list", "tuple", "set", "frozenset", "slice", "complex", "int", "float", "bool",
-                 "str", "bytes", "bytearray", "range"):
+    for attr in (
+        "dict",
+        "list",
+        "tuple",
+        "set",
+        "frozenset",
+        "slice",
+        "complex",
+        "int",
+        "float",
+        "bool",
+        "str",
+        "bytes",
+        "bytearray",
+        "range",
+    ):
         allowed[("builtins", attr)] = getattr(builtins, attr)
         allowed[("__builtin__", attr)] = getattr(builtins, attr)  # protocol-2 pickles of Python 2
     import _codecs
@@ -167,10 +191,22 @@ def safe_load(path: Path | str) -> object:
         raise
     except EOFError:
         raise DataFormatError(path, "not a complete pickle (file truncated?)") from None
-    except (pickle.UnpicklingError, ValueError, TypeError, KeyError, IndexError, AttributeError,
-            OverflowError, MemoryError, UnicodeDecodeError, RecursionError) as e:
+    except (
+        pickle.UnpicklingError,
+        ValueError,
+        TypeError,
+        KeyError,
+        IndexError,
+        AttributeError,
+        OverflowError,
+        MemoryError,
+        UnicodeDecodeError,
+        RecursionError,
+    ) as e:
         msg = str(e).splitlines()[0] if str(e) else ""
-        raise DataFormatError(path, f"not a readable pickle ({e.__class__.__name__}{': ' + msg if msg else ''})") from None
+        raise DataFormatError(
+            path, f"not a readable pickle ({e.__class__.__name__}{': ' + msg if msg else ''})"
+        ) from None
 
 
 # ------------------------------------------------------------------------------ small helpers
@@ -263,8 +299,12 @@ def _end_directions(centerlines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d0, d1
 
 
-def rebuild_successors(centerlines: np.ndarray, max_distance_m: float = LINK_DISTANCE_M,
-                       max_angle_deg: float = LINK_ANGLE_DEG, chunk: int = 1024) -> list[list[int]]:
+def rebuild_successors(
+    centerlines: np.ndarray,
+    max_distance_m: float = LINK_DISTANCE_M,
+    max_angle_deg: float = LINK_ANGLE_DEG,
+    chunk: int = 1024,
+) -> list[list[int]]:
     """Successor rows rebuilt from geometry, for maps that carry no topology.
 
     ``centerlines`` [N, C, 2] in driving direction. Lane b follows lane a when b's start lies
@@ -350,8 +390,9 @@ def _read_map(features: object, path: Path, dataset: str) -> _MapParts:
     str_ids = [r[0] for r in raw]
     int_ids = _lane_int_ids(str_ids)
     by_str = dict(zip(str_ids, int_ids))
-    has_topology = any(k in feat for _, feat, _ in raw
-                       for k in ("entry_lanes", "exit_lanes", "left_neighbor", "right_neighbor"))
+    has_topology = any(
+        k in feat for _, feat, _ in raw for k in ("entry_lanes", "exit_lanes", "left_neighbor", "right_neighbor")
+    )
     dangling = 0
 
     def refs(value: object) -> list[int]:
@@ -377,7 +418,8 @@ def _read_map(features: object, path: Path, dataset: str) -> _MapParts:
         rights.append(right)
         ftype = str(feat.get("type"))
         connector = ftype == "LANE_SURFACE_UNSTRUCTURE" or (
-            dataset == "nuscenes" and "speed_limit_kmh" in feat and "polygon" not in feat)
+            dataset == "nuscenes" and "speed_limit_kmh" in feat and "polygon" not in feat
+        )
         inter.append(bool(connector))
         ltype.append("BIKE" if "BIKE" in ftype else "BUS" if "BUS" in ftype else "VEHICLE")
         s = [x for x in refs(feat.get("exit_lanes")) if x != lid]
@@ -436,8 +478,11 @@ def _crop(parts: _MapParts, points: np.ndarray, radius_m: float) -> _MapParts:
     r = radius_m + 7.5
     lanes = parts.lanes
     if lanes.num_lanes:
-        keep = lanes_near_points(lanes, cells, r) if len(cells) * lanes.num_lanes < 4_000_000 else \
-            _near_vertices(lanes.centerline_m, cells, r)
+        keep = (
+            lanes_near_points(lanes, cells, r)
+            if len(cells) * lanes.num_lanes < 4_000_000
+            else _near_vertices(lanes.centerline_m, cells, r)
+        )
         if not keep.all():
             lanes = lanes.select(keep)
     ar = parts.areas
@@ -450,10 +495,14 @@ def _crop(parts: _MapParts, points: np.ndarray, radius_m: float) -> _MapParts:
     keep_da = near(ar.drivable_area_m, ar.drivable_area_valid)
     keep_cw = near(ar.crosswalk_edge1_m, ar.crosswalk_edge1_valid)
     areas = MapAreas(
-        drivable_area_id=ar.drivable_area_id[keep_da], drivable_area_m=ar.drivable_area_m[keep_da],
-        drivable_area_valid=ar.drivable_area_valid[keep_da], crosswalk_id=ar.crosswalk_id[keep_cw],
-        crosswalk_edge1_m=ar.crosswalk_edge1_m[keep_cw], crosswalk_edge1_valid=ar.crosswalk_edge1_valid[keep_cw],
-        crosswalk_edge2_m=ar.crosswalk_edge2_m[keep_cw], crosswalk_edge2_valid=ar.crosswalk_edge2_valid[keep_cw],
+        drivable_area_id=ar.drivable_area_id[keep_da],
+        drivable_area_m=ar.drivable_area_m[keep_da],
+        drivable_area_valid=ar.drivable_area_valid[keep_da],
+        crosswalk_id=ar.crosswalk_id[keep_cw],
+        crosswalk_edge1_m=ar.crosswalk_edge1_m[keep_cw],
+        crosswalk_edge1_valid=ar.crosswalk_edge1_valid[keep_cw],
+        crosswalk_edge2_m=ar.crosswalk_edge2_m[keep_cw],
+        crosswalk_edge2_valid=ar.crosswalk_edge2_valid[keep_cw],
     )
     kept = set(lanes.lane_id.tolist())
     return _MapParts(lanes, areas, {k: v for k, v in parts.lane_ids.items() if k in kept}, parts.rebuilt)
@@ -463,9 +512,9 @@ def _near_vertices(lines: np.ndarray, cells: np.ndarray, r: float) -> np.ndarray
     """[N] any vertex of [N, P, 2] within ``r`` of any of ``cells`` [Q, 2] (row-chunked)."""
     out = np.zeros(len(lines), dtype=bool)
     for lo in range(0, len(lines), 256):
-        chunk = lines[lo:lo + 256]
+        chunk = lines[lo : lo + 256]
         d = np.linalg.norm(chunk[:, :, None, :] - cells[None, None], axis=-1)  # [n, P, Q]
-        out[lo:lo + 256] = (d <= r).any(axis=(1, 2))
+        out[lo : lo + 256] = (d <= r).any(axis=(1, 2))
     return out
 
 
@@ -569,9 +618,14 @@ def _read_tracks(tracks: object, length: int | None, path: Path) -> tuple[AgentT
     head = np.stack(head_l)
     head = np.arctan2(np.sin(head), np.cos(head))
     agents = AgentTracks(
-        track_id=np.array(ids, dtype=str), object_type=np.array(types, dtype=str),
-        object_category=np.ones(len(ids), dtype=np.int64), position_m=pos, heading_rad=head,
-        velocity_mps=np.zeros_like(pos), valid=valid, size_m=np.array(size_l, dtype=np.float64),
+        track_id=np.array(ids, dtype=str),
+        object_type=np.array(types, dtype=str),
+        object_category=np.ones(len(ids), dtype=np.int64),
+        position_m=pos,
+        heading_rad=head,
+        velocity_mps=np.zeros_like(pos),
+        valid=valid,
+        size_m=np.array(size_l, dtype=np.float64),
     )
     return agents, repaired
 
@@ -607,10 +661,17 @@ class ScenarioNetLog:
 
     def extras(self) -> dict:
         return {
-            "format": name, "dataset": self.dataset, "map": self.city, "source_id": self.source_id,
-            "tracks_to_predict": list(self.tracks_to_predict), "sdc_id": self.sdc_id,
-            "lane_ids": {int(k): v for k, v in self.lane_ids.items()}, "drives_on_left": self.drives_on_left,
-            "lanes_rebuilt": self.lanes_rebuilt, "map_id": 0, "slice_id": self.source_id,
+            "format": name,
+            "dataset": self.dataset,
+            "map": self.city,
+            "source_id": self.source_id,
+            "tracks_to_predict": list(self.tracks_to_predict),
+            "sdc_id": self.sdc_id,
+            "lane_ids": {int(k): v for k, v in self.lane_ids.items()},
+            "drives_on_left": self.drives_on_left,
+            "lanes_rebuilt": self.lanes_rebuilt,
+            "map_id": 0,
+            "slice_id": self.source_id,
         }
 
 
@@ -655,9 +716,19 @@ def read_log(path: Path | str) -> ScenarioNetLog:
     except (TypeError, ValueError):
         cti = None
     return ScenarioNetLog(
-        path=path, scenario_id=safe_id(source_id), source_id=source_id, dataset=dataset, city=city,
-        timestamps_ns=timestamps, agents=agents, lanes=parts.lanes, areas=parts.areas, tracks_to_predict=ttp,
-        sdc_id=None if sdc is None else str(sdc), current_time_index=cti, lane_ids=parts.lane_ids,
+        path=path,
+        scenario_id=safe_id(source_id),
+        source_id=source_id,
+        dataset=dataset,
+        city=city,
+        timestamps_ns=timestamps,
+        agents=agents,
+        lanes=parts.lanes,
+        areas=parts.areas,
+        tracks_to_predict=ttp,
+        sdc_id=None if sdc is None else str(sdc),
+        current_time_index=cti,
+        lane_ids=parts.lane_ids,
         drives_on_left=dataset == "nuscenes" and city.lower().startswith("singapore"),
         lanes_rebuilt=parts.rebuilt,
     )
@@ -722,14 +793,30 @@ def read_scenarionet(path: Path | str) -> Scene:
     category = np.where(np.isin(ag.track_id, list(ttp)), CATEGORY_SCORED, 1)
     category[focal] = CATEGORY_FOCAL
     agents = zero_velocity_at_run_starts(
-        AgentTracks(track_id=ag.track_id, object_type=ag.object_type, object_category=category,
-                    position_m=ag.position_m, heading_rad=ag.heading_rad, velocity_mps=ag.velocity_mps.copy(),
-                    valid=ag.valid, size_m=ag.size_m), cur)
+        AgentTracks(
+            track_id=ag.track_id,
+            object_type=ag.object_type,
+            object_category=category,
+            position_m=ag.position_m,
+            heading_rad=ag.heading_rad,
+            velocity_mps=ag.velocity_mps.copy(),
+            valid=ag.valid,
+            size_m=ag.size_m,
+        ),
+        cur,
+    )
     try:
         return Scene(
-            scenario_id=log.scenario_id, city=log.city, timestamps_ns=log.timestamps_ns, num_observed=cur + 1,
-            focal_index=focal, agents=agents, lanes=log.lanes, areas=log.areas,
-            description=f"ScenarioNet {log.dataset} {log.source_id}", extras=log.extras(),
+            scenario_id=log.scenario_id,
+            city=log.city,
+            timestamps_ns=log.timestamps_ns,
+            num_observed=cur + 1,
+            focal_index=focal,
+            agents=agents,
+            lanes=log.lanes,
+            areas=log.areas,
+            description=f"ScenarioNet {log.dataset} {log.source_id}",
+            extras=log.extras(),
         )
     except SceneError as e:
         raise DataFormatError(path, str(e)) from None
@@ -746,9 +833,17 @@ def scenarionet_windows(path: Path | str, cfg=None) -> list[Scene]:
     cfg = cfg or WindowConfig()
     log = read_log(path)
     return cut_track_windows(
-        log.scenario_id, log.city, log.timestamps_ns, log.agents, log.lanes, log.areas, cfg,
-        description=f"ScenarioNet {log.dataset} {log.source_id}", extras=log.extras(),
-        keyframe_period=log.keyframe_period, map_radius_m=WINDOW_MAP_RADIUS_M,
+        log.scenario_id,
+        log.city,
+        log.timestamps_ns,
+        log.agents,
+        log.lanes,
+        log.areas,
+        cfg,
+        description=f"ScenarioNet {log.dataset} {log.source_id}",
+        extras=log.extras(),
+        keyframe_period=log.keyframe_period,
+        map_radius_m=WINDOW_MAP_RADIUS_M,
     )
 
 
@@ -853,9 +948,18 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
             continue
         try:
             scenes = cut_track_windows(
-                log.scenario_id, log.city, log.timestamps_ns, log.agents, log.lanes, log.areas, cfg,
-                description=f"ScenarioNet {log.dataset} {log.source_id}", extras=log.extras(),
-                keyframe_period=log.keyframe_period, map_radius_m=WINDOW_MAP_RADIUS_M)
+                log.scenario_id,
+                log.city,
+                log.timestamps_ns,
+                log.agents,
+                log.lanes,
+                log.areas,
+                cfg,
+                description=f"ScenarioNet {log.dataset} {log.source_id}",
+                extras=log.extras(),
+                keyframe_period=log.keyframe_period,
+                map_radius_m=WINDOW_MAP_RADIUS_M,
+            )
         except SceneError as e:
             res.failed.append(f"{f}: {e}")
             continue

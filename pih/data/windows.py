@@ -25,8 +25,9 @@ def safe_id(text: object, max_len: int = 120) -> str:
     return safe_name(str(text)[:max_len], max_len=max(max_len, MAX_NAME), empty="scenario")
 
 
-def window_starts(num_timesteps: int, length: int, stride: int, num_observed: int,
-                  keyframe_period: int | None = None) -> list[int]:
+def window_starts(
+    num_timesteps: int, length: int, stride: int, num_observed: int, keyframe_period: int | None = None
+) -> list[int]:
     """Start steps of the windows of ``length`` steps in a log of ``num_timesteps``.
 
     Without ``keyframe_period``: 0, stride, 2 * stride, ... With it (nuScenes: 5, annotations
@@ -58,11 +59,22 @@ def zero_velocity_at_run_starts(agents: AgentTracks, step: int) -> AgentTracks:
     return dataclasses.replace(agents, velocity_mps=vel)
 
 
-def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents: AgentTracks, lanes: LaneGraph,
-                      areas: MapAreas, cfg, description: str = "", *, extras: dict | None = None,
-                      keyframe_period: int | None = None, map_radius_m: float | None = None,
-                      step_word: str = "steps",
-                      vehicle_types: tuple[str, ...] = ("vehicle", "bus")) -> list[Scene]:
+def cut_track_windows(
+    log_id: str,
+    city: str,
+    timestamps_ns: np.ndarray,
+    agents: AgentTracks,
+    lanes: LaneGraph,
+    areas: MapAreas,
+    cfg,
+    description: str = "",
+    *,
+    extras: dict | None = None,
+    keyframe_period: int | None = None,
+    map_radius_m: float | None = None,
+    step_word: str = "steps",
+    vehicle_types: tuple[str, ...] = ("vehicle", "bus"),
+) -> list[Scene]:
     """Forecasting windows of a log: every vehicle fully tracked over a window that travels at
     least ``cfg.min_travel_m`` becomes the focal agent of one Scene.
 
@@ -91,16 +103,21 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
         present = win_valid[:, cur_off]
         for f in focal_candidates:
             here = ag.position_m[f, start + cur_off]
-            near = present & (np.linalg.norm(ag.position_m[:, start + cur_off] - here, axis=-1)
-                              <= cfg.max_agents_radius_m)
+            near = present & (
+                np.linalg.norm(ag.position_m[:, start + cur_off] - here, axis=-1) <= cfg.max_agents_radius_m
+            )
             near |= np.arange(ag.num_agents) == f
             keep = np.flatnonzero(near & win_valid.any(-1))
             category = np.where(keep == f, CATEGORY_FOCAL, 1)
             category = np.where((keep != f) & full[keep], CATEGORY_SCORED, category)
             win = AgentTracks(
-                track_id=ag.track_id[keep], object_type=ag.object_type[keep], object_category=category,
-                position_m=ag.position_m[keep, sl].copy(), heading_rad=ag.heading_rad[keep, sl].copy(),
-                velocity_mps=ag.velocity_mps[keep, sl].copy(), valid=ag.valid[keep, sl].copy(),
+                track_id=ag.track_id[keep],
+                object_type=ag.object_type[keep],
+                object_category=category,
+                position_m=ag.position_m[keep, sl].copy(),
+                heading_rad=ag.heading_rad[keep, sl].copy(),
+                velocity_mps=ag.velocity_mps[keep, sl].copy(),
+                valid=ag.valid[keep, sl].copy(),
                 size_m=ag.size_m[keep].copy(),
             )
             win = zero_velocity_at_run_starts(win, cur_off)
@@ -115,11 +132,18 @@ def cut_track_windows(log_id: str, city: str, timestamps_ns: np.ndarray, agents:
                         win_extras["lane_ids"] = {k: v for k, v in win_extras["lane_ids"].items() if int(k) in kept}
             tid = str(ag.track_id[f])
             text = f"{description}, " if description else ""
-            scenes.append(Scene(
-                scenario_id=f"{safe_id(log_id, 80)}_{start:03d}_{safe_id(tid, 8)}", city=city,
-                timestamps_ns=np.asarray(timestamps_ns[sl]), num_observed=cfg.num_observed,
-                focal_index=int(np.flatnonzero(keep == f)[0]), agents=win, lanes=win_lanes, areas=areas,
-                description=f"{text}{step_word} {start}..{start + length - 1}, focal {tid}",
-                extras=win_extras,
-            ))
+            scenes.append(
+                Scene(
+                    scenario_id=f"{safe_id(log_id, 80)}_{start:03d}_{safe_id(tid, 8)}",
+                    city=city,
+                    timestamps_ns=np.asarray(timestamps_ns[sl]),
+                    num_observed=cfg.num_observed,
+                    focal_index=int(np.flatnonzero(keep == f)[0]),
+                    agents=win,
+                    lanes=win_lanes,
+                    areas=areas,
+                    description=f"{text}{step_word} {start}..{start + length - 1}, focal {tid}",
+                    extras=win_extras,
+                )
+            )
     return scenes

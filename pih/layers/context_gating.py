@@ -36,8 +36,9 @@ class ContextGating(nn.Module):
         self.state_mlp = MLP(hidden, hidden, hidden)
         self.context_mlp = MLP(hidden, hidden, hidden)
 
-    def forward(self, state: torch.Tensor, context: torch.Tensor, mask_bias: torch.Tensor,
-                any_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, state: torch.Tensor, context: torch.Tensor, mask_bias: torch.Tensor, any_valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         gated = self.state_mlp(state) * self.context_mlp(context).unsqueeze(-2)  # [..., S, H]
         return gated, (gated + mask_bias).amax(dim=-2) * any_valid
 
@@ -49,11 +50,14 @@ class MCG(nn.Module):
         super().__init__()
         self.blocks = nn.ModuleList(ContextGating(hidden) for _ in range(num_blocks))
 
-    def forward(self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         s_sum, c_sum = state, context
         s_in, c_in = state, context
         mask_bias = torch.zeros(valid.shape + (1,), dtype=state.dtype, device=state.device).masked_fill(
-            ~valid.unsqueeze(-1), -1e9)  # [..., S, 1]; finite so that 0 * max stays 0
+            ~valid.unsqueeze(-1), -1e9
+        )  # [..., S, 1]; finite so that 0 * max stays 0
         any_valid = valid.any(-1, keepdim=True).to(state.dtype)  # [..., 1]
         for k, block in enumerate(self.blocks):
             s_out, c_out = block(s_in, c_in, mask_bias, any_valid)

@@ -33,8 +33,9 @@ class LateralPredictor(nn.Module):
     def __init__(self, hidden: int, mcg_blocks: int, num_waypoints: int) -> None:
         super().__init__()
         self.m = num_waypoints
-        self.register_buffer("arc_frac", (torch.arange(num_waypoints, dtype=torch.float32) + 1) / num_waypoints,
-                             persistent=False)
+        self.register_buffer(
+            "arc_frac", (torch.arange(num_waypoints, dtype=torch.float32) + 1) / num_waypoints, persistent=False
+        )
         self.anchor_encoder = PointSetEncoder(4, hidden)
         self.fusion = MCG(hidden, mcg_blocks)
         self.head = MLP(hidden, hidden, 1 + num_waypoints * 2)

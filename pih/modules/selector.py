@@ -25,8 +25,9 @@ class Selection:
     assignment: torch.Tensor
 
 
-def select_trajectories(trajs: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor, k: int,
-                        iterations: int = 8) -> Selection:
+def select_trajectories(
+    trajs: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor, k: int, iterations: int = 8
+) -> Selection:
     """K-means of ``trajs`` [B, N, F, 2] with ``weights`` [B, N] and ``valid`` [B, N]."""
     b, n, f, _ = trajs.shape
     x = trajs.reshape(b, n, f * 2)  # [B, N, F*2]

@@ -46,8 +46,14 @@ LANES: dict[int, dict] = {
 }
 
 
-def write_map(folder: Path, lanes: dict[int, dict] = LANES, city: str = "PIT", map_id: int = 10314,
-              root: str = "ArgoverseVectorMap", prefix: str = "") -> Path:
+def write_map(
+    folder: Path,
+    lanes: dict[int, dict] = LANES,
+    city: str = "PIT",
+    map_id: int = 10314,
+    root: str = "ArgoverseVectorMap",
+    prefix: str = "",
+) -> Path:
     """A vector map in the layout of argoverse-api's vector_map_loader.py."""
     folder.mkdir(parents=True, exist_ok=True)
     nodes, ways, nid = [], [], 0
@@ -57,11 +63,13 @@ def write_map(folder: Path, lanes: dict[int, dict] = LANES, city: str = "PIT", m
             nodes.append(f'  <node id="{nid}" x="{x!r}" y="{y!r}" />')
             refs.append(nid)
             nid += 1
-        body = [f'    <tag k="has_traffic_control" v="{lane.get("control", False)}" />',
-                f'    <tag k="turn_direction" v="{lane.get("turn", "NONE")}" />',
-                f'    <tag k="is_intersection" v="{lane.get("inter", False)}" />',
-                f'    <tag k="l_neighbor_id" v="{lane.get("l")}" />',
-                f'    <tag k="r_neighbor_id" v="{lane.get("r")}" />']
+        body = [
+            f'    <tag k="has_traffic_control" v="{lane.get("control", False)}" />',
+            f'    <tag k="turn_direction" v="{lane.get("turn", "NONE")}" />',
+            f'    <tag k="is_intersection" v="{lane.get("inter", False)}" />',
+            f'    <tag k="l_neighbor_id" v="{lane.get("l")}" />',
+            f'    <tag k="r_neighbor_id" v="{lane.get("r")}" />',
+        ]
         body += [f'    <nd ref="{r}" />' for r in refs]
         body += [f'    <tag k="predecessor" v="{p}" />' for p in lane.get("pred", [])]
         body += [f'    <tag k="successor" v="{s}" />' for s in lane.get("succ", [])]
@@ -212,8 +220,18 @@ def _assert_same_inputs(a, b):
     from pih.features import scene_features
 
     fa, fb = scene_features(a), scene_features(b)
-    for k in ("x_tar", "x_tar_valid", "x_obs", "x_obs_valid", "x_road", "x_road_valid", "road_paths",
-              "road_paths_valid", "road_paths_real", "road_lane_id"):
+    for k in (
+        "x_tar",
+        "x_tar_valid",
+        "x_obs",
+        "x_obs_valid",
+        "x_road",
+        "x_road_valid",
+        "road_paths",
+        "road_paths_valid",
+        "road_paths_real",
+        "road_lane_id",
+    ):
         assert np.array_equal(getattr(fa, k), getattr(fb, k)), k
     assert not np.allclose(fa.future_xy, fb.future_xy), "the perturbation did not reach the future"
 
@@ -221,8 +239,10 @@ def _assert_same_inputs(a, b):
 def test_future_perturbation_changes_no_model_input(dataset, tmp_path):
     csv, _ = dataset
     base = read_strict(csv)
-    moved_tracks = {tid: (ot, {t: ((x + 5.0, y) if t >= 20 else (x, y)) for t, (x, y) in st.items()})
-                    for tid, (ot, st) in tracks().items()}
+    moved_tracks = {
+        tid: (ot, {t: ((x + 5.0, y) if t >= 20 else (x, y)) for t, (x, y) in st.items()})
+        for tid, (ot, st) in tracks().items()
+    }
     moved = read_strict(write_csv(tmp_path / "moved" / "2645.csv", moved_tracks))
     assert moved.current_step == base.current_step == 19
     _assert_same_inputs(base, moved)
@@ -297,23 +317,45 @@ def test_duplicate_rows_keep_the_first_with_a_warning(dataset, tmp_path):
 
 
 def _agent_rows(pred) -> list[str]:
-    return [r for r in csv_rows(tracks()) if not (",AGENT," in r and pred(int(round((float(r.split(",")[0]) - T0) * 10))))]
+    return [
+        r for r in csv_rows(tracks()) if not (",AGENT," in r and pred(int(round((float(r.split(",")[0]) - T0) * 10))))
+    ]
 
 
 BAD_CSVS = {
     "empty": ("", "file is empty"),
     "header only": (HEADER + "\n", "no rows after the header"),
-    "truncated": (HEADER + "\n" + "\n".join(csv_rows(tracks())) + "\n315968391.9,abc,AGENT,1.0", r"has 4 fields, the header 6 \(truncated"),
+    "truncated": (
+        HEADER + "\n" + "\n".join(csv_rows(tracks())) + "\n315968391.9,abc,AGENT,1.0",
+        r"has 4 fields, the header 6 \(truncated",
+    ),
     "missing column": ("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,CITY_NAME\n1.0,a,AGENT,1.0,PIT\n", r"missing columns \['Y'\]"),
-    "non-numeric X": (HEADER + "\n" + "\n".join(csv_rows(tracks())).replace("AGENT,0.0,0.0,PIT", "AGENT,abc,0.0,PIT", 1),
-                      "X is not numeric at line"),
-    "NaN Y": (HEADER + "\n" + "\n".join(r.replace(",3.5,PIT", ",nan,PIT") for r in csv_rows(tracks())), "Y is not finite at line"),
-    "inf X": (HEADER + "\n" + "\n".join(r.replace("10.0,-6.0", "inf,-6.0") for r in csv_rows(tracks())), "X is not finite"),
+    "non-numeric X": (
+        HEADER + "\n" + "\n".join(csv_rows(tracks())).replace("AGENT,0.0,0.0,PIT", "AGENT,abc,0.0,PIT", 1),
+        "X is not numeric at line",
+    ),
+    "NaN Y": (
+        HEADER + "\n" + "\n".join(r.replace(",3.5,PIT", ",nan,PIT") for r in csv_rows(tracks())),
+        "Y is not finite at line",
+    ),
+    "inf X": (
+        HEADER + "\n" + "\n".join(r.replace("10.0,-6.0", "inf,-6.0") for r in csv_rows(tracks())),
+        "X is not finite",
+    ),
     "no AGENT": (HEADER + "\n" + "\n".join(r for r in csv_rows(tracks()) if ",AGENT," not in r), "no AGENT row"),
-    "one observed step": (HEADER + "\n" + "\n".join(_agent_rows(lambda t: t < 19)), r"has 1 observed step\(s\), needs at least 2"),
+    "one observed step": (
+        HEADER + "\n" + "\n".join(_agent_rows(lambda t: t < 19)),
+        r"has 1 observed step\(s\), needs at least 2",
+    ),
     "absent at step 19": (HEADER + "\n" + "\n".join(_agent_rows(lambda t: t == 19)), "absent at the current step 19"),
-    "unknown type": (HEADER + "\n" + "\n".join(csv_rows(tracks())).replace(",OTHERS,", ",CAR,", 1), r"unknown OBJECT_TYPE \['CAR'\]"),
-    "two cities": (HEADER + "\n" + "\n".join(csv_rows(tracks())) + "\n" + f"{T0:.6f},x,OTHERS,1.0,1.0,MIA", "CITY_NAME is not constant"),
+    "unknown type": (
+        HEADER + "\n" + "\n".join(csv_rows(tracks())).replace(",OTHERS,", ",CAR,", 1),
+        r"unknown OBJECT_TYPE \['CAR'\]",
+    ),
+    "two cities": (
+        HEADER + "\n" + "\n".join(csv_rows(tracks())) + "\n" + f"{T0:.6f},x,OTHERS,1.0,1.0,MIA",
+        "CITY_NAME is not constant",
+    ),
     "too long": (HEADER + "\n" + "\n".join(csv_rows(tracks(51))), "51 timestamps, more than the 50"),
 }
 
@@ -385,8 +427,13 @@ def test_registry_lists_av1():
 def test_scenes_info_json_shows_av1(dataset):
     csv, maps = dataset
     env = {**os.environ, av1.MAP_DIR_ENV: str(maps)}
-    r = subprocess.run([sys.executable, "-m", "pih.cli", "scenes", "info", "--json", str(csv)],
-                       capture_output=True, text=True, timeout=300, env=env)
+    r = subprocess.run(
+        [sys.executable, "-m", "pih.cli", "scenes", "info", "--json", str(csv)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr
     row = json.loads(r.stdout.strip().splitlines()[0])
     assert row["format"] == "av1" and row["focal_id"] == AGENT_ID and row["num_lanes"] == 4

@@ -111,9 +111,13 @@ def test_sensor_cuboids_are_in_the_city_frame(tmp_path):
     hit = pc.equal(poses.column("timestamp_ns"), pa.scalar(row.timestamp_ns, poses.schema.field("timestamp_ns").type))
     pose = SimpleNamespace(**{k: v[0] for k, v in poses.filter(hit).to_pydict().items()})
     qw, qx, qy, qz = pose.qw, pose.qx, pose.qy, pose.qz
-    rot = np.array([[1 - 2 * (qy**2 + qz**2), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-                    [2 * (qx * qy + qz * qw), 1 - 2 * (qx**2 + qz**2), 2 * (qy * qz - qx * qw)],
-                    [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx**2 + qy**2)]])
+    rot = np.array(
+        [
+            [1 - 2 * (qy**2 + qz**2), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+            [2 * (qx * qy + qz * qw), 1 - 2 * (qx**2 + qz**2), 2 * (qy * qz - qx * qw)],
+            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx**2 + qy**2)],
+        ]
+    )
     expected = rot @ np.array([row.tx_m, row.ty_m, row.tz_m]) + np.array([pose.tx_m, pose.ty_m, pose.tz_m])
     a = sensor.agents.index_of(row.track_uuid)
     t = int(np.searchsorted(sensor.timestamps_ns, row.timestamp_ns))

@@ -66,8 +66,12 @@ def test_read_scene_names_the_format(mixed_tree):
 
 def test_scenes_info_json_reports_the_format(mixed_tree):
     root, av2_dir, pkl = mixed_tree
-    r = subprocess.run([sys.executable, "-m", "pih.cli", "scenes", "info", str(root), "--json"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "pih.cli", "scenes", "info", str(root), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     rows = [json.loads(x) for x in r.stdout.strip().splitlines()]
     assert {(row["path"], row["format"]) for row in rows} == {(str(av2_dir), "av2"), (str(pkl), "scenarionet")}

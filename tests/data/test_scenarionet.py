@@ -35,9 +35,21 @@ MINI = sorted((SN / "nuscenes-mini").glob("*.pkl")) if (SN / "nuscenes-mini").is
 WAYMO = sorted((SN / "waymo").glob("*.pkl")) if (SN / "waymo").is_dir() else []
 WAYMO_OLD = SN / "waymo" / "sd_waymo_training_20s_6f85f27e0243fc10.pkl"
 SINGAPORE = SN / "nuscenes-mini" / "sd_nuscenes_v1.0-mini_scene-0061.pkl"
-real = pytest.mark.skipif(not (BOSTON and MINI and WAYMO), reason="ScenarioNet samples not found at ../shared/data/scenarionet")
-INPUTS = ("x_tar", "x_tar_valid", "x_obs", "x_obs_valid", "obs_agent_index", "x_road", "x_road_valid",
-          "road_paths", "road_paths_valid", "road_fallback")
+real = pytest.mark.skipif(
+    not (BOSTON and MINI and WAYMO), reason="ScenarioNet samples not found at ../shared/data/scenarionet"
+)
+INPUTS = (
+    "x_tar",
+    "x_tar_valid",
+    "x_obs",
+    "x_obs_valid",
+    "obs_agent_index",
+    "x_road",
+    "x_road_valid",
+    "road_paths",
+    "road_paths_valid",
+    "road_fallback",
+)
 PIH = [sys.executable, "-m", "pih.cli"]
 
 
@@ -60,23 +72,53 @@ def synthetic(steps: int = 60, n_cars: int = 3, dataset: str = "waymo") -> dict:
         pos[:, 1] = 0.0
         tracks[str(10 + i)] = {
             "type": "VEHICLE",
-            "state": {"position": pos, "heading": np.zeros(steps), "velocity": np.full((steps, 2), 99.0),
-                      "valid": np.ones(steps), "length": np.full((steps, 1), 4.5), "width": np.full((steps, 1), 2.0)},
+            "state": {
+                "position": pos,
+                "heading": np.zeros(steps),
+                "velocity": np.full((steps, 2), 99.0),
+                "valid": np.ones(steps),
+                "length": np.full((steps, 1), 4.5),
+                "width": np.full((steps, 1), 2.0),
+            },
             "metadata": {},
         }
     xs = np.linspace(-60, 20, 17)
     xs2 = np.linspace(20, 100, 17)
     features = {
-        "100": {"type": "LANE_SURFACE_STREET", "polyline": np.stack([xs, np.zeros(17)], -1),
-                "entry_lanes": [], "exit_lanes": ["101"], "left_neighbor": [], "right_neighbor": []},
-        "101": {"type": "LANE_SURFACE_STREET", "polyline": np.stack([xs2, np.zeros(17)], -1),
-                "entry_lanes": ["100"], "exit_lanes": [], "left_neighbor": [], "right_neighbor": []},
+        "100": {
+            "type": "LANE_SURFACE_STREET",
+            "polyline": np.stack([xs, np.zeros(17)], -1),
+            "entry_lanes": [],
+            "exit_lanes": ["101"],
+            "left_neighbor": [],
+            "right_neighbor": [],
+        },
+        "101": {
+            "type": "LANE_SURFACE_STREET",
+            "polyline": np.stack([xs2, np.zeros(17)], -1),
+            "entry_lanes": ["100"],
+            "exit_lanes": [],
+            "left_neighbor": [],
+            "right_neighbor": [],
+        },
         "cw": {"type": "CROSSWALK", "polygon": np.array([[0, -5], [3, -5], [3, 5], [0, 5], [0, -5]], float)},
     }
-    return {"id": "synthetic_1", "version": "test", "length": steps,
-            "metadata": {"dataset": dataset, "map": "testville", "ts": t, "sample_rate": 0.1, "sdc_id": "10",
-                         "tracks_to_predict": {"11": {"track_id": "11", "object_type": "VEHICLE"}}},
-            "tracks": tracks, "map_features": features, "dynamic_map_states": {}}
+    return {
+        "id": "synthetic_1",
+        "version": "test",
+        "length": steps,
+        "metadata": {
+            "dataset": dataset,
+            "map": "testville",
+            "ts": t,
+            "sample_rate": 0.1,
+            "sdc_id": "10",
+            "tracks_to_predict": {"11": {"track_id": "11", "object_type": "VEHICLE"}},
+        },
+        "tracks": tracks,
+        "map_features": features,
+        "dynamic_map_states": {},
+    }
 
 
 def dump(data: object, path: Path) -> Path:
@@ -113,7 +155,7 @@ def test_backward_velocity_reads_no_later_sample():
     v = backward_velocity(pos, valid, ts)
     for t in range(12):
         moved = pos.copy()
-        moved[:, t + 1:] += 5.0
+        moved[:, t + 1 :] += 5.0
         np.testing.assert_array_equal(backward_velocity(moved, valid, ts)[:, : t + 1], v[:, : t + 1])
 
 
@@ -164,18 +206,34 @@ def test_safe_unpickler_refuses_converter_classes_and_builtins_eval(tmp_path):
     p.write_bytes(b"\x80\x02}q\x00X\x04\x00\x00\x00typeq\x01c__main__\nAgentType\n)\x81sb.")
     with pytest.raises(DataFormatError, match=r"refusing to unpickle class __main__\.AgentType"):
         safe_load(p)
-    for module, name in (("builtins", "eval"), ("builtins", "exec"), ("builtins", "getattr"),
-                         ("builtins", "__import__"), ("numpy", "load"), ("subprocess", "Popen")):
+    for module, name in (
+        ("builtins", "eval"),
+        ("builtins", "exec"),
+        ("builtins", "getattr"),
+        ("builtins", "__import__"),
+        ("numpy", "load"),
+        ("subprocess", "Popen"),
+    ):
         with pytest.raises(DataFormatError, match="refusing to unpickle"):
             SafeUnpickler(__import__("io").BytesIO(b""), "x").find_class(module, name)
     # What real files use is allowed.
     import collections
 
-    ok = {"a": np.arange(3, dtype=np.float32), "b": np.float64(2.5), "c": collections.defaultdict(list),
-          "d": collections.OrderedDict(x=1), "e": (1, {2}, frozenset([3])), "f": np.array(["u"]), "g": True}
+    ok = {
+        "a": np.arange(3, dtype=np.float32),
+        "b": np.float64(2.5),
+        "c": collections.defaultdict(list),
+        "d": collections.OrderedDict(x=1),
+        "e": (1, {2}, frozenset([3])),
+        "f": np.array(["u"]),
+        "g": True,
+    }
     for proto in (2, 4, 5):
-        back = safe_load(dump(ok, tmp_path / f"ok{proto}.pkl")) if proto == 4 else \
-            SafeUnpickler(__import__("io").BytesIO(pickle.dumps(ok, protocol=proto)), "x").load()
+        back = (
+            safe_load(dump(ok, tmp_path / f"ok{proto}.pkl"))
+            if proto == 4
+            else SafeUnpickler(__import__("io").BytesIO(pickle.dumps(ok, protocol=proto)), "x").load()
+        )
         assert back["b"] == 2.5 and back["a"].dtype == np.float32 and back["d"]["x"] == 1
 
 
@@ -187,8 +245,12 @@ def test_truncated_and_empty_files_are_one_line_errors(tmp_path):
     trunc.write_bytes(full[: len(full) // 2])
     garbage = tmp_path / "garbage.pkl"
     garbage.write_bytes(b"not a pickle at all")
-    for p, pattern in ((empty, "empty"), (trunc, "truncated|not a readable pickle"), (garbage, "not a readable pickle"),
-                       (tmp_path / "missing.pkl", "missing")):
+    for p, pattern in (
+        (empty, "empty"),
+        (trunc, "truncated|not a readable pickle"),
+        (garbage, "not a readable pickle"),
+        (tmp_path / "missing.pkl", "missing"),
+    ):
         with pytest.raises(DataFormatError, match=pattern) as ex:
             read_scenarionet(p)
         assert "\n" not in str(ex.value) and str(ex.value).startswith(str(p))
@@ -203,17 +265,29 @@ def _bad(tmp_path, mutate) -> Path:
     return dump(data, tmp_path / "bad.pkl")
 
 
-@pytest.mark.parametrize("mutate, pattern", [
-    (lambda d: d.pop("tracks"), "missing key 'tracks'"),
-    (lambda d: d.update(tracks={}), "no tracks"),
-    (lambda d: d["tracks"]["10"]["state"].update(position=np.array([["a", "b"]] * 60)), "not numeric"),
-    (lambda d: d["tracks"]["10"]["state"].update(position=np.zeros((59, 3))), "has 59 steps"),
-    (lambda d: d["tracks"]["10"].pop("state"), "no state"),
-    (lambda d: d["metadata"].update(tracks_to_predict={"nope": {}}, sdc_id="gone"), "no target"),
-    (lambda d: d.update(map_features=[1, 2]), "map_features"),
-    (lambda d: d.update(length="long"), "not an integer"),
-], ids=["no-tracks-key", "empty-tracks", "string-positions", "wrong-length", "no-state", "target-absent",
-        "map-not-dict", "bad-length"])
+@pytest.mark.parametrize(
+    "mutate, pattern",
+    [
+        (lambda d: d.pop("tracks"), "missing key 'tracks'"),
+        (lambda d: d.update(tracks={}), "no tracks"),
+        (lambda d: d["tracks"]["10"]["state"].update(position=np.array([["a", "b"]] * 60)), "not numeric"),
+        (lambda d: d["tracks"]["10"]["state"].update(position=np.zeros((59, 3))), "has 59 steps"),
+        (lambda d: d["tracks"]["10"].pop("state"), "no state"),
+        (lambda d: d["metadata"].update(tracks_to_predict={"nope": {}}, sdc_id="gone"), "no target"),
+        (lambda d: d.update(map_features=[1, 2]), "map_features"),
+        (lambda d: d.update(length="long"), "not an integer"),
+    ],
+    ids=[
+        "no-tracks-key",
+        "empty-tracks",
+        "string-positions",
+        "wrong-length",
+        "no-state",
+        "target-absent",
+        "map-not-dict",
+        "bad-length",
+    ],
+)
 def test_bad_inputs_are_one_line_errors(tmp_path, mutate, pattern):
     with pytest.raises(DataFormatError, match=pattern) as ex:
         quiet(read_scenarionet, _bad(tmp_path, mutate))
@@ -341,8 +415,11 @@ def test_nuscenes_mini_scenes_get_a_rebuilt_lane_graph():
         has_succ = s.lanes.successors_valid.any(1)
         assert has_succ.mean() > 0.7, (f.name, has_succ.mean())
         idx = s.lanes.index_by_id
-        gaps = [np.linalg.norm(s.lanes.centerline_m[idx[int(b)], 0] - s.lanes.centerline_m[a, -1])
-                for a in range(s.lanes.num_lanes) for b in s.lanes.successors[a][s.lanes.successors_valid[a]]]
+        gaps = [
+            np.linalg.norm(s.lanes.centerline_m[idx[int(b)], 0] - s.lanes.centerline_m[a, -1])
+            for a in range(s.lanes.num_lanes)
+            for b in s.lanes.successors[a][s.lanes.successors_valid[a]]
+        ]
         assert max(gaps) <= 1.5 and np.median(gaps) < 0.2
     sg = quiet(read_scenarionet, SINGAPORE)
     assert sg.city == "singapore-onenorth" and sg.extras["drives_on_left"]
@@ -381,9 +458,11 @@ def test_waymo_current_time_index_is_the_current_step():
 
 
 @real
-@pytest.mark.parametrize("path", [BOSTON[0] if BOSTON else None, MINI[-1] if MINI else None,
-                                  WAYMO[1] if WAYMO else None, WAYMO_OLD],
-                         ids=["boston", "mini", "waymo", "waymo-old"])
+@pytest.mark.parametrize(
+    "path",
+    [BOSTON[0] if BOSTON else None, MINI[-1] if MINI else None, WAYMO[1] if WAYMO else None, WAYMO_OLD],
+    ids=["boston", "mini", "waymo", "waymo-old"],
+)
 def test_windows_pass_the_feature_builder(path):
     windows = quiet(scenarionet_windows, path, WindowConfig())
     assert windows
@@ -401,7 +480,7 @@ def _perturbed_copy(src: Path, after_step: int, tmp_path: Path) -> Path:
     data = copy.deepcopy(safe_load(src))
     for tr in data["tracks"].values():
         pos = np.array(tr["state"]["position"], dtype=np.float64)
-        pos[after_step + 1:, :2] += 1.0
+        pos[after_step + 1 :, :2] += 1.0
         tr["state"]["position"] = pos
     return dump(data, tmp_path / src.name)
 
@@ -414,8 +493,7 @@ def _assert_same_inputs(a, b):
 
 
 @real
-@pytest.mark.parametrize("path", [BOSTON[0] if BOSTON else None, WAYMO[1] if WAYMO else None],
-                         ids=["boston", "waymo"])
+@pytest.mark.parametrize("path", [BOSTON[0] if BOSTON else None, WAYMO[1] if WAYMO else None], ids=["boston", "waymo"])
 def test_future_perturbation_changes_no_model_input(path, tmp_path):
     # The whole-file scene.
     base = quiet(read_scenarionet, path)

@@ -74,8 +74,16 @@ def _focal(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _assert_scenes_equal(a: Scene, b: Scene) -> None:
     assert a.scenario_id == b.scenario_id and a.description == b.description and a.extras == b.extras
-    for name in ("track_id", "object_type", "object_category", "valid", "position_m", "heading_rad",
-                 "velocity_mps", "size_m"):
+    for name in (
+        "track_id",
+        "object_type",
+        "object_category",
+        "valid",
+        "position_m",
+        "heading_rad",
+        "velocity_mps",
+        "size_m",
+    ):
         np.testing.assert_array_equal(getattr(a.agents, name), getattr(b.agents, name), err_msg=name)
     np.testing.assert_array_equal(a.lanes.lane_id, b.lanes.lane_id)
     np.testing.assert_array_equal(a.lanes.centerline_m, b.lanes.centerline_m)
@@ -170,10 +178,12 @@ def test_generated_lane_graph_is_consistent(kind: str) -> None:
             for j in succ:
                 assert np.linalg.norm(cl[i, -1] - cl[j, 0]) < 0.5, (kind, seed, i, j)
         # Boundaries one lane width apart; lanes 10-60 m long (connectors and ramps may be shorter).
-        lb = np.stack([_resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in
-                       zip(lanes.left_boundary_m, lanes.left_boundary_valid)])
-        rb = np.stack([_resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in
-                       zip(lanes.right_boundary_m, lanes.right_boundary_valid)])
+        lb = np.stack(
+            [_resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in zip(lanes.left_boundary_m, lanes.left_boundary_valid)]
+        )
+        rb = np.stack(
+            [_resample(b[v][:, :2], 1.0)[[0, -1]] for b, v in zip(lanes.right_boundary_m, lanes.right_boundary_valid)]
+        )
         width = np.linalg.norm(lb - rb, axis=-1)
         plain = ~lanes.is_intersection
         assert np.all((width[plain] > 3.2) & (width[plain] < 3.9)), kind
@@ -184,7 +194,7 @@ def test_generated_lane_graph_is_consistent(kind: str) -> None:
         pairs = [(i, idx[int(n)]) for i, n in enumerate(lanes.left_neighbor_id) if n >= 0]
         pairs += [(i, idx[int(n)]) for i, n in enumerate(lanes.right_neighbor_id) if n >= 0]
         for i, j in pairs:
-            d = _seg_dist(cl[i, [2, 10, 17]], cl[j:j + 1])[:, 0]
+            d = _seg_dist(cl[i, [2, 10, 17]], cl[j : j + 1])[:, 0]
             assert np.all((d > 3.0) & (d < 4.0)), (kind, i, j, d)
             di, dj = cl[i, -1] - cl[i, 0], cl[j, -1] - cl[j, 0]
             assert np.dot(di, dj) / (np.linalg.norm(di) * np.linalg.norm(dj)) > 0.98
@@ -203,7 +213,9 @@ def test_map_kinds_have_their_features() -> None:
             turns = np.degrees(info.turn[lanes.is_intersection])
             assert (turns > 45).any() and (turns < -45).any() and (np.abs(turns) < 20).any(), kind
         lanes = synth.generate_map(np.random.default_rng([seed, 2]), "merge").lanes
-        two_into_one = [j for j, n in enumerate(lanes.predecessors_valid.sum(1)) if n >= 2 and not lanes.is_intersection[j]]
+        two_into_one = [
+            j for j, n in enumerate(lanes.predecessors_valid.sum(1)) if n >= 2 and not lanes.is_intersection[j]
+        ]
         assert two_into_one, "a merge map needs two lanes joining into one"
         lanes = synth.generate_map(np.random.default_rng([seed, 2]), "curved").lanes
         h = np.unwrap(np.arctan2(*np.diff(lanes.centerline_m, axis=1)[..., ::-1].transpose(2, 0, 1)), axis=1)
@@ -275,14 +287,14 @@ def _check_behaviour(scene: Scene, b: str) -> None:
     elif b == "u_turn":
         assert 150 <= d_future <= 215
     elif b == "stop":
-        assert speed[c] > 1.0 and speed[c + 1:].min() < 0.5
+        assert speed[c] > 1.0 and speed[c + 1 :].min() < 0.5
     elif b == "curved_road":
         assert abs(d_future) >= 25
     elif b == "lane_keep":
-        assert abs(d_future) < 25 and speed[c + 1:].min() > 0.5
+        assert abs(d_future) < 25 and speed[c + 1 :].min() > 0.5
     elif b in ("no_successor", "pull_off"):
         assert _dist_to_lanes(lanes, pos[-1:])[0] > synth.OFF_MAP_MIN_DIST_M
-        assert _dist_to_lanes(lanes, pos[c:c + 1])[0] < 2.0
+        assert _dist_to_lanes(lanes, pos[c : c + 1])[0] < 2.0
     elif b == "lane_change":
         start = _nearest_lane(lanes, pos[c], head[c])
         end = _nearest_lane(lanes, pos[-1], head[-1])
@@ -394,7 +406,9 @@ def test_sample_scenes_regenerate_identically(tmp_path: Path) -> None:
     for entry in committed:
         new, old = fresh / entry["scenario_id"], SAMPLES / entry["scenario_id"]
         _assert_tables_close(_read_table(new), _read_table(old))
-        _assert_json_close(json.loads(scenario_files(new)[1].read_text()), json.loads(scenario_files(old)[1].read_text()))
+        _assert_json_close(
+            json.loads(scenario_files(new)[1].read_text()), json.loads(scenario_files(old)[1].read_text())
+        )
     size = sum(p.stat().st_size for p in SAMPLES.rglob("*") if p.is_file())
     assert size < 5 * 1024 * 1024
 
@@ -409,8 +423,9 @@ def _draw(scene: Scene, title: str, path: Path) -> None:
     ar = scene.areas
     for poly, v in zip(ar.drivable_area_m, ar.drivable_area_valid):
         ax.fill(poly[v][:, 0], poly[v][:, 1], color="0.92", zorder=0)
-    for e1, v1, e2, v2 in zip(ar.crosswalk_edge1_m, ar.crosswalk_edge1_valid, ar.crosswalk_edge2_m,
-                              ar.crosswalk_edge2_valid):
+    for e1, v1, e2, v2 in zip(
+        ar.crosswalk_edge1_m, ar.crosswalk_edge1_valid, ar.crosswalk_edge2_m, ar.crosswalk_edge2_valid
+    ):
         ax.plot(e1[v1][:, 0], e1[v1][:, 1], color="tab:olive", lw=1)
         ax.plot(e2[v2][:, 0], e2[v2][:, 1], color="tab:olive", lw=1)
     lanes = scene.lanes
@@ -418,8 +433,10 @@ def _draw(scene: Scene, title: str, path: Path) -> None:
         c = lanes.centerline_m[i]
         ax.plot(c[:, 0], c[:, 1], color="tab:red" if lanes.is_intersection[i] else "tab:blue", lw=0.6, alpha=0.5)
         ax.annotate("", xy=c[-1], xytext=c[-3], arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 0.6})
-        for b, v in ((lanes.left_boundary_m[i], lanes.left_boundary_valid[i]),
-                     (lanes.right_boundary_m[i], lanes.right_boundary_valid[i])):
+        for b, v in (
+            (lanes.left_boundary_m[i], lanes.left_boundary_valid[i]),
+            (lanes.right_boundary_m[i], lanes.right_boundary_valid[i]),
+        ):
             ax.plot(b[v][:, 0], b[v][:, 1], color="0.6", lw=0.4)
     ag, c = scene.agents, scene.current_step
     colours = {"pedestrian": "tab:green", "cyclist": "tab:purple", "bus": "tab:brown"}
@@ -469,7 +486,9 @@ def test_sample_scenes_draw_and_lane_followers_sit_on_lanes() -> None:
             if len(pts) == 0 or i == scene.focal_index:
                 continue
             d = _dist_to_lanes(lanes, pts)
-            d_end = np.linalg.norm(pts[:, None] - ends[None], axis=-1).min(-1) if len(ends) else np.full(len(pts), np.inf)
+            d_end = (
+                np.linalg.norm(pts[:, None] - ends[None], axis=-1).min(-1) if len(ends) else np.full(len(pts), np.inf)
+            )
             on_map = d_end > d + 0.5
             if on_map.any():
                 assert (d[on_map] < 2.0).mean() > 0.9, (entry["scenario_id"], i)

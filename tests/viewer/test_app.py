@@ -56,9 +56,14 @@ def _no_future_scene(src: Path, out_root: Path) -> Path:
     s = read_quiet(src)
     t = s.num_observed
     ag = s.agents
-    agents = dataclasses.replace(ag, position_m=ag.position_m[:, :t].copy(), heading_rad=ag.heading_rad[:, :t].copy(),
-                                 velocity_mps=ag.velocity_mps[:, :t].copy(), valid=ag.valid[:, :t].copy(),
-                                 size_m=ag.size_m.copy())
+    agents = dataclasses.replace(
+        ag,
+        position_m=ag.position_m[:, :t].copy(),
+        heading_rad=ag.heading_rad[:, :t].copy(),
+        velocity_mps=ag.velocity_mps[:, :t].copy(),
+        valid=ag.valid[:, :t].copy(),
+        size_m=ag.size_m.copy(),
+    )
     cut = s.replace(scenario_id="nofuture_000", agents=agents, timestamps_ns=s.timestamps_ns[:t].copy())
     return write_scenario(cut, out_root)
 
@@ -83,8 +88,14 @@ def scenes_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def app(scenes_dir, checkpoints, tmp_path_factory):
-    a = ViewerApp(scenes_dir, checkpoint=checkpoints["full"], compare_checkpoint=checkpoints["road_only"], port=0,
-                  record_dir=tmp_path_factory.mktemp("rec"), session_recording=False).start()
+    a = ViewerApp(
+        scenes_dir,
+        checkpoint=checkpoints["full"],
+        compare_checkpoint=checkpoints["road_only"],
+        port=0,
+        record_dir=tmp_path_factory.mktemp("rec"),
+        session_recording=False,
+    ).start()
     yield a
     a.stop()
 
@@ -132,9 +143,19 @@ def test_start_binds_local_and_draws_the_scene_tree(app, tab):
     assert banner.startswith(f"PiH viewer on http://127.0.0.1:{app.port}/?token={app.guard.token} (")
     assert "scenes" in banner
     names = set(s.nodes)
-    for n in ("/map/lanes", "/map/drivable", "/map/crosswalks", "/agents/boxes", "/agents/history",
-              "/agents/future_gt", "/pih/anchors/road_following", "/pih/lateral/paths", "/pih/longitudinal/goals",
-              "/pih/prediction/trajectories", "/pih/prediction/labels/0"):
+    for n in (
+        "/map/lanes",
+        "/map/drivable",
+        "/map/crosswalks",
+        "/agents/boxes",
+        "/agents/history",
+        "/agents/future_gt",
+        "/pih/anchors/road_following",
+        "/pih/lateral/paths",
+        "/pih/longitudinal/goals",
+        "/pih/prediction/trajectories",
+        "/pih/prediction/labels/0",
+    ):
         assert n in names, n
     assert "/pih/decoder/trajectories" not in names and "/pih/anchors/free_move" not in names  # off by default
     lanes = s.nodes["/map/lanes"]
@@ -171,8 +192,15 @@ def _handshake(port: int, path: str = "/", headers: dict | None = None, websocke
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
     h = {"Host": f"127.0.0.1:{port}"}
     if websocket:
-        h.update({"Upgrade": "websocket", "Connection": "Upgrade", "Sec-WebSocket-Version": "13",
-                  "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==", "Sec-WebSocket-Protocol": f"viser-v{viser.__version__}"})
+        h.update(
+            {
+                "Upgrade": "websocket",
+                "Connection": "Upgrade",
+                "Sec-WebSocket-Version": "13",
+                "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+                "Sec-WebSocket-Protocol": f"viser-v{viser.__version__}",
+            }
+        )
     h.update(headers or {})
     conn.putrequest("GET", path, skip_host=True, skip_accept_encoding=True)
     for k, v in h.items():
@@ -204,8 +232,9 @@ def test_foreign_origin_and_missing_token_are_refused(app, tab):
             connect(url, subprotocols=sub, origin=own, open_timeout=10)
         assert e.value.response.status_code == 403
     # DNS rebinding: a foreign Host name is refused (the Origin matches it, the token is right).
-    st, _, _ = _handshake(port, f"/?token={token}", {"Host": f"rebind.example:{port}",
-                                                      "Origin": f"http://rebind.example:{port}"})
+    st, _, _ = _handshake(
+        port, f"/?token={token}", {"Host": f"rebind.example:{port}", "Origin": f"http://rebind.example:{port}"}
+    )
     assert st == 403
     # The right origin (or localhost) with the token is accepted.
     for origin in (own, f"http://localhost:{port}", None):
@@ -267,8 +296,11 @@ def test_wrong_kind_checkpoint_is_one_line_error(tmp_path, scenes_dir, monkeypat
     # Through the CLI: one line on stderr and exit code 2, before any server starts.
     from pih import cli
 
-    monkeypatch.setattr(sys, "argv", ["pih", "view", "--scenes", str(scenes_dir), "--checkpoint", str(bad),
-                                      "--no-session-recording", "--port", "0"])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        ["pih", "view", "--scenes", str(scenes_dir), "--checkpoint", str(bad), "--no-session-recording", "--port", "0"],
+    )
     with pytest.raises(SystemExit) as ex:
         cli.main()
     assert ex.value.code == 2
@@ -504,7 +536,10 @@ def test_two_tabs_do_not_fight(app, tab):
         # Concurrent edits from both tabs (the thread pool runs callbacks in parallel).
         import threading
 
-        th = [threading.Thread(target=s1.set_drop_rate, args=(6, 1)), threading.Thread(target=s2.set_drop_rate, args=(2, 5))]
+        th = [
+            threading.Thread(target=s1.set_drop_rate, args=(6, 1)),
+            threading.Thread(target=s2.set_drop_rate, args=(2, 5)),
+        ]
         for t in th:
             t.start()
         for t in th:
@@ -541,8 +576,10 @@ def test_edit_latency_is_measured(app, tab):
     app.clear_prediction_cache()
     res = measure(app, c, s, edits=12)
     assert res["fresh_predictions"] == 12
-    print(f"\nviewer edit latency: median {res['median_total_ms']:.1f} ms (network {res['median_network_ms']:.1f}, "
-          f"drawing {res['median_drawing_ms']:.1f})")
+    print(
+        f"\nviewer edit latency: median {res['median_total_ms']:.1f} ms (network {res['median_network_ms']:.1f}, "
+        f"drawing {res['median_drawing_ms']:.1f})"
+    )
     assert res["median_total_ms"] < 400  # goal < 100 ms on an idle CPU; loose for shared CI machines
 
 
@@ -552,8 +589,14 @@ def test_edit_latency_is_measured(app, tab):
 def test_record_button_and_session_recording(scenes_dir, checkpoints, tmp_path):
     pytest.importorskip("pih.record")
     rec_dir = tmp_path / "rec"
-    a = ViewerApp(scenes_dir, checkpoint=checkpoints["full"], compare_checkpoint=checkpoints["road_only"], port=0,
-                  record_dir=rec_dir, session_recording=True).start()
+    a = ViewerApp(
+        scenes_dir,
+        checkpoint=checkpoints["full"],
+        compare_checkpoint=checkpoints["road_only"],
+        port=0,
+        record_dir=rec_dir,
+        session_recording=True,
+    ).start()
     try:
         assert a.recorder is not None and a.recorder.error is None, a.recorder and a.recorder.error
         c = HeadlessClient(a.url)
@@ -628,8 +671,13 @@ def test_triangulation_and_colours():
     f = draw.triangulate_polygon(poly)
     assert f.shape == (3, 3)
     tri = poly[f]
-    area = 0.5 * np.abs((tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
-                        - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1])).sum()
+    area = (
+        0.5
+        * np.abs(
+            (tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
+            - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1])
+        ).sum()
+    )
     x, y = poly[:, 0], poly[:, 1]
     assert np.isclose(area, 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)))
     c = draw.prob_colors(np.array([0.0, 0.5, 1.0]))
@@ -639,8 +687,13 @@ def test_triangulation_and_colours():
 
 def _tri_area(poly: np.ndarray, faces: np.ndarray) -> float:
     tri = poly[faces]
-    return float(0.5 * np.abs((tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
-                              - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1])).sum())
+    return float(
+        0.5
+        * np.abs(
+            (tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1])
+            - (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1])
+        ).sum()
+    )
 
 
 def _shoelace(poly: np.ndarray) -> float:
@@ -677,8 +730,9 @@ def test_scene_drawing_caps_what_one_scene_sends(app, monkeypatch):
     t = np.linspace(0, 2 * np.pi, 5000, endpoint=False)
     ring = np.stack([np.cos(t), np.sin(t)], 1)
     notes: list[str] = []
-    kept = draw.bound_polygons([ring * 10, ring * 10 + 1000, ring * 5], "drivable-area", notes,
-                               max_points=1000, max_total=2500)
+    kept = draw.bound_polygons(
+        [ring * 10, ring * 10 + 1000, ring * 5], "drivable-area", notes, max_points=1000, max_total=2500
+    )
     assert len(kept) == 2 and all(len(p) <= 1000 for p in kept)
     assert max(np.abs(p).max() for p in kept) < 20  # the far one is left out
     assert len(notes) == 2
@@ -850,9 +904,27 @@ def test_sigterm_closes_the_session_recording(tmp_path, checkpoints):
     import subprocess
 
     rec = tmp_path / "rec"
-    p = subprocess.Popen([sys.executable, "-m", "pih.cli", "view", "--scenes", str(SAMPLE_SCENES), "--port", "0",
-                          "--checkpoint", str(checkpoints["full"]), "--compare-checkpoint", str(checkpoints["road_only"]),
-                          "--record-dir", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pih.cli",
+            "view",
+            "--scenes",
+            str(SAMPLE_SCENES),
+            "--port",
+            "0",
+            "--checkpoint",
+            str(checkpoints["full"]),
+            "--compare-checkpoint",
+            str(checkpoints["road_only"]),
+            "--record-dir",
+            str(rec),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = p.stdout.readline()
         assert line.startswith("PiH viewer on http://127.0.0.1:"), (line, p.stderr.read() if p.poll() else "")
@@ -930,8 +1002,10 @@ def test_symlinks_out_of_the_scenes_folder_are_not_read(tmp_path):
 def test_index_markdown_cannot_load_external_images(app, tab, monkeypatch):
     from viewer.mdsafe import md_code, md_text, safe_markdown
 
-    hostile = ('Nice **scene** ![x](http://evil.example/a.png) <img src="http://evil.example/b.png"> '
-               '![y][ref] <http://evil.example/auto> [a link](http://example.org)\n\n[ref]: http://evil.example/c.png')
+    hostile = (
+        'Nice **scene** ![x](http://evil.example/a.png) <img src="http://evil.example/b.png"> '
+        "![y][ref] <http://evil.example/auto> [a link](http://example.org)\n\n[ref]: http://evil.example/c.png"
+    )
     out = safe_markdown(hostile)
     assert "![" not in out and "<img" not in out and "<http" not in out and "evil.example/c.png" not in out
     assert "**scene**" in out and "[a link](http://example.org)" in out and "x" in out

@@ -29,8 +29,14 @@ def page_and_session(checkpoints, tmp_path_factory):  # noqa: F811
     from viewer.app import ViewerApp
     from viewer.screenshot import browser_page
 
-    app = ViewerApp(SAMPLE_SCENES, checkpoint=checkpoints["full"], compare_checkpoint=checkpoints["road_only"],
-                    port=0, record_dir=tmp_path_factory.mktemp("rec"), session_recording=False).start()
+    app = ViewerApp(
+        SAMPLE_SCENES,
+        checkpoint=checkpoints["full"],
+        compare_checkpoint=checkpoints["road_only"],
+        port=0,
+        record_dir=tmp_path_factory.mktemp("rec"),
+        session_recording=False,
+    ).start()
     try:
         with browser_page(app.url, 1600, 900) as page:
             s = app.wait_for_session(timeout=90)
@@ -96,8 +102,11 @@ def _clickable_lane(s, page) -> tuple[int, tuple[float, float]]:
     f = s.prediction.features
     on_path = [int(x) for row in f.road_path_lane_ids[f.road_paths_valid] for x in row if x >= 0]
     others = [int(x) for x in d.lane_id if int(x) not in on_path]
-    label_px = [world_to_screen(np.asarray(h.position[:2]), s.client.camera, box)
-                for n, h in s.nodes.items() if "/labels/" in n or n.startswith("/map/lane_ids/")]
+    label_px = [
+        world_to_screen(np.asarray(h.position[:2]), s.client.camera, box)
+        for n, h in s.nodes.items()
+        if "/labels/" in n or n.startswith("/map/lane_ids/")
+    ]
     for lid in on_path + others:
         k = int(np.flatnonzero(d.lane_id == lid)[0])
         for j in (5, 8, 12, 15):
@@ -109,7 +118,9 @@ def _clickable_lane(s, page) -> tuple[int, tuple[float, float]]:
             if others_d and min(others_d) < 1.5:
                 continue
             x, y = world_to_screen(p, s.client.camera, box)
-            inside = box["x"] + 30 < x < box["x"] + 0.65 * box["width"] and box["y"] + 30 < y < box["y"] + box["height"] - 30
+            inside = (
+                box["x"] + 30 < x < box["x"] + 0.65 * box["width"] and box["y"] + 30 < y < box["y"] + box["height"] - 30
+            )
             if inside and all(np.hypot(x - lx, y - ly) > 45 for lx, ly in label_px):
                 return lid, (x, y)
     pytest.fail("no lane of the scene could be clicked on screen")
@@ -224,8 +235,9 @@ def test_scenes_table_sort_and_open_the_worst_scene(page_and_session):
     n = len(s.timings)
     page.get_by_role("button", name=label).first.click()
     t_end = time.monotonic() + 60
-    while (s.base is None or s.base.scenario_id != worst["scenario_id"] or len(s.timings) <= n) \
-            and time.monotonic() < t_end:
+    while (
+        s.base is None or s.base.scenario_id != worst["scenario_id"] or len(s.timings) <= n
+    ) and time.monotonic() < t_end:
         time.sleep(0.05)
     assert s.base.scenario_id == worst["scenario_id"] and s.prediction is not None
     assert s.metrics["K6"]["minFDE"] == pytest.approx(worst["minFDE_K6"], rel=1e-4, abs=1e-4)

@@ -116,8 +116,17 @@ def both_sides():
     pred = Predictor.from_checkpoint(None).predict(scene)
     g = display.stage_geometry(pred)
     d = draw.SceneDrawing(scene)
-    view = dict(index=0, drawing=d, dropped=frozenset(), frame=None, target=None, prediction=pred,
-                compare_prediction=pred, stages=g, cmp_stages=g)
+    view = dict(
+        index=0,
+        drawing=d,
+        dropped=frozenset(),
+        frame=None,
+        target=None,
+        prediction=pred,
+        compare_prediction=pred,
+        stages=g,
+        cmp_stages=g,
+    )
     viewer = {lay.key: layer_specs(lay.key, view) for lay in LAYERS}
 
     stream = _Stream()
@@ -130,6 +139,7 @@ def both_sides():
                 fn(ctx)
             finally:
                 stream.key = None
+
         return log
 
     try:
@@ -167,15 +177,20 @@ def test_viewer_and_recorder_pick_the_same_colour_for_the_same_thing(both_sides)
     # Final trajectories: full PiH green, the compared model orange, on both sides.
     assert _rgb(_arch_colours(by_entity["R/pih/prediction"])) == {display.FULL}
     assert _rgb(_arch_colours(by_entity["R/compare/pih/prediction"])) == {display.COMPARE}
-    assert {tuple(c) for sp in viewer["final"] if sp.name.startswith("/pih/") for c in _spec_colours(sp)} == {display.FULL}
-    assert {tuple(c) for sp in viewer["final"] if sp.name.startswith("/compare/") for c in _spec_colours(sp)} == \
-        {display.COMPARE}
+    assert {tuple(c) for sp in viewer["final"] if sp.name.startswith("/pih/") for c in _spec_colours(sp)} == {
+        display.FULL
+    }
+    assert {tuple(c) for sp in viewer["final"] if sp.name.startswith("/compare/") for c in _spec_colours(sp)} == {
+        display.COMPARE
+    }
     # Per item: each lateral path, each goal and each decoded trajectory's cluster.
     order = np.argsort(g.path_prob)
     per = g.paths.shape[1] - 1
     vp = _spec_colours(viewer["paths"][0]).reshape(-1, 2, 3)[::per, 0]  # first segment of each path
-    rp = np.array([[(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255]
-                   for c in _arch_colours(by_entity["R/pih/lateral/paths"])], np.uint8)
+    rp = np.array(
+        [[(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255] for c in _arch_colours(by_entity["R/pih/lateral/paths"])],
+        np.uint8,
+    )
     np.testing.assert_array_equal(vp, rp[order])
     rc = _rgb(_arch_colours(by_entity["R/pih/selector/clusters"]))
     assert rc == set(map(tuple, display.cluster_colors(g.decoded_cluster)))

@@ -18,18 +18,45 @@ from viewer.scenes_table import ScenesTable, TableQuery, histogram, merge_rows, 
 NAN = math.nan
 
 
-def _row(i, fde, mr=0.0, top=0.5, cmp_fde=NAN, behaviour="lane_keep", city="a", typ="vehicle", state="done",
-         error="", sid=None):
-    r = merge_rows({"scenario_id": sid or f"scene_{i:02d}", "city": city, "behaviour": behaviour, "target_type": typ,
-                    "minFDE_K6": fde, "MR_K6": mr, "top_score": top, "minADE_K6": fde / 2, "error": error},
-                   {"minFDE_K6": cmp_fde} if not math.isnan(cmp_fde) else None)
+def _row(
+    i,
+    fde,
+    mr=0.0,
+    top=0.5,
+    cmp_fde=NAN,
+    behaviour="lane_keep",
+    city="a",
+    typ="vehicle",
+    state="done",
+    error="",
+    sid=None,
+):
+    r = merge_rows(
+        {
+            "scenario_id": sid or f"scene_{i:02d}",
+            "city": city,
+            "behaviour": behaviour,
+            "target_type": typ,
+            "minFDE_K6": fde,
+            "MR_K6": mr,
+            "top_score": top,
+            "minADE_K6": fde / 2,
+            "error": error,
+        },
+        {"minFDE_K6": cmp_fde} if not math.isnan(cmp_fde) else None,
+    )
     r.update(index=i, name=f"dir/{r['scenario_id']}", state=state)
     return r
 
 
-ROWS = [_row(0, 3.0, 1.0, 0.9, 1.0), _row(1, 8.0, 1.0, 0.2, 9.0, behaviour="left_turn", city="b"),
-        _row(2, 0.5, 0.0, 0.7, 4.0, typ="cyclist"), _row(3, NAN, error="bad parquet", state="failed"),
-        _row(4, 1.5, 0.0, 0.1, 1.4, behaviour="left_turn"), _row(5, NAN, state="pending")]
+ROWS = [
+    _row(0, 3.0, 1.0, 0.9, 1.0),
+    _row(1, 8.0, 1.0, 0.2, 9.0, behaviour="left_turn", city="b"),
+    _row(2, 0.5, 0.0, 0.7, 4.0, typ="cyclist"),
+    _row(3, NAN, error="bad parquet", state="failed"),
+    _row(4, 1.5, 0.0, 0.1, 1.4, behaviour="left_turn"),
+    _row(5, NAN, state="pending"),
+]
 
 
 def ids(rows):
@@ -91,8 +118,9 @@ def test_background_fill_never_blocks_reading_and_lists_failures():
 
     progress = []
     saved = []
-    t = ScenesTable([(0, "a", ""), (1, "b", ""), (2, "c", ""), (3, "d", "unreadable: no map")], scorer,
-                    save=saved.append, chunk=2)
+    t = ScenesTable(
+        [(0, "a", ""), (1, "b", ""), (2, "c", ""), (3, "d", "unreadable: no map")], scorer, save=saved.append, chunk=2
+    )
     t.listeners.append(lambda d, n: progress.append((d, n)))
     t.start()
     wait_for(lambda: calls)
@@ -116,8 +144,11 @@ def test_a_cached_table_fills_without_scoring():
     def scorer(indices):
         raise AssertionError("scored although the cache had every row")
 
-    t = ScenesTable([(0, "a", ""), (1, "b", "")], scorer,
-                    load=lambda: [{"minFDE_K6": 2.0}, {"minFDE_K6": 1.0, "error": "no future"}]).start()
+    t = ScenesTable(
+        [(0, "a", ""), (1, "b", "")],
+        scorer,
+        load=lambda: [{"minFDE_K6": 2.0}, {"minFDE_K6": 1.0, "error": "no future"}],
+    ).start()
     assert t.wait(5) and t.from_cache
     assert [r["state"] for r in t.rows()] == ["done", "failed"]
 
@@ -171,8 +202,14 @@ def test_tab_shows_dataset_and_sorted_scenes_and_a_button_opens_one(app, tab):  
 
 def test_second_start_reads_the_results_cache(scenes_dir, checkpoints, tmp_path):  # noqa: F811
     cache = tmp_path / "cache"
-    kw = dict(checkpoint=checkpoints["full"], compare_checkpoint=checkpoints["road_only"], port=0,
-              record_dir=tmp_path / "rec", session_recording=False, results_cache=cache)
+    kw = dict(
+        checkpoint=checkpoints["full"],
+        compare_checkpoint=checkpoints["road_only"],
+        port=0,
+        record_dir=tmp_path / "rec",
+        session_recording=False,
+        results_cache=cache,
+    )
     a = ViewerApp(scenes_dir, **kw).start()
     try:
         assert a.table.wait(120) and not a.table.from_cache

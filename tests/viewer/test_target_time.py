@@ -68,7 +68,7 @@ def test_target_dropdown_lists_valid_agents_focal_first(tab):
     assert opts[0].startswith(f"{ag.track_id[s.base.focal_index]} · vehicle · focal")
     assert s.g_target.value == opts[0]
     rows = [s._target_labels[o] for o in opts]
-    assert all(ag.valid[a, step] and ag.valid[a, step - 19:step + 1].sum() >= 2 for a in rows)
+    assert all(ag.valid[a, step] and ag.valid[a, step - 19 : step + 1].sum() >= 2 for a in rows)
     assert 4 not in rows and 5 not in rows  # gone before the current step
     assert sorted(rows) == [a for a in range(ag.num_agents) if ag.valid[a, step]]
     for o in opts:

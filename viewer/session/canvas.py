@@ -24,8 +24,13 @@ def same_spec(a: NodeSpec | None, b: NodeSpec) -> bool:
     for k, v in a.args.items():
         w = b.args[k]
         if isinstance(v, np.ndarray) or isinstance(w, np.ndarray):
-            if not (isinstance(v, np.ndarray) and isinstance(w, np.ndarray) and v.shape == w.shape
-                    and v.dtype == w.dtype and np.array_equal(v, w)):
+            if not (
+                isinstance(v, np.ndarray)
+                and isinstance(w, np.ndarray)
+                and v.shape == w.shape
+                and v.dtype == w.dtype
+                and np.array_equal(v, w)
+            ):
                 return False
         elif v != w:
             return False

@@ -41,8 +41,9 @@ if TYPE_CHECKING:
     from viewer.app import ViewerApp
 
 
-class ClientSession(GuiMixin, TableMixin, EditsMixin, TimeMixin, UpdateMixin, PanelsMixin, RobustnessMixin,
-                    RecordMixin):
+class ClientSession(
+    GuiMixin, TableMixin, EditsMixin, TimeMixin, UpdateMixin, PanelsMixin, RobustnessMixin, RecordMixin
+):
     """Everything one browser tab sees and edits. Methods are safe to call from any thread."""
 
     def __init__(self, app: ViewerApp, client) -> None:

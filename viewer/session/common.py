@@ -57,7 +57,7 @@ def has_full_future(scene: Scene, future_steps: int) -> bool:
 
 def observed_steps(scene: Scene, agent: int, step: int, window: int) -> int:
     """Valid steps of ``agent`` in the ``window`` steps up to and including ``step``."""
-    return int(scene.agents.valid[agent, max(0, step + 1 - window): step + 1].sum())
+    return int(scene.agents.valid[agent, max(0, step + 1 - window) : step + 1].sum())
 
 
 def multi_mode_key(metrics: dict) -> str:
@@ -69,4 +69,3 @@ def multi_mode_key(metrics: dict) -> str:
 
 def fmt(v: float | None, nd: int = 2) -> str:
     return "–" if v is None else f"{v:.{nd}f}"
-

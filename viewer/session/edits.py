@@ -62,8 +62,10 @@ class EditsMixin(SessionState):
             desc = [f"**{md_text(entry.title)}**" if entry.title else f"**{md_code(scene.scenario_id)}**"]
             if entry.description or scene.description:
                 desc.append(safe_markdown(entry.description or scene.description))
-            desc.append(f"{md_code(entry.name)} · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
-                        f"city {md_text(scene.city or '–')}")
+            desc.append(
+                f"{md_code(entry.name)} · {scene.agents.num_agents} agents · {scene.lanes.num_lanes} lanes · "
+                f"city {md_text(scene.city or '–')}"
+            )
             if drawing.notes:
                 desc.append("⚠ large map, drawing limited: " + "; ".join(drawing.notes) + " (the model sees all of it)")
             self.g_desc.content = "  \n".join(desc)
@@ -117,8 +119,9 @@ class EditsMixin(SessionState):
 
     def set_selector(self, num_paths: int, num_goals: int, num_modes: int, t0: float | None = None) -> None:
         with self.lock:
-            sel = SelectorSettings(int(np.clip(num_paths, 1, 16)), int(np.clip(num_goals, 1, 30)),
-                                   int(np.clip(num_modes, 1, 12)))
+            sel = SelectorSettings(
+                int(np.clip(num_paths, 1, 16)), int(np.clip(num_goals, 1, 30)), int(np.clip(num_modes, 1, 12))
+            )
             if sel == self.sel:
                 return
             self.sel = sel

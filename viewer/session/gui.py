@@ -31,26 +31,49 @@ class GuiMixin(SessionState):
             self.g_scene = gui.add_dropdown("Scene", cat.labels, initial_value=cat.labels[0])
             self.g_prevnext = gui.add_button_group("Browse", ["◀ Previous", "Next ▶"])
             self.g_desc = gui.add_markdown("")
-            self.g_open_path = gui.add_text("Open folder", "", hint="A scenario folder under the scenes folder "
-                                            "(relative or absolute); anything outside it is refused.")
+            self.g_open_path = gui.add_text(
+                "Open folder",
+                "",
+                hint="A scenario folder under the scenes folder "
+                "(relative or absolute); anything outside it is refused.",
+            )
             self.g_open = gui.add_button("Open")
-            self.g_target = gui.add_dropdown("Target", ("—",), initial_value="—",
-                                             hint="The agent to predict: agents valid at the current step with >= 2 "
-                                             "observed steps (★ scored / to predict). Clicking an agent's box in the "
-                                             "view also picks it.")
+            self.g_target = gui.add_dropdown(
+                "Target",
+                ("—",),
+                initial_value="—",
+                hint="The agent to predict: agents valid at the current step with >= 2 "
+                "observed steps (★ scored / to predict). Clicking an agent's box in the "
+                "view also picks it.",
+            )
         with gui.add_folder("Time", order=1.5):
-            self.g_frame = gui.add_slider("Frame", 0, 1, 1, 0, hint="The step drawn (agents, history, ground-truth "
-                                          "future); the prediction stays until 'Predict from here'.")
+            self.g_frame = gui.add_slider(
+                "Frame",
+                0,
+                1,
+                1,
+                0,
+                hint="The step drawn (agents, history, ground-truth "
+                "future); the prediction stays until 'Predict from here'.",
+            )
             self.g_play = gui.add_button("▶ Play")
             self.g_time_md = gui.add_markdown("")
-            self.g_here = gui.add_button("Predict from here", hint="Re-run the model with the current step moved "
-                                         "to this frame (needs the model's 2 s of history).")
+            self.g_here = gui.add_button(
+                "Predict from here",
+                hint="Re-run the model with the current step moved to this frame (needs the model's 2 s of history).",
+            )
             self.g_back = gui.add_button("Back to the scene's own current step")
             self.g_time_note = gui.add_markdown("")
         with gui.add_folder("Map edits", order=2):
             gui.add_markdown("Click a lane to drop it; click a dashed red lane to restore it.")
-            self.g_rate = gui.add_slider("Drop rate %", 0, 10, 1, 0, hint="Map-drop protocol: lanes within 5 m of "
-                                         "the ground-truth future, round(rate · lanes) of them.")
+            self.g_rate = gui.add_slider(
+                "Drop rate %",
+                0,
+                10,
+                1,
+                0,
+                hint="Map-drop protocol: lanes within 5 m of the ground-truth future, round(rate · lanes) of them.",
+            )
             self.g_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
             self.g_reset = gui.add_button("Reset map")
             self.g_edits = gui.add_markdown("No lane dropped.")
@@ -59,9 +82,12 @@ class GuiMixin(SessionState):
             self.g_goals = gui.add_slider("M̄ goals / path", 1, 30, 1, self.sel.num_goals)
             self.g_modes = gui.add_slider("K modes", 1, 12, 1, self.sel.num_modes)
             cmp_name = self.app.compare_predictor.name if self.app.compare_predictor else "—"
-            self.g_compare = gui.add_checkbox(f"Compare with {cmp_name} (orange)", False,
-                                              disabled=self.app.compare_predictor is None,
-                                              hint=self.app.compare_note or "Full PiH is green, the compared model orange.")
+            self.g_compare = gui.add_checkbox(
+                f"Compare with {cmp_name} (orange)",
+                False,
+                disabled=self.app.compare_predictor is None,
+                hint=self.app.compare_note or "Full PiH is green, the compared model orange.",
+            )
             self.g_model = gui.add_markdown(self._model_md())
         with gui.add_folder("Metrics", order=4):
             self.g_metrics = gui.add_markdown("")
@@ -77,8 +103,11 @@ class GuiMixin(SessionState):
         with gui.add_folder("Record", order=7, expand_by_default=False):
             self.g_record = gui.add_button("Record scene + edits (.rrd)")
             rec = self.app.recorder
-            note = (f"Session recording: {md_code(rec.path)}" if rec and not rec.error else
-                    md_text(self.app.recorder_note or "Session recording: off"))
+            note = (
+                f"Session recording: {md_code(rec.path)}"
+                if rec and not rec.error
+                else md_text(self.app.recorder_note or "Session recording: off")
+            )
             self.g_record_md = gui.add_markdown(note)
 
         self.g_scene.on_update(lambda e: self._on_scene_dropdown())

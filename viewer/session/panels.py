@@ -29,9 +29,14 @@ class PanelsMixin(SessionState):
             pred = "PiH (green)" + (" vs road-following only (orange)" if self.compare_prediction is not None else "")
             parts.append(f"{md_code(self.base.scenario_id)} · {pred} · {n} lane{'s' if n != 1 else ''} dropped")
             if self.scene is not None:
-                parts.append(f"Target {self._target_desc()} · current step {self.scene.current_step}"
-                             + ("" if self.scene.current_step == self.base.current_step else
-                                f" (the scene's own: {self.base.current_step})"))
+                parts.append(
+                    f"Target {self._target_desc()} · current step {self.scene.current_step}"
+                    + (
+                        ""
+                        if self.scene.current_step == self.base.current_step
+                        else f" (the scene's own: {self.base.current_step})"
+                    )
+                )
         return "  \n".join(parts) if parts else "**PiH viewer**"
 
     def _edits_md(self) -> str:
@@ -48,8 +53,9 @@ class PanelsMixin(SessionState):
             rows.append("Restored: " + ", ".join(map(str, sorted(self.manual_restored))))
         return "  \n".join(rows)
 
-    def _metrics_md(self, pred: Prediction | None, metrics: dict | None, cmp_metrics: dict | None,
-                    cmp: Prediction | None = None) -> str:
+    def _metrics_md(
+        self, pred: Prediction | None, metrics: dict | None, cmp_metrics: dict | None, cmp: Prediction | None = None
+    ) -> str:
         if pred is None:
             return "No prediction."
         scores = []
@@ -61,8 +67,10 @@ class PanelsMixin(SessionState):
         if metrics is None:
             sc = pred.scene
             if sc.current_step + self.app.future_steps < sc.num_timesteps:
-                return (f"No ground truth: target {md_code(sc.focal_track_id)} has no ground-truth future over the "
-                        f"{self.app.future_steps} steps after step {sc.current_step}: no metrics." + tail)
+                return (
+                    f"No ground truth: target {md_code(sc.focal_track_id)} has no ground-truth future over the "
+                    f"{self.app.future_steps} steps after step {sc.current_step}: no metrics." + tail
+                )
             return "This scene has no ground-truth future: no metrics." + tail
         cols = [("PiH", metrics)]
         if cmp_metrics is not None and self.app.compare_predictor is not None:
@@ -84,6 +92,8 @@ class PanelsMixin(SessionState):
         recent = [t.total_ms for t in self.timings[-20:] if not t.cached]
         med = f" · median of last {len(recent)} re-predictions {np.median(recent):.0f} ms" if recent else ""
         cached = " (cached prediction)" if tm.cached else ""
-        return (f"**{tm.total_ms:.0f} ms** event → prediction sent{cached}{med}  \n"
-                f"features {tm.features_ms:.1f} · network {tm.network_ms:.1f} · selector {tm.selector_ms:.1f} · "
-                f"metrics {tm.metrics_ms:.1f} · drawing {tm.drawing_ms:.1f} ms  \n_{tm.reason}_")
+        return (
+            f"**{tm.total_ms:.0f} ms** event → prediction sent{cached}{med}  \n"
+            f"features {tm.features_ms:.1f} · network {tm.network_ms:.1f} · selector {tm.selector_ms:.1f} · "
+            f"metrics {tm.metrics_ms:.1f} · drawing {tm.drawing_ms:.1f} ms  \n_{tm.reason}_"
+        )

@@ -20,9 +20,19 @@ class UpdateMixin(SessionState):
     """update() (re-predict and redraw) and redraw() (layer switches and frame only)."""
 
     def _snapshot(self) -> dict:
-        return dict(index=self.index, base=self.base, scene=self.scene, drawing=self.drawing, dropped=self.dropped,
-                    sel=self.sel, compare=self.compare, layers=dict(self.layers), target=self.target,
-                    step=self.pred_step, frame=self.frame)
+        return dict(
+            index=self.index,
+            base=self.base,
+            scene=self.scene,
+            drawing=self.drawing,
+            dropped=self.dropped,
+            sel=self.sel,
+            compare=self.compare,
+            layers=dict(self.layers),
+            target=self.target,
+            step=self.pred_step,
+            frame=self.frame,
+        )
 
     def update(self, t0: float | None = None, reason: str = "") -> UpdateTiming | None:
         """Re-predict (if inputs changed) and redraw. Bursts coalesce (slider drags): an update

@@ -42,8 +42,9 @@ class SessionRecorder:
     shows it).
     """
 
-    def __init__(self, path: Path, max_bytes: int = SESSION_RECORDING_MAX_MB * 2**20,
-                 max_queue: int = SESSION_QUEUE) -> None:
+    def __init__(
+        self, path: Path, max_bytes: int = SESSION_RECORDING_MAX_MB * 2**20, max_queue: int = SESSION_QUEUE
+    ) -> None:
         self.path = path
         self.max_bytes = int(max_bytes)
         self.error: str | None = None
@@ -113,8 +114,10 @@ class SessionRecorder:
         except Exception as e:  # noqa: BLE001
             self.error = one_line(e)
         self.stopped = True
-        self.note = (f"session recording stopped at its {self.max_bytes / 2**20:.0f} MB cap after {self.logged} "
-                     f"predictions (file complete: {self.path}); raise it with --session-recording-max-mb")
+        self.note = (
+            f"session recording stopped at its {self.max_bytes / 2**20:.0f} MB cap after {self.logged} "
+            f"predictions (file complete: {self.path}); raise it with --session-recording-max-mb"
+        )
 
     def log(self, pred: Prediction, label: str, compare: Prediction | None) -> int | None:
         """Queue one new prediction; its edit index, or None if it was not queued (queue full,
@@ -128,8 +131,10 @@ class SessionRecorder:
                 self._queue.put_nowait((pred, index, label, compare))
             except queue.Full:
                 self.dropped += 1
-                self.note = (f"session recording: {self.dropped} prediction{'s' if self.dropped != 1 else ''} "
-                             "not logged (the recorder fell behind)")
+                self.note = (
+                    f"session recording: {self.dropped} prediction{'s' if self.dropped != 1 else ''} "
+                    "not logged (the recorder fell behind)"
+                )
                 return None
             self.count += 1
         return index
@@ -148,7 +153,6 @@ class SessionRecorder:
             self._closing.set()
         self._queue.put(None)  # blocks while full: the worker drains it
         self._thread.join(timeout)
-
 
 
 class RecordMixin(SessionState):
@@ -188,8 +192,10 @@ class RecordMixin(SessionState):
 
     def _edits_description(self) -> str:
         s = self.sel
-        parts = [f"scene {self.base.scenario_id if self.base else '?'}",
-                 f"L̄={s.num_paths} M̄={s.num_goals} K={s.num_modes}"]
+        parts = [
+            f"scene {self.base.scenario_id if self.base else '?'}",
+            f"L̄={s.num_paths} M̄={s.num_goals} K={s.num_modes}",
+        ]
         if self.drop_rate_pct:
             parts.append(f"map-drop {self.drop_rate_pct} % seed {self.seed}")
         if self.manual_dropped:

@@ -35,7 +35,9 @@ class RobustnessMixin(SessionState):
                 ade, fde = [], []
                 for r in ROBUSTNESS_RATES:
                     sc = drop_map(base, r, seed, future_len=self.app.future_steps)
-                    dropped = frozenset(int(x) for x in set(base.lanes.lane_id.tolist()) - set(sc.lanes.lane_id.tolist()))
+                    dropped = frozenset(
+                        int(x) for x in set(base.lanes.lane_id.tolist()) - set(sc.lanes.lane_id.tolist())
+                    )
                     p, _ = self.app.predict(predictor, (index, dropped, target, step), sc, sel)
                     m = scene_metrics(p)
                     if m is None:
@@ -50,16 +52,22 @@ class RobustnessMixin(SessionState):
             for name, _, color in models:
                 r = res["models"][name]
                 data += [np.asarray(r["minADE"], np.float64), np.asarray(r["minFDE"], np.float64)]
-                series += [{"label": f"{name} minADE", "stroke": color, "width": 2},
-                           {"label": f"{name} minFDE", "stroke": color, "width": 2, "dash": [6, 4]}]
+                series += [
+                    {"label": f"{name} minADE", "stroke": color, "width": 2},
+                    {"label": f"{name} minFDE", "stroke": color, "width": 2, "dash": [6, 4]},
+                ]
             with self.lock:
                 if self.g_robust_plot is not None:
                     self.g_robust_plot.remove()
                 with self.g_robust_folder:
                     self.g_robust_plot = self.client.gui.add_uplot(
-                        tuple(data), tuple(series), title=f"minADE / minFDE (K={sel.num_modes}) vs drop rate", aspect=1.4,
+                        tuple(data),
+                        tuple(series),
+                        title=f"minADE / minFDE (K={sel.num_modes}) vs drop rate",
+                        aspect=1.4,
                         scales={"x": {"time": False}},
-                        axes=({"label": "drop rate %"}, {"label": "m"}))
+                        axes=({"label": "drop rate %"}, {"label": "m"}),
+                    )
                 lines = ["| model | minADE 0→10 % | minFDE 0→10 % |", "|---|---:|---:|"]
                 for name, r in res["models"].items():
                     a, f = r["minADE"], r["minFDE"]
@@ -68,7 +76,9 @@ class RobustnessMixin(SessionState):
                         return f" ({(v[-1] / v[0] - 1) * 100:+.0f} %)" if v[0] > 0 else ""
 
                     lines.append(f"| {name} | {a[0]:.2f} → {a[-1]:.2f}{rel(a)} | {f[0]:.2f} → {f[-1]:.2f}{rel(f)} |")
-                self.g_robust_md.content = "\n".join(lines) + f"\n\nSeed {seed}, L̄={sel.num_paths} M̄={sel.num_goals} K={sel.num_modes}."
+                self.g_robust_md.content = (
+                    "\n".join(lines) + f"\n\nSeed {seed}, L̄={sel.num_paths} M̄={sel.num_goals} K={sel.num_modes}."
+                )
                 self.robustness = res
             return res
         except Exception as e:  # noqa: BLE001

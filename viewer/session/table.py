@@ -42,10 +42,20 @@ class TableMixin(SessionState):
                 b = gui.add_button(f"open #{k + 1}", visible=False)
                 b.on_click(lambda e, k=k: self.open_table_row(k))
                 self.g_tbl_open.append(b)
-        for h in (self.g_tbl_sort, self.g_tbl_reverse, self.g_tbl_text, self.g_tbl_behaviour, self.g_tbl_city,
-                  self.g_tbl_type, self.g_tbl_thr_on, self.g_tbl_thr):
+        for h in (
+            self.g_tbl_sort,
+            self.g_tbl_reverse,
+            self.g_tbl_text,
+            self.g_tbl_behaviour,
+            self.g_tbl_city,
+            self.g_tbl_type,
+            self.g_tbl_thr_on,
+            self.g_tbl_thr,
+        ):
             h.on_update(lambda e: self._on_table_controls())
-        self.g_tbl_pages.on_click(lambda e: self.table_page_step(-1 if str(self.g_tbl_pages.value).startswith("◀") else 1))
+        self.g_tbl_pages.on_click(
+            lambda e: self.table_page_step(-1 if str(self.g_tbl_pages.value).startswith("◀") else 1)
+        )
 
     def _on_table_controls(self) -> None:
         if self._suspend:
@@ -54,10 +64,17 @@ class TableMixin(SessionState):
             thr = float(self.g_tbl_thr.value)
         except (TypeError, ValueError):
             thr = 0.0
-        self.set_table_query(sort=str(self.g_tbl_sort.value), reverse=bool(self.g_tbl_reverse.value),
-                             text=str(self.g_tbl_text.value), behaviour=str(self.g_tbl_behaviour.value),
-                             city=str(self.g_tbl_city.value), agent_type=str(self.g_tbl_type.value),
-                             threshold_on=str(self.g_tbl_thr_on.value), threshold=thr if thr > 0 else None, page=0)
+        self.set_table_query(
+            sort=str(self.g_tbl_sort.value),
+            reverse=bool(self.g_tbl_reverse.value),
+            text=str(self.g_tbl_text.value),
+            behaviour=str(self.g_tbl_behaviour.value),
+            city=str(self.g_tbl_city.value),
+            agent_type=str(self.g_tbl_type.value),
+            threshold_on=str(self.g_tbl_thr_on.value),
+            threshold=thr if thr > 0 else None,
+            page=0,
+        )
 
     def set_table_query(self, **changes) -> None:
         """Change this tab's sort / filters / page (keys of TableQuery) and redraw the table; the
@@ -69,11 +86,20 @@ class TableMixin(SessionState):
             self.table_query = self.table_query.with_(**changes)
             q = self.table_query
         with self._suspended():
-            for h, v in ((self.g_tbl_sort, q.sort), (self.g_tbl_reverse, q.reverse), (self.g_tbl_text, q.text),
-                         (self.g_tbl_thr_on, q.threshold_on), (self.g_tbl_thr, q.threshold or 0.0)):
+            for h, v in (
+                (self.g_tbl_sort, q.sort),
+                (self.g_tbl_reverse, q.reverse),
+                (self.g_tbl_text, q.text),
+                (self.g_tbl_thr_on, q.threshold_on),
+                (self.g_tbl_thr, q.threshold or 0.0),
+            ):
                 if h.value != v:
                     h.value = v
-            for h, v in ((self.g_tbl_behaviour, q.behaviour), (self.g_tbl_city, q.city), (self.g_tbl_type, q.agent_type)):
+            for h, v in (
+                (self.g_tbl_behaviour, q.behaviour),
+                (self.g_tbl_city, q.city),
+                (self.g_tbl_type, q.agent_type),
+            ):
                 if v not in h.options:
                     h.options = tuple(h.options) + (v,)
                 if h.value != v:
@@ -119,19 +145,29 @@ class TableMixin(SessionState):
         page = query(rows, q)
         cmp = self.app.compare_predictor
         failed = sum(r["state"] == "failed" for r in rows)
-        head = (f"**{done}/{total} scenes scored**" + (" (from the results cache)" if table.from_cache else "")
-                + (f" · {failed} failed" if failed else "") + (f" · ⚠ {md_text(table.error)}" if table.error else ""))
-        summary = summary_markdown(pooled(rows), pooled(rows, "cmp_") if cmp else None, self.app.predictor.name,
-                                   cmp.name if cmp else None)
-        info = (f"Page {page.page + 1}/{page.num_pages} · {page.num_matching} of {total} scenes match · "
-                "a button opens its scene")
+        head = (
+            f"**{done}/{total} scenes scored**"
+            + (" (from the results cache)" if table.from_cache else "")
+            + (f" · {failed} failed" if failed else "")
+            + (f" · ⚠ {md_text(table.error)}" if table.error else "")
+        )
+        summary = summary_markdown(
+            pooled(rows), pooled(rows, "cmp_") if cmp else None, self.app.predictor.name, cmp.name if cmp else None
+        )
+        info = (
+            f"Page {page.page + 1}/{page.num_pages} · {page.num_matching} of {total} scenes match · "
+            "a button opens its scene"
+        )
         with self.client.atomic():
             self.g_ds_progress.value = 100.0 * done / max(total, 1)
             self.g_ds_progress.animated = not table.finished
             self.g_ds_md.content = head + "\n\n" + summary
             with self._suspended():
-                for h, key in ((self.g_tbl_behaviour, "behaviour"), (self.g_tbl_city, "city"),
-                               (self.g_tbl_type, "target_type")):
+                for h, key in (
+                    (self.g_tbl_behaviour, "behaviour"),
+                    (self.g_tbl_city, "city"),
+                    (self.g_tbl_type, "target_type"),
+                ):
                     opts = tuple(options(rows, key))
                     if h.value not in opts:
                         opts += (str(h.value),)
@@ -171,8 +207,9 @@ class TableMixin(SessionState):
             return
         data: list[np.ndarray] = []
         series: list[dict] = [{"label": "minFDE m"}]
-        for _p, c, name, color in zip(prefixes, counts, (self.app.predictor.name, cmp.name if cmp else ""),
-                                     ("#16a048", "#ff820e")):
+        for _p, c, name, color in zip(
+            prefixes, counts, (self.app.predictor.name, cmp.name if cmp else ""), ("#16a048", "#ff820e")
+        ):
             x, y = step_series(edges, c)
             if not data:
                 data.append(x)
@@ -184,5 +221,10 @@ class TableMixin(SessionState):
                 return
             with self.g_ds_plot_folder:
                 self.g_ds_plot = self.client.gui.add_uplot(
-                    tuple(np.asarray(d, np.float64) for d in data), tuple(series), title="scenes per minFDE bin (K=6)",
-                    aspect=1.6, scales={"x": {"time": False}}, axes=({"label": "minFDE m"}, {"label": "scenes"}))
+                    tuple(np.asarray(d, np.float64) for d in data),
+                    tuple(series),
+                    title="scenes per minFDE bin (K=6)",
+                    aspect=1.6,
+                    scales={"x": {"time": False}},
+                    axes=({"label": "minFDE m"}, {"label": "scenes"}),
+                )

@@ -91,8 +91,10 @@ class TimeMixin(SessionState):
         dt = (f - step) / 10.0
         rel = "the current step" if f == step else f"{dt:+.1f} s from the current step"
         own = "" if step == base.current_step else f" (moved from the scene's own {base.current_step})"
-        return (f"Frame **{f}** of 0–{base.num_timesteps - 1} · {rel}  \n"
-                f"Prediction from step **{step}**{own}; target {self._target_desc()}")
+        return (
+            f"Frame **{f}** of 0–{base.num_timesteps - 1} · {rel}  \n"
+            f"Prediction from step **{step}**{own}; target {self._target_desc()}"
+        )
 
     def _time_refuse(self, msg: str) -> None:
         self.time_note = f"⚠ {md_text(msg)}"
@@ -162,8 +164,9 @@ class TimeMixin(SessionState):
                 if self.frame >= self.base.num_timesteps - 1:
                     self.frame = 0
                 stop = self._play_stop = threading.Event()
-                self._play_thread = threading.Thread(target=self._play_loop, args=(stop,), daemon=True,
-                                                     name=f"pih-play-{self.client.client_id}")
+                self._play_thread = threading.Thread(
+                    target=self._play_loop, args=(stop,), daemon=True, name=f"pih-play-{self.client.client_id}"
+                )
                 self._play_thread.start()
             self.g_play.label = "⏸ Pause" if on else "▶ Play"
 
@@ -204,8 +207,10 @@ class TimeMixin(SessionState):
                 self._time_refuse(f"the prediction is already from step {frame}")
                 return False
             if frame + 1 < need:
-                self._time_refuse(f"frame {frame} has {frame + 1} steps of history; predicting needs {need} "
-                                  f"({need / 10:.0f} s): use frame {need - 1} or later")
+                self._time_refuse(
+                    f"frame {frame} has {frame + 1} steps of history; predicting needs {need} "
+                    f"({need / 10:.0f} s): use frame {need - 1} or later"
+                )
                 return False
             assert self.target is not None  # set with the scene
             why = self._target_problem(self.target, frame)
@@ -237,8 +242,10 @@ class TimeMixin(SessionState):
             target = self.target
             assert target is not None  # set with the scene
             if self._target_problem(target, own) is not None:
-                self.time_note = (f"target {md_code(self.base.agents.track_id[target])} cannot be predicted at step "
-                                  f"{own}: back to the scene's focal agent")
+                self.time_note = (
+                    f"target {md_code(self.base.agents.track_id[target])} cannot be predicted at step "
+                    f"{own}: back to the scene's focal agent"
+                )
                 target = self.base.focal_index
             self.target, self.pred_step, self.frame = target, own, own
             self.scene = self.base.replace(focal_index=target) if target != self.base.focal_index else self.base

@@ -18,20 +18,32 @@ re-exports the public API.
 """
 
 from pih.data.synth.constants import (
-                                      BEHAVIOUR_MAPS,
-                                      BEHAVIOURS,
-                                      DESCRIPTIONS,
-                                      FREE_MOVES,
-                                      MAP_KINDS,
-                                      OFF_MAP_MIN_DIST_M,
-                                      SynthError,
+    BEHAVIOUR_MAPS,
+    BEHAVIOURS,
+    DESCRIPTIONS,
+    FREE_MOVES,
+    MAP_KINDS,
+    OFF_MAP_MIN_DIST_M,
+    SynthError,
 )
 from pih.data.synth.maps import generate_map
 from pih.data.synth.stats import dataset_stats, format_stats
 from pih.data.synth.writer import SAMPLE_SCENES, generate_dataset, generate_scene, simulate_scene, write_sample_scenes
 
 __all__ = [
-    "BEHAVIOURS", "BEHAVIOUR_MAPS", "DESCRIPTIONS", "FREE_MOVES", "MAP_KINDS", "OFF_MAP_MIN_DIST_M", "SAMPLE_SCENES",
-    "SynthError", "dataset_stats", "format_stats", "generate_dataset", "generate_map", "generate_scene",
-    "simulate_scene", "write_sample_scenes",
+    "BEHAVIOURS",
+    "BEHAVIOUR_MAPS",
+    "DESCRIPTIONS",
+    "FREE_MOVES",
+    "MAP_KINDS",
+    "OFF_MAP_MIN_DIST_M",
+    "SAMPLE_SCENES",
+    "SynthError",
+    "dataset_stats",
+    "format_stats",
+    "generate_dataset",
+    "generate_map",
+    "generate_scene",
+    "simulate_scene",
+    "write_sample_scenes",
 ]

@@ -43,14 +43,15 @@ from pih.data.synth.traffic import _Agent, _vehicle
 #: trigger(s_now, v_now) -> (new focal path, extra stops, keep old stops) or None (no room there).
 _Trigger = Callable[[float, float], "tuple[_Raw, list, bool] | None"]
 
+
 @dataclass
 class _Plan:
     """The focal's staged behaviour: its path, where the key event happens and when."""
 
     behaviour: str
     focal: _Agent
-    lane_raw: _Raw          # the focal's lane route before any manoeuvre (leaders/followers use it)
-    s_event: float          # arc length of the key event on the focal path (stops: < 0, timed by speed)
+    lane_raw: _Raw  # the focal's lane route before any manoeuvre (leaders/followers use it)
+    s_event: float  # arc length of the key event on the focal path (stops: < 0, timed by speed)
     entry_heading: float | None
     cause: str = ""
     side: str = ""
@@ -64,20 +65,19 @@ class _Plan:
     window_start: int | None = None
 
 
-
 @dataclass
 class _Route:
     """What a planner starts from: the focal's lane route through the anchor lane, and its speed."""
 
     rng: np.random.Generator
     info: _MapInfo
-    plan: _Plan        # the plan being drawn; triggers record ``plan.side`` on it
-    anchor: int        # the lane the behaviour is staged around
-    route: list[int]   # lanes of the focal's route, oldest first
-    s_anchor: float    # arc length on the route where the anchor lane starts
-    a_len: float       # length of the anchor lane
+    plan: _Plan  # the plan being drawn; triggers record ``plan.side`` on it
+    anchor: int  # the lane the behaviour is staged around
+    route: list[int]  # lanes of the focal's route, oldest first
+    s_anchor: float  # arc length on the route where the anchor lane starts
+    a_len: float  # length of the anchor lane
     entries: list[int]  # positions in ``route`` of lanes that enter an intersection
-    v_f: float         # the focal's desired speed, m/s
+    v_f: float  # the focal's desired speed, m/s
 
     @property
     def lane_raw(self) -> _Raw:
@@ -174,9 +174,18 @@ def _stage_no_successor(r: _Route) -> _Stage:
         ext_pts, _ = _integrate(end_p, end_yaw, [(250.0, 0.0, 0.0)], ds=2.0)
     else:
         k = float(rng.choice([-1, 1]) * rng.uniform(1 / 120, 1 / 45))
-        ext_pts, _ = _integrate(end_p, end_yaw, [(float(rng.uniform(5, 20)), 0.0, 0.0), (20.0, 0.0, k),
-                                                   (float(rng.uniform(15, 40)), k, k), (20.0, k, 0.0),
-                                                   (220.0, 0.0, 0.0)], ds=2.0)
+        ext_pts, _ = _integrate(
+            end_p,
+            end_yaw,
+            [
+                (float(rng.uniform(5, 20)), 0.0, 0.0),
+                (20.0, 0.0, k),
+                (float(rng.uniform(15, 40)), k, k),
+                (20.0, k, 0.0),
+                (220.0, 0.0, 0.0),
+            ],
+            ds=2.0,
+        )
     return _Stage(r.s_anchor + r.a_len, raw=_Raw.join(r.lane_raw, _Raw.free(ext_pts[1:])))
 
 
@@ -292,8 +301,11 @@ def _stage_pull_off(r: _Route) -> _Stage:
         lot = p1 + d1 * np.arange(1.0, inside + 120.0, 1.0)[:, None]
         s_lot = s_p + float(_cum_length(np.concatenate([[p0], curve]))[-1]) + inside
         plan.side = f"{math.degrees(phi):.0f} deg"
-        return (_Raw.join(lane_raw.cut(s_p), _Raw.free(curve), _Raw.free(lot)),
-                [(s_lot, 0, SIM_STEPS + 1, 10 ** 6)], False)
+        return (
+            _Raw.join(lane_raw.cut(s_p), _Raw.free(curve), _Raw.free(lot)),
+            [(s_lot, 0, SIM_STEPS + 1, 10**6)],
+            False,
+        )
 
     return _Stage(s_event, trigger=trigger)
 
@@ -306,12 +318,12 @@ def _stage_stop(r: _Route) -> _Stage:
     cause = str(causes[int(rng.integers(len(causes)))])
     if cause in ("light", "sign"):
         k = r.entries[0]
-        s_event = float(sum(r.info.length[l] for l in r.route[:k + 1])) - 3.0
+        s_event = float(sum(r.info.length[l] for l in r.route[: k + 1])) - 3.0
     else:
         s_event = r.s_anchor + float(rng.uniform(0, r.a_len))
     stage = _Stage(s_event, cause=cause)
     if cause == "yield":
-        wait = int(rng.integers(15, 60)) if rng.random() < 0.7 else 10 ** 6
+        wait = int(rng.integers(15, 60)) if rng.random() < 0.7 else 10**6
         decel = float(rng.uniform(1.5, 3.0))
         lane_raw = r.lane_raw
 

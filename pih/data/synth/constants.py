@@ -17,15 +17,31 @@ WINDOW_SLACK = SIM_STEPS - NUM_STEPS
 LANE_WIDTH_M = (3.3, 3.8)
 
 BEHAVIOURS: tuple[str, ...] = (
-    "lane_keep", "left_turn", "right_turn", "lane_change", "stop", "merge", "curved_road",
-    "u_turn", "no_successor", "pull_off",
+    "lane_keep",
+    "left_turn",
+    "right_turn",
+    "lane_change",
+    "stop",
+    "merge",
+    "curved_road",
+    "u_turn",
+    "no_successor",
+    "pull_off",
 )
 MAP_KINDS: tuple[str, ...] = ("straight", "curved", "four_way", "t_junction", "merge", "dead_end")
 FREE_MOVES = ("u_turn", "no_successor", "pull_off")
 #: Focal behaviour mix when none is asked for (fractions sum to 1).
 DEFAULT_MIX: dict[str, float] = {
-    "lane_keep": 0.13, "left_turn": 0.12, "right_turn": 0.11, "lane_change": 0.12, "stop": 0.12,
-    "merge": 0.07, "curved_road": 0.08, "u_turn": 0.08, "no_successor": 0.08, "pull_off": 0.09,
+    "lane_keep": 0.13,
+    "left_turn": 0.12,
+    "right_turn": 0.11,
+    "lane_change": 0.12,
+    "stop": 0.12,
+    "merge": 0.07,
+    "curved_road": 0.08,
+    "u_turn": 0.08,
+    "no_successor": 0.08,
+    "pull_off": 0.09,
 }
 #: Synthetic map kinds on which each behaviour can be staged.
 BEHAVIOUR_MAPS: dict[str, tuple[str, ...]] = {
@@ -42,9 +58,16 @@ BEHAVIOUR_MAPS: dict[str, tuple[str, ...]] = {
 }
 #: Window step (0-based, within the written 110) at which each behaviour's key event happens.
 EVENT_STEP_RANGE: dict[str, tuple[int, int]] = {
-    "lane_keep": (50, 80), "left_turn": (48, 58), "right_turn": (48, 58), "lane_change": (50, 60),
-    "stop": (63, 80), "merge": (56, 72), "curved_road": (48, 56), "u_turn": (45, 50),
-    "no_successor": (52, 64), "pull_off": (50, 58),
+    "lane_keep": (50, 80),
+    "left_turn": (48, 58),
+    "right_turn": (48, 58),
+    "lane_change": (50, 60),
+    "stop": (63, 80),
+    "merge": (56, 72),
+    "curved_road": (48, 56),
+    "u_turn": (45, 50),
+    "no_successor": (52, 64),
+    "pull_off": (50, 58),
 }
 #: Final focal position must be at least this far from every lane centreline for off-map moves.
 OFF_MAP_MIN_DIST_M = 5.0

@@ -37,8 +37,9 @@ def _headings(pts: np.ndarray) -> np.ndarray:
     return np.arctan2(d[:, 1], d[:, 0])
 
 
-def _integrate(start: np.ndarray, yaw0: float, pieces: list[tuple[float, float, float]],
-               ds: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def _integrate(
+    start: np.ndarray, yaw0: float, pieces: list[tuple[float, float, float]], ds: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Reference line from (length_m, curvature_start, curvature_end) pieces (clothoid ramps).
 
     Returns points [K, 2] every ``ds`` metres and their headings [K].
@@ -73,7 +74,7 @@ def _hermite(p0, yaw0, p1, yaw1, n: int = 64) -> np.ndarray:
     c0 = p0 + ctrl * np.array([math.cos(yaw0), math.sin(yaw0)])
     c1 = p1 - ctrl * np.array([math.cos(yaw1), math.sin(yaw1)])
     u = np.linspace(0.0, 1.0, n)[:, None]
-    return ((1 - u) ** 3) * p0 + 3 * ((1 - u) ** 2) * u * c0 + 3 * (1 - u) * u * u * c1 + (u ** 3) * p1
+    return ((1 - u) ** 3) * p0 + 3 * ((1 - u) ** 2) * u * c0 + 3 * (1 - u) * u * u * c1 + (u**3) * p1
 
 
 def _point_lane_distance(points: np.ndarray, centerlines: np.ndarray) -> np.ndarray:

@@ -56,8 +56,9 @@ def _timing_shift(plan: _Plan, sim: _SimOut) -> float:
     return float(np.clip(shift, -120.0, 120.0))
 
 
-def _check_label(plan: _Plan, info: _MapInfo, pos: np.ndarray, yaw: np.ndarray, speed: np.ndarray,
-                 lane: np.ndarray, event: int) -> None:
+def _check_label(
+    plan: _Plan, info: _MapInfo, pos: np.ndarray, yaw: np.ndarray, speed: np.ndarray, lane: np.ndarray, event: int
+) -> None:
     """Raise _Retry unless the noise-free focal window ([T, 2], [T], [T], [T]) shows ``plan.behaviour``
     in its future part (steps NUM_OBSERVED..NUM_STEPS-1)."""
     c = NUM_OBSERVED - 1
@@ -101,8 +102,11 @@ def _check_label(plan: _Plan, info: _MapInfo, pos: np.ndarray, yaw: np.ndarray, 
 def _describe(plan: _Plan, speed_mps: float, n_others: int) -> str:
     what = DESCRIPTIONS[plan.behaviour]
     detail = {
-        "light": " at a red light", "sign": " at a stop sign", "yield": " to yield",
-        "leader": " behind a stopping vehicle", "parked": " behind a stationary vehicle",
+        "light": " at a red light",
+        "sign": " at a stop sign",
+        "yield": " to yield",
+        "leader": " behind a stopping vehicle",
+        "parked": " behind a stationary vehicle",
     }.get(plan.cause, "")
     if plan.behaviour == "lane_change":
         detail = f" to the {plan.side}"

@@ -32,8 +32,14 @@ class _MapBuilder:
         self.areas: list[np.ndarray] = []
         self.crosswalks: list[tuple[np.ndarray, np.ndarray]] = []
 
-    def lane(self, left: np.ndarray, right: np.ndarray, inter: bool = False,
-             lmark: str = "DASHED_WHITE", rmark: str = "DASHED_WHITE") -> int:
+    def lane(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        inter: bool = False,
+        lmark: str = "DASHED_WHITE",
+        rmark: str = "DASHED_WHITE",
+    ) -> int:
         lid = self.next_id
         self.next_id += int(self.rng.integers(1, 40))
         self.ids.append(lid)
@@ -64,9 +70,17 @@ class _MapBuilder:
             return np.round(np.asarray(x)[:, :2] @ r.T, 3)
 
         lanes = LaneGraph.build(
-            self.ids, [tf(b) for b in self.left], [tf(b) for b in self.right], self.inter,
-            ["VEHICLE"] * len(self.ids), [self.succ[i] for i in self.ids], [self.pred[i] for i in self.ids],
-            [self.ln.get(i) for i in self.ids], [self.rn.get(i) for i in self.ids], self.lmark, self.rmark,
+            self.ids,
+            [tf(b) for b in self.left],
+            [tf(b) for b in self.right],
+            self.inter,
+            ["VEHICLE"] * len(self.ids),
+            [self.succ[i] for i in self.ids],
+            [self.pred[i] for i in self.ids],
+            [self.ln.get(i) for i in self.ids],
+            [self.rn.get(i) for i in self.ids],
+            self.lmark,
+            self.rmark,
         )
         base = self.next_id + 1000
         areas = MapAreas.build(
@@ -112,8 +126,16 @@ def _road_cuts(rng: np.random.Generator, length: int, must: tuple[int, ...] = ()
     return sorted(set(out))
 
 
-def _add_road(mb: _MapBuilder, pts: np.ndarray, yaw: np.ndarray, n_fwd: int, n_bwd: int, width: float,
-              cuts: list[int], area: bool = True) -> _Road:
+def _add_road(
+    mb: _MapBuilder,
+    pts: np.ndarray,
+    yaw: np.ndarray,
+    n_fwd: int,
+    n_bwd: int,
+    width: float,
+    cuts: list[int],
+    area: bool = True,
+) -> _Road:
     """Lanes of a road along a 1 m reference (``pts`` [K, 2], ``yaw`` [K]): n_fwd lanes to its
     right travelling along it, n_bwd lanes to its left travelling against it."""
     kappa = np.abs(np.gradient(np.unwrap(yaw)))
@@ -122,20 +144,32 @@ def _add_road(mb: _MapBuilder, pts: np.ndarray, yaw: np.ndarray, n_fwd: int, n_b
     for k in range(n_fwd):
         row = []
         for i0, i1 in zip(cuts[:-1], cuts[1:]):
-            idx = _sub_idx(i0, i1, bool(kappa[i0:i1 + 1].max() > 1e-3))
+            idx = _sub_idx(i0, i1, bool(kappa[i0 : i1 + 1].max() > 1e-3))
             lb = _offset(pts[idx], yaw[idx], -k * width)
             rb = _offset(pts[idx], yaw[idx], -(k + 1) * width)
-            row.append(mb.lane(lb, rb, lmark="DOUBLE_SOLID_YELLOW" if k == 0 and n_bwd else "DASHED_WHITE",
-                               rmark="SOLID_WHITE" if k == n_fwd - 1 else "DASHED_WHITE"))
+            row.append(
+                mb.lane(
+                    lb,
+                    rb,
+                    lmark="DOUBLE_SOLID_YELLOW" if k == 0 and n_bwd else "DASHED_WHITE",
+                    rmark="SOLID_WHITE" if k == n_fwd - 1 else "DASHED_WHITE",
+                )
+            )
         fwd.append(row)
     for k in range(n_bwd):
         row = []
         for i0, i1 in reversed(list(zip(cuts[:-1], cuts[1:]))):
-            idx = _sub_idx(i0, i1, bool(kappa[i0:i1 + 1].max() > 1e-3))[::-1]
+            idx = _sub_idx(i0, i1, bool(kappa[i0 : i1 + 1].max() > 1e-3))[::-1]
             lb = _offset(pts[idx], yaw[idx], k * width)
             rb = _offset(pts[idx], yaw[idx], (k + 1) * width)
-            row.append(mb.lane(lb, rb, lmark="DOUBLE_SOLID_YELLOW" if k == 0 and n_fwd else "DASHED_WHITE",
-                               rmark="SOLID_WHITE" if k == n_bwd - 1 else "DASHED_WHITE"))
+            row.append(
+                mb.lane(
+                    lb,
+                    rb,
+                    lmark="DOUBLE_SOLID_YELLOW" if k == 0 and n_fwd else "DASHED_WHITE",
+                    rmark="SOLID_WHITE" if k == n_bwd - 1 else "DASHED_WHITE",
+                )
+            )
         bwd.append(row)
     for rows in (fwd, bwd):
         for k, row in enumerate(rows):
@@ -153,7 +187,7 @@ def _add_road(mb: _MapBuilder, pts: np.ndarray, yaw: np.ndarray, n_fwd: int, n_b
 
 
 def _lane_counts(rng: np.random.Generator, min_lanes: int = 1) -> tuple[int, int]:
-    p = np.array([0.3, 0.45, 0.25])[min_lanes - 1:]
+    p = np.array([0.3, 0.45, 0.25])[min_lanes - 1 :]
     choices = np.arange(min_lanes, 4)
     return int(rng.choice(choices, p=p / p.sum())), int(rng.choice(choices, p=p / p.sum()))
 
@@ -180,8 +214,9 @@ def _map_curved(mb: _MapBuilder, rng: np.random.Generator, min_lanes: int) -> No
         sign = -sign if rng.random() < 0.7 else sign
     pts, yaw = _integrate(np.array([0.0, 0.0]), 0.0, pieces)
     n_fwd, n_bwd = _lane_counts(rng, min_lanes)
-    road = _add_road(mb, pts, yaw, n_fwd, n_bwd, float(rng.uniform(*LANE_WIDTH_M)),
-                     _road_cuts(rng, len(pts) - 1, max_piece=44))
+    road = _add_road(
+        mb, pts, yaw, n_fwd, n_bwd, float(rng.uniform(*LANE_WIDTH_M)), _road_cuts(rng, len(pts) - 1, max_piece=44)
+    )
     _maybe_crosswalk(mb, rng, road)
 
 
@@ -254,15 +289,22 @@ def _map_merge(mb: _MapBuilder, rng: np.random.Generator, min_lanes: int) -> Non
     p0 = p1 - back * np.array([math.cos(y0), math.sin(y0)]) + side * np.array([math.sin(y0), -math.cos(y0)])
     ramp = _resample(_hermite(p0, y0 + math.atan2(side, back) * 0.9, p1, y0, n=200), 1.0)
     ryaw = _headings(ramp)
-    ramp_road = _add_road(mb, _offset(ramp, ryaw, 0.5 * width), ryaw, 1, 0, width,
-                          _road_cuts(rng, len(ramp) - 1), area=False)
+    ramp_road = _add_road(
+        mb, _offset(ramp, ryaw, 0.5 * width), ryaw, 1, 0, width, _road_cuts(rng, len(ramp) - 1), area=False
+    )
     mb.link(ramp_road.fwd[0][-1], chain[0])
     idx = _sub_idx(0, len(ramp) - 1, True)
-    mb.areas.append(np.concatenate([_offset(ramp[idx], ryaw[idx], 0.5 * width + 0.5),
-                                    _offset(ramp[idx], ryaw[idx], -0.5 * width - 0.5)[::-1]]))
+    mb.areas.append(
+        np.concatenate(
+            [_offset(ramp[idx], ryaw[idx], 0.5 * width + 0.5), _offset(ramp[idx], ryaw[idx], -0.5 * width - 0.5)[::-1]]
+        )
+    )
     idx = np.arange(s_start, s_end + 1, 5)
-    mb.areas.append(np.concatenate([_offset(pts[idx], yaw[idx], -n_fwd * width),
-                                    _offset(pts[idx], yaw[idx], -(n_fwd + 1) * width - 0.5)[::-1]]))
+    mb.areas.append(
+        np.concatenate(
+            [_offset(pts[idx], yaw[idx], -n_fwd * width), _offset(pts[idx], yaw[idx], -(n_fwd + 1) * width - 0.5)[::-1]]
+        )
+    )
 
 
 def _map_intersection(mb: _MapBuilder, rng: np.random.Generator, n_arms: int, min_lanes: int) -> None:
@@ -329,8 +371,9 @@ def _connector(mb: _MapBuilder, arm_in: _Road, k: int, arm_out: _Road, m: int, w
     centre = _hermite(p0, y0, p1, y1, n=16)
     yaw = _headings(centre)
     yaw[0], yaw[-1] = y0, y1
-    lid = mb.lane(_offset(centre, yaw, 0.5 * width), _offset(centre, yaw, -0.5 * width), inter=True,
-                  lmark="NONE", rmark="NONE")
+    lid = mb.lane(
+        _offset(centre, yaw, 0.5 * width), _offset(centre, yaw, -0.5 * width), inter=True, lmark="NONE", rmark="NONE"
+    )
     mb.link(arm_in.bwd[k][-1], lid)
     mb.link(lid, arm_out.fwd[m][0])
 

@@ -78,8 +78,14 @@ def _choose_successor(rng: np.random.Generator, info: _MapInfo, lane: int, mode:
     return int(options[int(rng.integers(len(options)))])
 
 
-def _route_forward(rng: np.random.Generator, info: _MapInfo, start: int, length_m: float, mode: str = "random",
-                   seen: set[int] | None = None) -> list[int]:
+def _route_forward(
+    rng: np.random.Generator,
+    info: _MapInfo,
+    start: int,
+    length_m: float,
+    mode: str = "random",
+    seen: set[int] | None = None,
+) -> list[int]:
     """Lanes from ``start`` along successors until ``length_m`` is covered or the graph ends."""
     route, seen = [start], set(seen or ()) | {start}
     total = float(info.length[start])
@@ -145,8 +151,11 @@ class _Raw:
     @staticmethod
     def join(*parts: _Raw) -> _Raw:
         parts = tuple(p for p in parts if len(p.pts))
-        return _Raw(np.concatenate([p.pts for p in parts]), np.concatenate([p.lane for p in parts]),
-                    np.concatenate([p.slane for p in parts]))
+        return _Raw(
+            np.concatenate([p.pts for p in parts]),
+            np.concatenate([p.lane for p in parts]),
+            np.concatenate([p.slane for p in parts]),
+        )
 
     @staticmethod
     def free(pts: np.ndarray) -> _Raw:

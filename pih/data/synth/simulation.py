@@ -67,17 +67,18 @@ def _signal_stops(rng: np.random.Generator, info: _MapInfo, plan: _Plan, lane_at
         s_stop = float(c + 1) - 3.0
         g = green.get(int(bn))
         if g is None:
-            per_agent[r].append((s_stop, 0, inf, 10 ** 6))
+            per_agent[r].append((s_stop, 0, inf, 10**6))
             continue
         if g[0] > 0:
-            per_agent[r].append((s_stop, 0, g[0], 10 ** 6))
+            per_agent[r].append((s_stop, 0, g[0], 10**6))
         if g[1] < inf:
-            per_agent[r].append((s_stop, g[1], inf, 10 ** 6))
+            per_agent[r].append((s_stop, g[1], inf, 10**6))
     return per_agent
 
 
-def _prepare_paths(info: _MapInfo, raws: list[_Raw], offsets: np.ndarray, a_lat: np.ndarray, b_comf: np.ndarray,
-                   n_pts: int) -> tuple[np.ndarray, ...]:
+def _prepare_paths(
+    info: _MapInfo, raws: list[_Raw], offsets: np.ndarray, a_lat: np.ndarray, b_comf: np.ndarray, n_pts: int
+) -> tuple[np.ndarray, ...]:
     """Resampled reference paths of B agents and what the simulator reads from them:
     path [B, S, 2], unit tangent [B, S, 2], lane [B, S], slane [B, S], speed envelope [B, S],
     lane offsets M [B, N] (arc length on the path where each lane starts; NaN: not on it)."""
@@ -98,7 +99,7 @@ def _prepare_paths(info: _MapInfo, raws: list[_Raw], offsets: np.ndarray, a_lat:
     c = np.cumsum(np.pad(kappa, ((0, 0), (3, 3)), mode="edge"), axis=1)
     kappa = (c[:, 6:] - c[:, :-6]) / 6.0
     kappa = np.pad(kappa, ((0, 0), (0, n_pts - kappa.shape[1])), mode="edge")
-    vc2 = np.minimum(a_lat[:, None] / np.maximum(kappa, 1e-4), 40.0 ** 2)
+    vc2 = np.minimum(a_lat[:, None] / np.maximum(kappa, 1e-4), 40.0**2)
     s_grid = np.arange(n_pts) * ds
     env = np.minimum.accumulate((vc2 + 2 * b_comf[:, None] * s_grid)[:, ::-1], axis=1)[:, ::-1]
     v_cap = np.sqrt(np.maximum(env - 2 * b_comf[:, None] * s_grid, 0.0))
@@ -129,8 +130,9 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
     offsets = np.array([ag.lateral_offset_m for ag in agents])
     a_lat = np.array([ag.a_lat for ag in agents])
     b_comf = np.array([ag.b_comf for ag in agents])
-    path, tang, lane_at, slane_at, v_cap, M, cover = _prepare_paths(info, [ag.raw for ag in agents], offsets, a_lat,
-                                                             b_comf, n_pts)
+    path, tang, lane_at, slane_at, v_cap, M, cover = _prepare_paths(
+        info, [ag.raw for ag in agents], offsets, a_lat, b_comf, n_pts
+    )
     # Stops: the agents' own, plus traffic lights for those that obey them.
     sig = _signal_stops(rng, info, plan, lane_at)
     stops = [list(ag.stops) + (sig[i] if ag.follows_signals else []) for i, ag in enumerate(agents)]
@@ -138,7 +140,7 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
     stop_s = np.full((a, k_max), 1e9)
     stop_on = np.full((a, k_max), SIM_STEPS + 1)
     stop_off = np.full((a, k_max), SIM_STEPS + 1)
-    stop_wait = np.full((a, k_max), 10 ** 6)
+    stop_wait = np.full((a, k_max), 10**6)
     for i, row in enumerate(stops):
         for j, (s_k, on_k, off_k, w_k) in enumerate(row):
             stop_s[i, j], stop_on[i, j], stop_off[i, j], stop_wait[i, j] = s_k, on_k, off_k, w_k
@@ -268,5 +270,14 @@ def _simulate(rng: np.random.Generator, info: _MapInfo, plan: _Plan, agents: lis
         else:
             s = s + (x - x_prev) * tx[kf] + (y - y_prev) * ty[kf]
     out_pos = np.stack([out_x.T, out_y.T], -1)
-    return _SimOut(out_pos, out_yaw.T.copy(), out_v.T.copy(), out_acc.T.copy(), out_w.T.copy(), out_s.T.copy(),
-                   out_lane.T.copy(), path, v_cap)
+    return _SimOut(
+        out_pos,
+        out_yaw.T.copy(),
+        out_v.T.copy(),
+        out_acc.T.copy(),
+        out_w.T.copy(),
+        out_s.T.copy(),
+        out_lane.T.copy(),
+        path,
+        v_cap,
+    )

@@ -35,8 +35,11 @@ def _real_scenes(real_dirs: list[Path]) -> list[Scene]:
     scenes: list[Scene] = []
     for root in real_dirs:
         root = Path(root)
-        logs = [root] if (root / "annotations.feather").is_file() else sorted(
-            p.parent for p in root.rglob("annotations.feather"))
+        logs = (
+            [root]
+            if (root / "annotations.feather").is_file()
+            else sorted(p.parent for p in root.rglob("annotations.feather"))
+        )
         for log in logs:
             scenes += cut_windows(read_sensor_log(log))
         if not logs or any(root.rglob("scenario_*.parquet")):
@@ -98,18 +101,23 @@ def dataset_stats(data_dir: Path, real_dirs: list[Path] | None = None, horizon_s
 
 def format_stats(stats: dict) -> str:
     """A terminal table of :func:`dataset_stats`."""
+
     def fmt(x: float | None) -> str:
         return "   -  " if x is None else f"{x:6.2f}"
 
     h = stats["horizon_steps"] * DT_S
-    lines = [f"{stats['num_scenes']} scenes in {stats['data_dir']}  "
-             f"(mean {stats['agents_per_scene_mean']:.1f} agents, focal median speed "
-             f"{stats['focal_speed_mps_median']:.1f} m/s)",
-             f"{'behaviour':14s} {'share':>6s} {'count':>6s}  CV {h:.0f} s error: {'median':>6s} {'mean':>6s} m"]
+    lines = [
+        f"{stats['num_scenes']} scenes in {stats['data_dir']}  "
+        f"(mean {stats['agents_per_scene_mean']:.1f} agents, focal median speed "
+        f"{stats['focal_speed_mps_median']:.1f} m/s)",
+        f"{'behaviour':14s} {'share':>6s} {'count':>6s}  CV {h:.0f} s error: {'median':>6s} {'mean':>6s} m",
+    ]
     for b, frac in stats["behaviour_fraction"].items():
         e = stats["cv_error_by_behaviour"].get(b, {})
-        lines.append(f"{b:14s} {frac * 100:5.1f}% {stats['behaviour_count'][b]:6d}  {'':14s}"
-                     f"{fmt(e.get('median_m'))} {fmt(e.get('mean_m'))}")
+        lines.append(
+            f"{b:14s} {frac * 100:5.1f}% {stats['behaviour_count'][b]:6d}  {'':14s}"
+            f"{fmt(e.get('median_m'))} {fmt(e.get('mean_m'))}"
+        )
     e = stats["cv_error"]
     lines.append(f"{'synthetic':14s} {'':6s} {e['count']:6d}  {'':14s}{fmt(e['median_m'])} {fmt(e['mean_m'])}")
     if "real" in stats:
@@ -117,6 +125,8 @@ def format_stats(stats: dict) -> str:
         lines.append(f"{'real AV2':14s} {'':6s} {r['count']:6d}  {'':14s}{fmt(r['median_m'])} {fmt(r['mean_m'])}")
         if e["median_m"] is not None and r["median_m"] is not None:
             verdict = "harder" if e["median_m"] >= r["median_m"] else "EASIER"
-            lines.append(f"synthetic is {verdict} than real for constant velocity "
-                         f"(median {e['median_m']:.2f} vs {r['median_m']:.2f} m)")
+            lines.append(
+                f"synthetic is {verdict} than real for constant velocity "
+                f"(median {e['median_m']:.2f} vs {r['median_m']:.2f} m)"
+            )
     return "\n".join(lines)

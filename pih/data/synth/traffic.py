@@ -38,8 +38,9 @@ class _Agent:
     role: str = "other"  # focal, leader, follower (these share the focal's lane route), parked, other
 
 
-def _speed_schedule(rng: np.random.Generator, base: float, changes: int, lo: float = 3.0, hi: float = 22.0,
-                    pulses: int = 0) -> np.ndarray:
+def _speed_schedule(
+    rng: np.random.Generator, base: float, changes: int, lo: float = 3.0, hi: float = 22.0, pulses: int = 0
+) -> np.ndarray:
     """[SIM_STEPS] desired speed: ``base`` with smooth ramps to new levels and braking pulses."""
     t = np.arange(SIM_STEPS, dtype=np.float64)
     knots_t, knots_v = [0.0], [base]
@@ -57,14 +58,28 @@ def _speed_schedule(rng: np.random.Generator, base: float, changes: int, lo: flo
     return v
 
 
-def _vehicle(rng: np.random.Generator, raw: _Raw, s_init: float, v_des: float, changes: int = 1,
-             pulses: int = 0, bus: bool = False) -> _Agent:
+def _vehicle(
+    rng: np.random.Generator,
+    raw: _Raw,
+    s_init: float,
+    v_des: float,
+    changes: int = 1,
+    pulses: int = 0,
+    bus: bool = False,
+) -> _Agent:
     size = (12.0, 2.6) if bus else (float(rng.uniform(4.2, 5.2)), float(rng.uniform(1.8, 2.05)))
     return _Agent(
-        object_type="bus" if bus else "vehicle", raw=raw, s_init=s_init, v_init=v_des * float(rng.uniform(0.75, 1.0)),
-        vdes_t=_speed_schedule(rng, v_des, changes, pulses=pulses), size_m=size,
-        a_max=float(rng.uniform(1.2, 2.6)), b_comf=float(rng.uniform(1.6, 3.0)),
-        headway_s=float(rng.uniform(0.9, 1.8)), gap_m=float(rng.uniform(2.0, 3.5)), a_lat=float(rng.uniform(1.8, 3.0)),
+        object_type="bus" if bus else "vehicle",
+        raw=raw,
+        s_init=s_init,
+        v_init=v_des * float(rng.uniform(0.75, 1.0)),
+        vdes_t=_speed_schedule(rng, v_des, changes, pulses=pulses),
+        size_m=size,
+        a_max=float(rng.uniform(1.2, 2.6)),
+        b_comf=float(rng.uniform(1.6, 3.0)),
+        headway_s=float(rng.uniform(0.9, 1.8)),
+        gap_m=float(rng.uniform(2.0, 3.5)),
+        a_lat=float(rng.uniform(1.8, 3.0)),
     )
 
 
@@ -85,7 +100,7 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
         park = _vehicle(rng, plan.lane_raw, plan.parked_s, 0.0, changes=0)
         park.v_init = 0.0
         park.vdes_t[:] = 0.0
-        park.stops.append((plan.parked_s + park.size_m[0] / 2 + 0.3, 0, SIM_STEPS + 1, 10 ** 6))
+        park.stops.append((plan.parked_s + park.size_m[0] / 2 + 0.3, 0, SIM_STEPS + 1, 10**6))
         park.follows_signals = False
         park.role = "parked"
         agents.append(park)
@@ -98,11 +113,13 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
         p = plan.lane_raw.at(np.array([s_l]))[0][0]
         if s_l > f.s_init + 10 and free_spot(p, 8.0):
             slow = float(rng.uniform(0.7, 0.9)) if b == "lane_change" else float(rng.uniform(0.8, 1.05))
-            lead = _vehicle(rng, plan.lane_raw, s_l, v_f * slow, changes=int(rng.integers(0, 2)),
-                            pulses=int(rng.integers(1, 3)))
+            lead = _vehicle(
+                rng, plan.lane_raw, s_l, v_f * slow, changes=int(rng.integers(0, 2)), pulses=int(rng.integers(1, 3))
+            )
             if plan.leader_stop_s is not None:
-                lead.stops.append((plan.leader_stop_s, 0, SIM_STEPS + 1,
-                                   int(rng.integers(20, 60)) if rng.random() < 0.6 else 10 ** 6))
+                lead.stops.append(
+                    (plan.leader_stop_s, 0, SIM_STEPS + 1, int(rng.integers(20, 60)) if rng.random() < 0.6 else 10**6)
+                )
             lead.role = "leader"
             agents.append(lead)
             occupied.append(p)
@@ -111,8 +128,9 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
         if s_b > 0:
             p = plan.lane_raw.at(np.array([s_b]))[0][0]
             if free_spot(p, 8.0):
-                follow = _vehicle(rng, plan.lane_raw, s_b, v_f * float(rng.uniform(0.9, 1.15)),
-                                  changes=int(rng.integers(0, 2)))
+                follow = _vehicle(
+                    rng, plan.lane_raw, s_b, v_f * float(rng.uniform(0.9, 1.15)), changes=int(rng.integers(0, 2))
+                )
                 follow.role = "follower"
                 agents.append(follow)
                 occupied.append(p)
@@ -134,8 +152,15 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
         route = _route_forward(rng, info, lane, _needed_length(v_des) + u)
         raw = _raw_route(info, route)
         bus = rng.random() < 0.07
-        ag = _vehicle(rng, raw, u, v_des * (0.8 if bus else 1.0), changes=int(rng.integers(0, 3)),
-                      pulses=int(rng.random() < 0.25), bus=bus)
+        ag = _vehicle(
+            rng,
+            raw,
+            u,
+            v_des * (0.8 if bus else 1.0),
+            changes=int(rng.integers(0, 3)),
+            pulses=int(rng.random() < 0.25),
+            bus=bus,
+        )
         if rng.random() < 0.22:  # a lane change somewhere ahead
             s_lc = u + float(rng.uniform(5, 90))
             _, l_arr, _ = raw.at(np.array([s_lc]))
@@ -164,9 +189,23 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
                 continue
             v_des = float(rng.uniform(3.5, 6.5))
             raw = _raw_route(info, _route_forward(rng, info, lane, _needed_length(v_des) + u, "straight"))
-            agents.append(_Agent("cyclist", raw, u, v_des * 0.9, _speed_schedule(rng, v_des, 1, 2.0, 8.0),
-                                 (1.8, 0.7), a_max=1.0, b_comf=2.0, headway_s=1.0, gap_m=2.0, a_lat=2.0,
-                                 yaw_rate_max=1.2, lateral_offset_m=-1.1))
+            agents.append(
+                _Agent(
+                    "cyclist",
+                    raw,
+                    u,
+                    v_des * 0.9,
+                    _speed_schedule(rng, v_des, 1, 2.0, 8.0),
+                    (1.8, 0.7),
+                    a_max=1.0,
+                    b_comf=2.0,
+                    headway_s=1.0,
+                    gap_m=2.0,
+                    a_lat=2.0,
+                    yaw_rate_max=1.2,
+                    lateral_offset_m=-1.1,
+                )
+            )
             occupied.append(p)
         for _ in range(int(rng.random() < 0.5) * int(rng.integers(1, 4))):
             lane = int(right[int(rng.integers(len(right)))])
@@ -178,7 +217,20 @@ def _spawn_others(rng: np.random.Generator, info: _MapInfo, plan: _Plan, centre:
             if rng.random() < 0.5:
                 walk = walk[::-1]
             u = float(rng.uniform(0, max(len(walk) - 30, 1)))
-            agents.append(_Agent("pedestrian", _Raw.free(walk), u, v_des,
-                                 _speed_schedule(rng, v_des, 1, 0.5, 2.0), (0.6, 0.6), a_max=0.6, b_comf=1.0,
-                                 a_lat=1.0, yaw_rate_max=1.5, yaw_acc_max=3.0, follows_signals=False))
+            agents.append(
+                _Agent(
+                    "pedestrian",
+                    _Raw.free(walk),
+                    u,
+                    v_des,
+                    _speed_schedule(rng, v_des, 1, 0.5, 2.0),
+                    (0.6, 0.6),
+                    a_max=0.6,
+                    b_comf=1.0,
+                    a_lat=1.0,
+                    yaw_rate_max=1.5,
+                    yaw_acc_max=3.0,
+                    follows_signals=False,
+                )
+            )
     return agents

@@ -41,9 +41,17 @@ def _choose_behaviour(rng: np.random.Generator, allowed: list[str] | None = None
     return str(names[int(rng.choice(len(names), p=p / p.sum()))])
 
 
-def _build_scene(rng: np.random.Generator, noise_rng: np.random.Generator, info: _MapInfo, map_data: MapData,
-                 scenario_id: str, plan: _Plan, agents: list[_Agent], sim: _SimOut,
-                 observation_noise: bool) -> Scene:
+def _build_scene(
+    rng: np.random.Generator,
+    noise_rng: np.random.Generator,
+    info: _MapInfo,
+    map_data: MapData,
+    scenario_id: str,
+    plan: _Plan,
+    agents: list[_Agent],
+    sim: _SimOut,
+    observation_noise: bool,
+) -> Scene:
     event = _event_step(plan, sim)
     lo, hi = EVENT_STEP_RANGE[plan.behaviour]
     target = int(rng.integers(lo, hi + 1))
@@ -85,14 +93,22 @@ def _build_scene(rng: np.random.Generator, noise_rng: np.random.Generator, info:
         track_id=np.array([str(x) for x in ids]),
         object_type=np.array([ag.object_type for ag in agents_kept]),
         object_category=category.astype(np.int64),
-        position_m=pos, heading_rad=heading, velocity_mps=vel, valid=valid,
+        position_m=pos,
+        heading_rad=heading,
+        velocity_mps=vel,
+        valid=valid,
         size_m=np.array([ag.size_m for ag in agents_kept], dtype=np.float64),
     )
     focal_speed = float(speed[0, NUM_OBSERVED - 1])
     return Scene(
-        scenario_id=scenario_id, city="synthetic",
+        scenario_id=scenario_id,
+        city="synthetic",
         timestamps_ns=np.arange(NUM_STEPS, dtype=np.int64) * int(DT_S * 1e9),
-        num_observed=NUM_OBSERVED, focal_index=0, agents=tracks, lanes=map_data.lanes, areas=map_data.areas,
+        num_observed=NUM_OBSERVED,
+        focal_index=0,
+        agents=tracks,
+        lanes=map_data.lanes,
+        areas=map_data.areas,
         description=_describe(plan, focal_speed, a - 1),
         extras={"behaviour": plan.behaviour, "event_step": int(event - w0), "map_id": 0, "slice_id": ""},
     )
@@ -113,10 +129,17 @@ _INFO_CACHE: dict[int, _MapInfo] = {}
 MAX_TRIES = 6
 
 
-def _attempt(rng: np.random.Generator, info: _MapInfo, map_data: MapData, scenario_id: str, behaviour: str,
-             observation_noise: bool, debug: dict | None = None) -> Scene:
+def _attempt(
+    rng: np.random.Generator,
+    info: _MapInfo,
+    map_data: MapData,
+    scenario_id: str,
+    behaviour: str,
+    observation_noise: bool,
+    debug: dict | None = None,
+) -> Scene:
     """One try at staging ``behaviour``: plan, populate, simulate (re-timed once), cut, check."""
-    noise_rng = np.random.default_rng(int(rng.integers(2 ** 63)))
+    noise_rng = np.random.default_rng(int(rng.integers(2**63)))
     plan = _plan_focal(rng, info, behaviour)
     centre = plan.focal.raw.at(np.array([plan.s_event]))[0][0]
     agents = [plan.focal] + _spawn_others(rng, info, plan, centre)
@@ -139,8 +162,14 @@ def _attempt(rng: np.random.Generator, info: _MapInfo, map_data: MapData, scenar
     return _build_scene(rng, noise_rng, info, map_data, scenario_id, plan, agents, sim, observation_noise)
 
 
-def simulate_scene(rng: np.random.Generator, map_data: MapData, scenario_id: str, behaviour: str | None = None,
-                   *, observation_noise: bool = True) -> Scene:
+def simulate_scene(
+    rng: np.random.Generator,
+    map_data: MapData,
+    scenario_id: str,
+    behaviour: str | None = None,
+    *,
+    observation_noise: bool = True,
+) -> Scene:
     """Populate ``map_data`` (synthetic or a real AV2 map) with traffic and return one Scene.
 
     The focal vehicle shows ``behaviour`` (one of :data:`BEHAVIOURS`; drawn from
@@ -163,8 +192,9 @@ def simulate_scene(rng: np.random.Generator, map_data: MapData, scenario_id: str
             return _attempt(rng, info, map_data, scenario_id, b, observation_noise)
         except _Retry as e:
             reasons.append(f"{b}: {e}")
-    raise SynthError(f"could not realise behaviour {behaviour or 'any'!r} on this map after {MAX_TRIES} tries "
-                     f"(last: {reasons[-1]})")
+    raise SynthError(
+        f"could not realise behaviour {behaviour or 'any'!r} on this map after {MAX_TRIES} tries (last: {reasons[-1]})"
+    )
 
 
 def generate_scene(seed: int, index: int, map_path: Path | None = None, behaviour: str | None = None) -> Scene:
@@ -177,8 +207,10 @@ def generate_scene(seed: int, index: int, map_path: Path | None = None, behaviou
     scenario_id = f"synth_{seed}_{index:06d}"
     if map_path is not None:
         scene = simulate_scene(rng, _read_map_cached(str(map_path)), scenario_id, behaviour)
-        return scene.replace(extras={**scene.extras, "seed": seed, "index": index, "map_kind": "av2"},
-                             description=f"AV2 map {Path(map_path).name}: {scene.description}")
+        return scene.replace(
+            extras={**scene.extras, "seed": seed, "index": index, "map_kind": "av2"},
+            description=f"AV2 map {Path(map_path).name}: {scene.description}",
+        )
     b = behaviour or _choose_behaviour(rng)
     if b not in BEHAVIOURS:
         raise SynthError(f"unknown behaviour {b!r}; choose one of {', '.join(BEHAVIOURS)}")
@@ -191,8 +223,10 @@ def generate_scene(seed: int, index: int, map_path: Path | None = None, behaviou
         except SynthError as e:
             last = e
             continue
-        return scene.replace(extras={**scene.extras, "seed": seed, "index": index, "map_kind": kind},
-                             description=f"Synthetic {kind.replace('_', ' ')} map: {scene.description}")
+        return scene.replace(
+            extras={**scene.extras, "seed": seed, "index": index, "map_kind": kind},
+            description=f"Synthetic {kind.replace('_', ' ')} map: {scene.description}",
+        )
     raise SynthError(f"scene {scenario_id}: {last}")
 
 
@@ -207,8 +241,9 @@ def _write_one(job: tuple[int, int, str, str | None]) -> str:
     return str(write_scenario(scene, out))
 
 
-def generate_dataset(n: int, seed: int, out: Path, map_path: Path | None = None, workers: int = 2,
-                     progress: bool = True) -> list[Path]:
+def generate_dataset(
+    n: int, seed: int, out: Path, map_path: Path | None = None, workers: int = 2, progress: bool = True
+) -> list[Path]:
     """Generate scenes 0..n-1 of ``seed`` and write each as an AV2 scenario folder under ``out``.
 
     Scene i depends only on (seed, i), so the output is identical for any ``workers`` count.
@@ -276,8 +311,14 @@ def write_sample_scenes(out: Path) -> Path:
         scene = generate_scene(seed, 0, behaviour=behaviour)
         write_scenario(scene, out)
         kind = str(scene.extras["map_kind"]).replace("_", " ")
-        index.append({"scenario_id": scene.scenario_id, "behaviour": behaviour,
-                      "title": f"{title} ({kind} map)", "description": scene.description})
+        index.append(
+            {
+                "scenario_id": scene.scenario_id,
+                "behaviour": behaviour,
+                "title": f"{title} ({kind} map)",
+                "description": scene.description,
+            }
+        )
     with open(out / "index.json", "w") as f:
         json.dump(index, f, indent=2)
         f.write("\n")

@@ -156,6 +156,13 @@ class FeatureCache:
         return len(self.scenario_ids)
 
 
+def free_move_paths(cache: FeatureCache) -> np.ndarray:
+    """Ground-truth paths [S, M, 2] of the moving focal agents in a cache: the data the
+    free-move anchors are fitted to (K-means, pih.anchors.fit_free_move_anchors)."""
+    moving = ~np.asarray(cache.arrays["standing"])
+    return np.asarray(cache.arrays["gt_path"])[moving].astype(np.float64)
+
+
 def load_cache(path: Path | str, in_memory: bool = False) -> FeatureCache:
     """Open a cache folder (memory-mapped unless ``in_memory``)."""
     path = Path(path)

@@ -221,8 +221,7 @@ def anchors_fit_cmd(
     import numpy as np
 
     from pih.anchors import fit_free_move_anchors
-    from pih.cache import load_cache
-    from pih.train import free_move_paths
+    from pih.cache import free_move_paths, load_cache
 
     paths = free_move_paths(load_cache(cache))
     anchors = fit_free_move_anchors(paths, num, seed)

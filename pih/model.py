@@ -17,10 +17,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from pih.features import ROAD_INDEX, FeatureConfig, PiHBatch
-from pih.layers import MLP
+from pih.layers import MLP, masked_softmax
 from pih.modules.decoder import TrajectoryDecoder
 from pih.modules.encoders import SpatialEncoder, TemporalEncoder
-from pih.modules.lateral import LateralPredictor, masked_softmax
+from pih.modules.lateral import LateralPredictor
 from pih.modules.longitudinal import LongitudinalPredictor
 from pih.modules.selector import select_trajectories
 

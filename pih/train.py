@@ -19,7 +19,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from pih.anchors import fit_free_move_anchors
-from pih.cache import FeatureCache, load_cache
+from pih.cache import FeatureCache, free_move_paths, load_cache
 from pih.checkpoint import TrainConfig, read_checkpoint, save_checkpoint
 from pih.config import from_dict
 from pih.errors import PiHError
@@ -38,12 +38,6 @@ def step_indices(num_samples: int, step: int, batch_size: int, world_size: int, 
     perm = np.random.default_rng([seed, epoch]).permutation(num_samples)
     start = k * g + rank * batch_size
     return np.sort(perm[start : start + batch_size])  # sorted: faster memory-mapped reads
-
-
-def free_move_paths(cache: FeatureCache) -> np.ndarray:
-    """Ground-truth paths [S, M, 2] of the moving focal agents in a cache (for K-means)."""
-    moving = ~np.asarray(cache.arrays["standing"])
-    return np.asarray(cache.arrays["gt_path"])[moving].astype(np.float64)
 
 
 def evaluate_cache(model: PiH, cache: FeatureCache, limit: int, batch_size: int = 128) -> dict:

@@ -23,6 +23,12 @@ def masked_max(x: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.where(any_valid, out, torch.zeros_like(out))
 
 
+def masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last axis where valid; rows with no valid entry give zeros."""
+    probs = torch.softmax(logits.masked_fill(~valid, float("-inf")), dim=-1)
+    return torch.nan_to_num(probs, nan=0.0) * valid
+
+
 class ContextGating(nn.Module):
     """One CG block over a set of states [..., S, H] and a context [..., H].
 

@@ -59,3 +59,15 @@ class PointSetEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(torch.relu(self.point(x)).amax(dim=-2))
+
+
+#: Path points enter the network in units of 20 m (paths reach ~60 m).
+PATH_SCALE_M = 20.0
+
+
+def waypoint_inputs(points_m: torch.Tensor, arc_frac: torch.Tensor, flag: float | None = None) -> torch.Tensor:
+    """[..., M, 2] points -> [..., M, 3 (+1)]: scaled xy, arc-length fraction, optional flag."""
+    parts = [points_m / PATH_SCALE_M, arc_frac.expand(points_m.shape[:-1]).unsqueeze(-1)]
+    if flag is not None:
+        parts.append(torch.full_like(parts[1], flag))
+    return torch.cat(parts, dim=-1)

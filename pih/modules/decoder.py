@@ -5,8 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pih.layers import MLP
-from pih.modules.lateral import PATH_SCALE_M
+from pih.layers import MLP, PATH_SCALE_M
 
 
 class TrajectoryDecoder(nn.Module):

@@ -12,17 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pih.layers import MCG, MLP, PointSetEncoder
-
-PATH_SCALE_M = 20.0
-
-
-def waypoint_inputs(points_m: torch.Tensor, arc_frac: torch.Tensor, flag: float | None = None) -> torch.Tensor:
-    """[..., M, 2] points -> [..., M, 3 (+1)]: scaled xy, arc-length fraction, optional flag."""
-    parts = [points_m / PATH_SCALE_M, arc_frac.expand(points_m.shape[:-1]).unsqueeze(-1)]
-    if flag is not None:
-        parts.append(torch.full_like(parts[1], flag))
-    return torch.cat(parts, dim=-1)
+from pih.layers import MCG, MLP, PointSetEncoder, waypoint_inputs
 
 
 class LateralPredictor(nn.Module):
@@ -51,9 +41,3 @@ class LateralPredictor(nn.Module):
         logits = out[..., 0].masked_fill(~valid, float("-inf"))
         offsets = out[..., 1:].reshape(b, l, self.m, 2)
         return logits, offsets, e_p2
-
-
-def masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Softmax over the last axis where valid; rows with no valid entry give zeros."""
-    probs = torch.softmax(logits.masked_fill(~valid, float("-inf")), dim=-1)
-    return torch.nan_to_num(probs, nan=0.0) * valid

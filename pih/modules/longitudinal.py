@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pih.layers import MCG, MLP
-from pih.modules.lateral import waypoint_inputs
+from pih.layers import MCG, MLP, waypoint_inputs
 
 
 class LongitudinalPredictor(nn.Module):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,20 +28,10 @@ class SceneSet:
     skipped: list[str]
 
 
-def _read(path: str):
-    from pih.data import read_scene
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return read_scene(path)
-    except PiHError as e:
-        return str(e)
-
-
 def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, progress: bool = True) -> SceneSet:
     """Every readable scenario folder under ``root`` (sorted); unreadable ones are listed."""
     from pih.data import find_scenes
+    from pih.data.formats import read_or_reason
 
     dirs = [str(d) for d in find_scenes(root)][:limit]
     if not dirs:
@@ -51,7 +40,7 @@ def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, pr
         with mp.get_context("fork" if hasattr(os, "fork") else None).Pool(workers) as pool:
             results = list(
                 tqdm(
-                    pool.imap(_read, dirs, chunksize=16),
+                    pool.imap(read_or_reason, dirs, chunksize=16),
                     total=len(dirs),
                     desc="read",
                     unit="scene",
@@ -59,7 +48,7 @@ def load_scenes(root: Path | str, limit: int | None = None, workers: int = 2, pr
                 )
             )
     else:
-        results = [_read(d) for d in tqdm(dirs, desc="read", unit="scene", disable=not progress)]
+        results = [read_or_reason(d) for d in tqdm(dirs, desc="read", unit="scene", disable=not progress)]
     scenes = [r for r in results if isinstance(r, Scene)]
     skipped = [r for r in results if isinstance(r, str)]
     return SceneSet(scenes, skipped)

@@ -402,16 +402,9 @@ class ResultsCache:
 
 
 def _read(path: str) -> Scene | str:
-    from pih.data import read_scene
+    from pih.data.formats import read_or_reason
 
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return read_scene(path)
-    except PiHError as e:
-        return _one_line(e)
-    except Exception as e:  # noqa: BLE001 - a reader bug is that scene's error
-        return _one_line(e)
+    return read_or_reason(path)
 
 
 def per_scene_results(

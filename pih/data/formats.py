@@ -120,3 +120,19 @@ def read_scene(path: Path | str) -> Scene:
         scene = av2.read_scenario(path)  # raises: says which file the folder lacks
         return scene.replace(extras={**scene.extras, "format": "av2"})
     raise DataFormatError(path, f"not a scene of any known format ({', '.join(format_names())})")
+
+
+def read_or_reason(path: Path | str) -> Scene | str:
+    """:func:`read_scene`, or the one-line reason it failed (warnings silenced): what the batch
+    tools (``pih eval``, per-scene results) hold for a scene, so one bad file never ends a run."""
+    import warnings
+
+    from pih.errors import PiHError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return read_scene(path)
+    except Exception as e:  # noqa: BLE001 - a reader bug is that scene's error, too
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        return msg if isinstance(e, PiHError) and msg else (f"{type(e).__name__}: {msg}" if msg else type(e).__name__)

@@ -222,19 +222,36 @@ def score_scenes(
     map-drop protocol at ``drop_rate`` and scored in batches exactly as `pih eval` scores them;
     ``lock`` (if given) is held around each network call (the viewer shares its model). A scene
     without a future, or one that fails, is a row with its error."""
+    return score_scenes_by_model(items, {"": model}, drop_rate, seed, sel, batch_size, lock)[""]
+
+
+def score_scenes_by_model(
+    items: Sequence[tuple[str, Scene | str]],
+    models: dict[str, Predictor | str],
+    drop_rate: float = 0.0,
+    seed: int = 0,
+    sel: SelectorSettings = SelectorSettings(),
+    batch_size: int = 32,
+    lock: threading.Lock | None = None,
+) -> dict[str, list[dict]]:
+    """:func:`score_scenes` of several models at once ({tag: model} -> {tag: rows}): each scene is
+    featurised once per distinct feature config, not once per model (the viewer's table scores
+    the main and the compare model on every scene)."""
     from pih.evaluate import model_name
 
-    name, cfg = model_name(model), _feature_config(model)
-    rows: list[dict] = []
-    todo: list[tuple[int, SceneFeatures]] = []  # (row index, features)
-    for path, scene in items:
-        row, f = _prepare(path, scene, cfg, name, drop_rate, seed)
-        rows.append(row)
-        if f is not None:
-            todo.append((len(rows) - 1, f))
-    for start in range(0, len(todo), batch_size):
-        _score_todo(rows, todo[start : start + batch_size], model, sel, lock)
-    return rows
+    prepared: dict = {}  # FeatureConfig -> [(row without model name, features)]
+    out: dict[str, list[dict]] = {}
+    for tag, model in models.items():
+        cfg = _feature_config(model)
+        if cfg not in prepared:
+            prepared[cfg] = [_prepare(path, scene, cfg, "", drop_rate, seed) for path, scene in items]
+        name = model_name(model)
+        rows = [{**row, "model": name} for row, _ in prepared[cfg]]
+        todo = [(i, f) for i, (_, f) in enumerate(prepared[cfg]) if f is not None]
+        for start in range(0, len(todo), batch_size):
+            _score_todo(rows, todo[start : start + batch_size], model, sel, lock)
+        out[tag] = rows
+    return out
 
 
 def _score_chunk(rows: list[dict], chunk: list[tuple[int, SceneFeatures]], model, sel, lock) -> None:

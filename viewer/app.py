@@ -154,9 +154,8 @@ class ViewerApp:
                     items.append((path, self.catalog.scene(i)))
                 except PiHError as e:
                     items.append((path, str(e)))
-            out = {}
-            for tag, m in models:
-                out[tag] = results.score_scenes(items, m, sel=TABLE_SELECTOR)
+            out = results.score_scenes_by_model(items, dict(models), sel=TABLE_SELECTOR)
+            for tag, _ in models:
                 for i, r in zip(indices, out[tag]):
                     raw[(tag, i)] = r
             return [merge_rows(a, b) for a, b in zip(out["main"], out.get("cmp", [None] * len(indices)))]
@@ -181,7 +180,7 @@ class ViewerApp:
             for tag, k in keys().items():
                 store.put(k, [raw[(tag, i)] for i in todo])
 
-        return ScenesTable(entries, scorer, load=load, save=save, chunk=4)
+        return ScenesTable(entries, scorer, load=load, save=save, chunk=16)
 
     # ------------------------------------------------------------------ lifecycle
 

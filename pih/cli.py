@@ -402,9 +402,10 @@ def robustness_cmd(
     ] = "near-future",
 ) -> None:
     """Map-drop sweep 0-10 %: table and plot of each metric's relative increase."""
+    from pih.checkpoint import BUNDLED
     from pih.robustness import run_robustness, sweep_table
 
-    res = run_robustness(data, model or ["full", "road_only"], out, seed=seed, limit=limit, drop_mode=drop_mode)
+    res = run_robustness(data, model or list(BUNDLED), out, seed=seed, limit=limit, drop_mode=drop_mode)
     print(sweep_table(res["sweep"]))
     for name, r in res.get("route_pull", {}).items():
         print(

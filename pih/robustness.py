@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from pih.baselines import BASELINES
+from pih.checkpoint import BUNDLED
 from pih.errors import PiHError
 from pih.evaluate import (
     ROBUSTNESS_RATES,
@@ -36,7 +37,7 @@ def resolve_spec(spec: str) -> Predictor | str:
         return model
     if spec in BASELINES:
         return spec
-    if spec in ("full", "road_only"):
+    if spec in BUNDLED:
         return resolve_model(None, spec, None)
     path = Path(spec)
     if not path.exists():

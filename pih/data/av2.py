@@ -10,6 +10,7 @@ reads one format.
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,7 +92,8 @@ def _read_table(path: Path, kind: str):
 
 
 def _require_columns(table, path: Path, columns: tuple[str, ...]) -> None:
-    missing = [c for c in columns if c not in table.column_names]
+    have = set(table.column_names)  # the property builds a new list on every access
+    missing = [c for c in columns if c not in have]
     if missing:
         raise DataFormatError(path, f"missing columns {missing}")
 
@@ -293,8 +295,9 @@ def scenario_files(folder: Path | str) -> tuple[Path, Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise DataFormatError(folder, "not a directory")
-    parquets = sorted(folder.glob("scenario_*.parquet"))
-    maps = sorted(folder.glob("log_map_archive_*.json"))
+    names = sorted(os.listdir(folder))  # one listing, not two globs
+    parquets = [folder / n for n in names if n.startswith("scenario_") and n.endswith(".parquet")]
+    maps = [folder / n for n in names if n.startswith("log_map_archive_") and n.endswith(".json")]
     if not parquets:
         raise DataFormatError(folder, "no scenario_*.parquet file in the folder")
     if not maps:

@@ -3,11 +3,11 @@
     python -m viewer.soak [--tabs 6] [--minutes 10] [--interval-s 1.0] [--scenes DIR]
 
 Starts the app as ``pih view`` does (session recording into a temporary folder), connects
-``--tabs`` headless tabs and has each click a lane (drop, then restore) every ``--interval-s``
-seconds and move to the next scene every 20 clicks. Every 30 s it samples the process's resident
-memory and the session recording's size. Prints JSON: the samples, the predictions made, the
-recorder's counters (logged / dropped / skipped) and the medians of the first and last minute,
-so that a flat memory line is a number, not a feeling.
+``--tabs`` headless tabs and has each click a lane every ``--interval-s`` seconds: four lanes
+dropped, then restored, then the next scene. Every 30 s it samples the process's resident
+memory and the session recording's size. Prints JSON: the samples, the clicks, the recorder's
+counters (logged / dropped / skipped) and the medians of the first and last minute, so that a
+flat memory line is a number, not a feeling.
 """
 
 from __future__ import annotations

@@ -187,19 +187,21 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         log(f"real set built in {time.perf_counter() - t:.0f} s -> {real_dir}")
     real_set = json.loads((real_dir / SET_FILE).read_text())
     lolo_work = work / "lolo"
-    caches = log_caches(
-        real_dir,
-        lolo_work / "caches",
-        Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
-        progress=progress,
-    )
-    aug_caches = log_caches(
-        real_dir,
-        lolo_work / "caches",
-        Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config,
-        progress=progress,
-        max_drop_rate=cfg.augment_max_drop_rate,
-        drop_seed=cfg.augment_drop_seed,
+    feature_cfg = Predictor.from_checkpoint(pre[cfg.lolo_variant]["checkpoint"]).feature_config
+    caches = log_caches(real_dir, lolo_work / "caches", feature_cfg, progress=progress)
+    bundle_recipe = cfg.recipe(cfg.bundle_recipe)
+    # Future-blind map-drop caches of the real windows, only for a recipe that reads them.
+    aug_caches = (
+        log_caches(
+            real_dir,
+            lolo_work / "caches",
+            feature_cfg,
+            progress=progress,
+            max_drop_rate=cfg.augment_max_drop_rate,
+            drop_seed=cfg.augment_drop_seed,
+        )
+        if bundle_recipe.map_drop_augment > 0
+        else None
     )
 
     def synthetic_mix(recipe) -> list[Path]:
@@ -209,7 +211,6 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     # The bundle candidates first: the product needs them whether or not the study runs to its end.
     log(f"bundle candidates: every variant fine-tuned on all real logs with {cfg.bundle_recipe}")
     bundle: dict[str, dict[str, Any]] = {}
-    bundle_recipe = cfg.recipe(cfg.bundle_recipe)
     for v in cfg.variants:
         t = time.perf_counter()
         ck = fine_tune(
@@ -219,7 +220,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
             work / "bundle" / v,
             bundle_recipe,
             progress=progress,
-            augment_caches=[aug_caches[n] for n in caches],
+            augment_caches=[aug_caches[n] for n in caches] if aug_caches else None,
         )
         info = ck.parent / "run.json"
         wall = json.loads(info.read_text())["wall_s"] if info.is_file() else time.perf_counter() - t

@@ -830,8 +830,11 @@ def scenarionet_windows(path: Path | str, cfg=None) -> list[Scene]:
     (:func:`pih.data.windows.window_starts`)."""
     from pih.data.av2 import WindowConfig
 
-    cfg = cfg or WindowConfig()
-    log = read_log(path)
+    return _log_windows(read_log(path), cfg or WindowConfig())
+
+
+def _log_windows(log, cfg) -> list[Scene]:
+    """The windows of one read ScenarioNet log (shared by :func:`scenarionet_windows` and the converter)."""
     return cut_track_windows(
         log.scenario_id,
         log.city,
@@ -947,19 +950,7 @@ def convert_scenarionet(src: Path | str, out: Path | str, cfg=None, progress: bo
             skip(f"file shorter than {cfg.num_observed}+{cfg.num_future} steps")
             continue
         try:
-            scenes = cut_track_windows(
-                log.scenario_id,
-                log.city,
-                log.timestamps_ns,
-                log.agents,
-                log.lanes,
-                log.areas,
-                cfg,
-                description=f"ScenarioNet {log.dataset} {log.source_id}",
-                extras=log.extras(),
-                keyframe_period=log.keyframe_period,
-                map_radius_m=WINDOW_MAP_RADIUS_M,
-            )
+            scenes = _log_windows(log, cfg)
         except SceneError as e:
             res.failed.append(f"{f}: {e}")
             continue

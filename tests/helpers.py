@@ -6,6 +6,32 @@ import numpy as np
 
 from pih.scene import AgentTracks, LaneGraph, MapAreas, Scene
 
+#: Every SceneFeatures field the network reads at the current step (the no-peeking tests compare them).
+MODEL_INPUTS = (
+    "x_tar",
+    "x_tar_valid",
+    "x_obs",
+    "x_obs_valid",
+    "obs_agent_index",
+    "x_road",
+    "x_road_valid",
+    "road_lane_id",
+    "road_paths",
+    "road_paths_valid",
+    "road_paths_real",
+    "road_fallback",
+)
+
+
+def assert_same_model_inputs(a: Scene, b: Scene) -> None:
+    """Every model input of scenes ``a`` and ``b`` is identical (and so is their agent frame)."""
+    from pih.features import scene_features
+
+    fa, fb = scene_features(a), scene_features(b)
+    for name in MODEL_INPUTS:
+        np.testing.assert_array_equal(np.asarray(getattr(fa, name)), np.asarray(getattr(fb, name)), err_msg=name)
+    assert fa.origin_m.tolist() == fb.origin_m.tolist() and fa.yaw_rad == fb.yaw_rad
+
 
 def straight_lanes(length_m: float = 100.0, pieces: int = 4, width_m: float = 3.5) -> LaneGraph:
     """Two parallel eastbound lanes (y = 0 and y = width) cut into ``pieces`` segments each."""

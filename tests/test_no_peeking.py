@@ -21,27 +21,9 @@ import pytest
 from pih.data.av2 import WindowConfig, cut_windows, read_scenario, read_sensor_log
 from pih.features import scene_features
 from tests.conftest import FORECASTING, SENSOR_LOGS
-from tests.helpers import straight_scene
+from tests.helpers import assert_same_model_inputs, straight_scene
 
-INPUTS = (
-    "x_tar",
-    "x_tar_valid",
-    "x_obs",
-    "x_obs_valid",
-    "obs_agent_index",
-    "x_road",
-    "x_road_valid",
-    "road_paths",
-    "road_paths_valid",
-    "road_fallback",
-)
-
-
-def assert_same_inputs(a, b) -> None:
-    fa, fb = scene_features(a), scene_features(b)
-    for name in INPUTS:
-        np.testing.assert_array_equal(np.asarray(getattr(fa, name)), np.asarray(getattr(fb, name)), err_msg=name)
-    assert fa.origin_m.tolist() == fb.origin_m.tolist() and fa.yaw_rad == fb.yaw_rad
+assert_same_inputs = assert_same_model_inputs
 
 
 def assert_future_moved(a, b) -> None:

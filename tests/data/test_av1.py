@@ -19,6 +19,7 @@ import pytest
 
 from pih.data import av1, detect_format, find_scenes, read_scene
 from pih.errors import DataFormatError, DataRepairWarning
+from tests.helpers import assert_same_model_inputs
 
 AV_ID = "00000000-0000-0000-0000-000000000000"
 AGENT_ID = "00000000-0000-0000-0000-000000012345"
@@ -219,20 +220,8 @@ def test_past_headings_never_read_past_the_current_step():
 def _assert_same_inputs(a, b):
     from pih.features import scene_features
 
+    assert_same_model_inputs(a, b)
     fa, fb = scene_features(a), scene_features(b)
-    for k in (
-        "x_tar",
-        "x_tar_valid",
-        "x_obs",
-        "x_obs_valid",
-        "x_road",
-        "x_road_valid",
-        "road_paths",
-        "road_paths_valid",
-        "road_paths_real",
-        "road_lane_id",
-    ):
-        assert np.array_equal(getattr(fa, k), getattr(fb, k)), k
     assert not np.allclose(fa.future_xy, fb.future_xy), "the perturbation did not reach the future"
 
 

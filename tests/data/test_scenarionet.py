@@ -28,6 +28,7 @@ from pih.data.windows import safe_id, window_starts
 from pih.errors import DataFormatError, DataRepairWarning
 from pih.features import scene_features
 from tests.conftest import ROOT
+from tests.helpers import assert_same_model_inputs
 
 SN = ROOT.parent / "shared" / "data" / "scenarionet"
 BOSTON = sorted((SN / "nuscenes-boston").glob("*.pkl")) if (SN / "nuscenes-boston").is_dir() else []
@@ -37,18 +38,6 @@ WAYMO_OLD = SN / "waymo" / "sd_waymo_training_20s_6f85f27e0243fc10.pkl"
 SINGAPORE = SN / "nuscenes-mini" / "sd_nuscenes_v1.0-mini_scene-0061.pkl"
 real = pytest.mark.skipif(
     not (BOSTON and MINI and WAYMO), reason="ScenarioNet samples not found at ../shared/data/scenarionet"
-)
-INPUTS = (
-    "x_tar",
-    "x_tar_valid",
-    "x_obs",
-    "x_obs_valid",
-    "obs_agent_index",
-    "x_road",
-    "x_road_valid",
-    "road_paths",
-    "road_paths_valid",
-    "road_fallback",
 )
 PIH = [sys.executable, "-m", "pih.cli"]
 
@@ -486,9 +475,8 @@ def _perturbed_copy(src: Path, after_step: int, tmp_path: Path) -> Path:
 
 
 def _assert_same_inputs(a, b):
+    assert_same_model_inputs(a, b)
     fa, fb = scene_features(a), scene_features(b)
-    for name in INPUTS:
-        np.testing.assert_array_equal(np.asarray(getattr(fa, name)), np.asarray(getattr(fb, name)), err_msg=name)
     assert not np.allclose(fa.future_xy, fb.future_xy), "the perturbation did not reach the future"
 
 

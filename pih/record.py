@@ -290,32 +290,28 @@ def _log_lane_ids(ctx: LogContext) -> None:
     )
 
 
-@logger("drivable")
-def _log_drivable(ctx: LogContext) -> None:
+def _log_closed_outlines(ctx: LogContext, key: str, polygons, radius: float, colour) -> None:
+    """Closed outlines of map areas (drivable areas, crosswalks) as one static line-strip entity."""
     ctx.rec.log(
-        ctx.entity("drivable"),
+        ctx.entity(key),
         _rr().LineStrips2D(
-            _strips([_closed(p) for p in ctx.map.drivable_areas], ctx.origin),
-            radii=0.08,
-            colors=DRIVABLE,
-            draw_order=draw_order("drivable"),
+            _strips([_closed(p) for p in polygons], ctx.origin),
+            radii=radius,
+            colors=colour,
+            draw_order=draw_order(key),
         ),
         static=ctx.static,
     )
+
+
+@logger("drivable")
+def _log_drivable(ctx: LogContext) -> None:
+    _log_closed_outlines(ctx, "drivable", ctx.map.drivable_areas, 0.08, DRIVABLE)
 
 
 @logger("crosswalks")
 def _log_crosswalks(ctx: LogContext) -> None:
-    ctx.rec.log(
-        ctx.entity("crosswalks"),
-        _rr().LineStrips2D(
-            _strips([_closed(p) for p in ctx.map.crosswalks], ctx.origin),
-            radii=0.1,
-            colors=CROSSWALK,
-            draw_order=draw_order("crosswalks"),
-        ),
-        static=ctx.static,
-    )
+    _log_closed_outlines(ctx, "crosswalks", ctx.map.crosswalks, 0.1, CROSSWALK)
 
 
 @logger("agents", per_frame=True)

@@ -24,24 +24,26 @@ from pih.scene import drop_map
 
 #: Training holes are placed blind to the future (docs/design.md): never the evaluation's rule.
 TRAIN_DROP_MODE = "random"
+#: The drop modes a training cache may draw from (each scene draws one); all future-blind.
+TRAIN_DROP_MODES: tuple[str, ...] = ("random", "route")
 
 META_FILE = "meta.json"
 
 
-def _features_of(args: tuple[str, FeatureConfig, float, int]):
-    """Worker: (path, cfg, drop rate, drop seed) -> (path, {field: array}, scenario id, behaviour)
-    or (path, error, None, None). A positive drop rate applies the map-drop protocol first."""
+def _features_of(args: tuple[str, FeatureConfig, float, int, str]):
+    """Worker: (path, cfg, drop rate, drop seed, drop mode) -> (path, {field: array}, scenario id,
+    behaviour) or (path, error, None, None). A positive drop rate applies the map drop first."""
     import warnings
 
     from pih.data import read_scene
 
-    path, cfg, drop_rate, drop_seed = args
+    path, cfg, drop_rate, drop_seed, drop_mode = args
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             scene = read_scene(path)
         if drop_rate > 0:
-            scene = drop_map(scene, drop_rate, drop_seed, future_len=cfg.future_steps, mode=TRAIN_DROP_MODE)
+            scene = drop_map(scene, drop_rate, drop_seed, future_len=cfg.future_steps, mode=drop_mode)
         f = scene_features(scene, cfg)
         if not f.has_future:
             raise DataFormatError(path, f"scene has no {cfg.future_steps}-step future after its current step")
@@ -60,6 +62,7 @@ def build_cache(
     limit: int | None = None,
     max_drop_rate: float = 0.0,
     drop_seed: int = 0,
+    drop_modes: tuple[str, ...] = (TRAIN_DROP_MODE,),
 ) -> int:
     """Featurise every scenario folder under ``data_dir`` into ``out``; returns the scene count.
 
@@ -67,9 +70,15 @@ def build_cache(
     ``max_drop_rate`` > 0 builds a map-drop augmentation cache: scene i loses lanes at a rate drawn
     uniformly from [0.02, max_drop_rate] by rng(drop_seed, i), chosen blind to the future
     (TRAIN_DROP_MODE: near the agent or along any of its candidate routes, never by the ground truth).
+    With several ``drop_modes`` (TRAIN_DROP_MODES), scene i draws its mode by rng(drop_seed, i, 1).
     """
     if not 0.0 <= max_drop_rate <= 1.0:
         raise PiHError(f"--max-drop-rate {max_drop_rate} is outside 0..1")
+    bad = [m for m in drop_modes if m not in TRAIN_DROP_MODES]
+    if bad or not drop_modes:
+        raise PiHError(
+            f"training drop modes must be future-blind: {', '.join(TRAIN_DROP_MODES)} (got {', '.join(drop_modes)})"
+        )
     from pih.data import find_scenes
 
     dirs = [str(d) for d in find_scenes(data_dir)]
@@ -87,7 +96,13 @@ def build_cache(
         else 0.0
         for i in range(len(dirs))
     ]
-    jobs = [(d, cfg, r, drop_seed) for d, r in zip(dirs, rates)]
+    modes = [
+        drop_modes[int(np.random.default_rng([drop_seed, i, 1]).integers(len(drop_modes)))]
+        if len(drop_modes) > 1
+        else drop_modes[0]
+        for i in range(len(dirs))
+    ]
+    jobs = [(d, cfg, r, drop_seed, m) for d, r, m in zip(dirs, rates, modes)]
     results: dict[str, np.memmap] = {}
     ids, behaviours, skipped = [], [], []
     n_ok = 0
@@ -132,7 +147,7 @@ def build_cache(
         "source": str(data_dir),
         "max_drop_rate": max_drop_rate,
         "drop_seed": drop_seed,
-        "drop_mode": TRAIN_DROP_MODE if max_drop_rate > 0 else None,
+        "drop_mode": "+".join(drop_modes) if max_drop_rate > 0 else None,
     }
     (tmp / META_FILE).write_text(json.dumps(meta))
     if out.exists():

@@ -567,9 +567,15 @@ ROBUSTNESS_RATES: tuple[float, ...] = (0.0, 0.02, 0.04, 0.06, 0.08, 0.10)
 #: How holes are placed. ``near-future``: the evaluation protocol (lanes near the ground-truth
 #: future). ``off-route``: lanes along a road-following route the agent does NOT take (a probe
 #: for a pull toward holes). ``random``: future-blind, for training augmentation -- lanes near the
-#: agent's current position or along any of its road-following candidates, alike.
-DROP_MODES: tuple[str, ...] = ("near-future", "off-route", "random")
+#: agent's current position or along any of its road-following candidates, alike. ``route``:
+#: future-blind, for training augmentation -- the evaluation's geometry (lanes within the radius of
+#: a path) around ONE road-following candidate drawn at random, up to the distance constant velocity
+#: covers over the horizon; when the agent takes that candidate the hole lies on its way, as in the
+#: evaluation, but which candidate is drawn never depends on the future.
+DROP_MODES: tuple[str, ...] = ("near-future", "off-route", "random", "route")
 RANDOM_DROP_RADIUS_M = 20.0
+#: The ``route`` mode reaches at least this far along the drawn candidate (a slow agent still gets a hole).
+ROUTE_DROP_MIN_REACH_M = 10.0
 
 
 def _focal_future(scene: Scene, future_len: int) -> np.ndarray:
@@ -578,8 +584,8 @@ def _focal_future(scene: Scene, future_len: int) -> np.ndarray:
     return scene.agents.position_m[scene.focal_index, steps][valid]
 
 
-def _candidate_route_lanes(scene: Scene) -> list[np.ndarray]:
-    """Lane ids of each road-following candidate route of the focal agent (observed data only)."""
+def _road_candidates(scene: Scene):
+    """The focal agent's road-following candidates and its frame (observed data only)."""
     from pih.anchors import AnchorConfig, road_following_candidates
     from pih.geometry import Frame2D
 
@@ -587,17 +593,47 @@ def _candidate_route_lanes(scene: Scene) -> list[np.ndarray]:
     frame = Frame2D(
         ag.position_m[scene.focal_index, scene.current_step], ag.heading_rad[scene.focal_index, scene.current_step]
     )
-    rf = road_following_candidates(scene.lanes, frame, AnchorConfig())
+    return road_following_candidates(scene.lanes, frame, AnchorConfig()), frame
+
+
+def _candidate_route_lanes(scene: Scene) -> list[np.ndarray]:
+    """Lane ids of each road-following candidate route of the focal agent (observed data only)."""
+    rf, _ = _road_candidates(scene)
     if rf.fallback:
         return []
     return [row[row >= 0] for row, ok in zip(rf.lane_ids, rf.valid) if ok]
 
 
-def drop_pool(scene: Scene, mode: str, future_len: int = 30, radius_m: float = DROP_RADIUS_M) -> np.ndarray:
-    """[N] bool: the lanes a map drop of ``mode`` may remove (see DROP_MODES)."""
+def _drawn_route_points(scene: Scene, future_len: int, seed: int) -> np.ndarray:
+    """[Q, 2] world points of one road-following candidate drawn by rng(seed, scenario id), from the
+    agent up to its constant-velocity reach over ``future_len`` steps (observed data only)."""
+    from pih.anchors import AnchorConfig
+
+    rf, frame = _road_candidates(scene)
+    here = scene.agents.position_m[scene.focal_index, scene.current_step][None]
+    ok = np.flatnonzero(rf.valid)
+    if rf.fallback or len(ok) == 0:
+        return here
+    rng = np.random.default_rng([seed, zlib.crc32(scene.scenario_id.encode()), 1])
+    k = int(ok[rng.integers(len(ok))])
+    ts = scene.timestamps_ns
+    step_s = float(np.median(np.diff(ts[: scene.current_step + 1]))) * 1e-9 if scene.current_step > 0 else 0.1
+    speed_mps = float(np.linalg.norm(scene.agents.velocity_mps[scene.focal_index, scene.current_step]))
+    reach_m = max(ROUTE_DROP_MIN_REACH_M, speed_mps * step_s * future_len)
+    on_path = rf.real[k] & (AnchorConfig().arc_lengths_m <= reach_m)
+    return np.concatenate([here, frame.world_from_agent(rf.path_m[k][on_path])])
+
+
+def drop_pool(
+    scene: Scene, mode: str, future_len: int = 30, radius_m: float = DROP_RADIUS_M, seed: int = 0
+) -> np.ndarray:
+    """[N] bool: the lanes a map drop of ``mode`` may remove (see DROP_MODES); ``seed`` draws the
+    candidate of the ``route`` mode."""
     lanes = scene.lanes
     if mode == "near-future":
         return lanes_near_points(lanes, _focal_future(scene, future_len), radius_m)
+    if mode == "route":
+        return lanes_near_points(lanes, _drawn_route_points(scene, future_len, seed), radius_m)
     if mode == "random":
         here = scene.agents.position_m[scene.focal_index, scene.current_step][None]
         pool = lanes_near_points(lanes, here, RANDOM_DROP_RADIUS_M)
@@ -629,7 +665,7 @@ def map_drop_lane_ids(
     From the pool of ``mode`` (default: the lanes passing within ``radius_m`` of the focal agent's
     ground-truth future), choose round(drop_rate * number of lanes in the scene) with a generator
     seeded by ``seed`` and the scenario id (all of them if fewer). Rates are fractions: 0.1 = 10 %.
-    Only ``random`` is blind to the future: use it (and only it) to make training data.
+    Only ``random`` and ``route`` are blind to the future: use them (and only them) to make training data.
     """
     if not 0.0 <= drop_rate <= 1.0:
         raise SceneError(f"drop rate {drop_rate} is outside 0..1 (it is a fraction, 0.1 = 10 %)")
@@ -638,7 +674,7 @@ def map_drop_lane_ids(
     n_drop = int(round(drop_rate * scene.lanes.num_lanes))
     if n_drop == 0:
         return np.zeros(0, dtype=np.int64)
-    near = np.flatnonzero(drop_pool(scene, mode, future_len, radius_m))
+    near = np.flatnonzero(drop_pool(scene, mode, future_len, radius_m, seed))
     if len(near) <= n_drop:
         return scene.lanes.lane_id[near]
     rng = np.random.default_rng([seed, zlib.crc32(scene.scenario_id.encode())])

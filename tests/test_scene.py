@@ -141,6 +141,36 @@ def test_random_drop_mode_is_blind_to_the_future():
     assert not np.array_equal(c, d)
 
 
+def test_route_drop_mode_is_blind_to_the_future_and_follows_a_candidate():
+    from pih.data import synth
+    from pih.scene import _candidate_route_lanes, drop_pool, map_drop_lane_ids
+
+    hit_route = 0
+    for i in range(6):
+        scene = synth.generate_scene(i, 0, behaviour="left_turn")
+        a = map_drop_lane_ids(scene, 0.1, 3, mode="route")
+        b = map_drop_lane_ids(_future_moved(scene, 40.0), 0.1, 3, mode="route")
+        np.testing.assert_array_equal(a, b)
+        assert len(a) > 0
+        # The pool surrounds one candidate: it holds all the lanes of at least one candidate route.
+        pool_ids = set(scene.lanes.lane_id[drop_pool(scene, "route", seed=3)].tolist())
+        routes = _candidate_route_lanes(scene)
+        hit_route += int(any(set(r.tolist()) & pool_ids for r in routes))
+    assert hit_route == 6
+    # Different seeds draw different candidates somewhere.
+    scene = synth.generate_scene(1, 0, behaviour="left_turn")
+    pools = {tuple(np.flatnonzero(drop_pool(scene, "route", seed=s))) for s in range(8)}
+    assert len(pools) > 1
+
+
+def test_training_cache_refuses_a_drop_mode_that_reads_the_future(tmp_path):
+    from pih.cache import build_cache
+    from pih.errors import PiHError
+
+    with pytest.raises(PiHError, match="future-blind"):
+        build_cache(tmp_path, tmp_path / "c", workers=1, progress=False, max_drop_rate=0.1, drop_modes=("near-future",))
+
+
 def test_off_route_drop_never_touches_lanes_near_the_true_future():
     from pih.data import synth
     from pih.scene import drop_pool, lanes_near_points

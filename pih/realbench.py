@@ -196,6 +196,8 @@ class FineTuneRecipe:
     synthetic_share: float = 0.5  # share of each batch drawn from synthetic scenes (keeps them known)
     mirror_prob: float = 0.0
     map_drop_augment: float = 0.0
+    # Future-blind drop modes of the map-drop caches read for map_drop_augment (pih.cache.TRAIN_DROP_MODES).
+    drop_modes: tuple[str, ...] = ("random",)
     seed: int = 0
     threads: int = 2
 
@@ -208,7 +210,13 @@ class FoldResult:
 
 
 def log_caches(
-    real_dir: Path, cache_root: Path, cfg, progress: bool = True, max_drop_rate: float = 0.0, drop_seed: int = 0
+    real_dir: Path,
+    cache_root: Path,
+    cfg,
+    progress: bool = True,
+    max_drop_rate: float = 0.0,
+    drop_seed: int = 0,
+    drop_modes: tuple[str, ...] = ("random",),
 ) -> dict[str, Path]:
     """One feature cache per log of a real set (built once, reused by every fold); with
     ``max_drop_rate`` > 0, the future-blind map-drop augmentation caches of the same windows."""
@@ -216,6 +224,8 @@ def log_caches(
 
     out = {}
     suffix = f"_mapdrop{max_drop_rate:g}_seed{drop_seed}" if max_drop_rate > 0 else ""
+    if suffix and tuple(drop_modes) != ("random",):
+        suffix += "_" + "+".join(drop_modes)
     for entry in read_real_set(real_dir)["logs"]:
         if entry["windows"] == 0:
             continue
@@ -229,9 +239,20 @@ def log_caches(
                 progress=progress,
                 max_drop_rate=max_drop_rate,
                 drop_seed=drop_seed,
+                drop_modes=tuple(drop_modes),
             )
         out[entry["name"]] = c
     return out
+
+
+def _file_sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def fine_tune(
@@ -269,7 +290,10 @@ def fine_tune(
         val_every=10**9,
         checkpoint_every=10**9,
     )
-    stamp = {"base": str(base_checkpoint), "recipe": asdict(recipe)}
+    # The base's content, not only its path: a base retrained in place must not reuse old fine-tunes.
+    stamp = json.loads(
+        json.dumps({"base": str(base_checkpoint), "base_sha256": _file_sha256(base_checkpoint), "recipe": asdict(recipe)})
+    )
     info = out_dir / "run.json"
     if (out_dir / "model.pt").is_file() and info.is_file():
         done = json.loads(info.read_text())
@@ -340,7 +364,9 @@ def run_lolo(
     _, base_cfg, _ = load_model(base_checkpoint)
     caches = log_caches(real_dir, work / "caches", base_cfg.model.features, progress=progress)
     aug = (
-        log_caches(real_dir, work / "caches", base_cfg.model.features, progress, max_drop_rate, drop_seed)
+        log_caches(
+            real_dir, work / "caches", base_cfg.model.features, progress, max_drop_rate, drop_seed, recipe.drop_modes
+        )
         if recipe.map_drop_augment > 0
         else None
     )

@@ -157,21 +157,35 @@ def ensure_data(spec: DataSpec, work: Path, workers: int, log) -> Path:
     return out
 
 
-def ensure_cache(data: Path, work: Path, workers: int, log, max_drop_rate: float = 0.0, drop_seed: int = 0) -> Path:
-    """The feature cache of ``data`` (built once); with ``max_drop_rate`` > 0 its map-dropped copy."""
+def ensure_cache(
+    data: Path,
+    work: Path,
+    workers: int,
+    log,
+    max_drop_rate: float = 0.0,
+    drop_seed: int = 0,
+    drop_modes: tuple[str, ...] = ("random",),
+) -> Path:
+    """The feature cache of ``data`` (built once); with ``max_drop_rate`` > 0 its map-dropped copy
+    (holes placed by the future-blind ``drop_modes``)."""
     from pih.cache import build_cache, load_cache
 
-    out = work / "cache" / (data.name + ("_mapdrop" if max_drop_rate > 0 else ""))
+    name = data.name + ("_mapdrop" if max_drop_rate > 0 else "")
+    if max_drop_rate > 0 and tuple(drop_modes) != ("random",):
+        name += "_" + "+".join(drop_modes)
+    out = work / "cache" / name
     if (out / "meta.json").is_file():
         meta = json.loads((out / "meta.json").read_text())
         if (
             meta.get("source") == str(data)
             and meta.get("max_drop_rate", 0.0) == max_drop_rate
-            and (max_drop_rate == 0 or meta.get("drop_seed") == drop_seed)
+            and (max_drop_rate == 0 or (meta.get("drop_seed") == drop_seed and meta.get("drop_mode") == "+".join(drop_modes)))
         ):
             return out
     t = time.perf_counter()
-    n = build_cache(data, out, workers=workers, max_drop_rate=max_drop_rate, drop_seed=drop_seed)
+    n = build_cache(
+        data, out, workers=workers, max_drop_rate=max_drop_rate, drop_seed=drop_seed, drop_modes=tuple(drop_modes)
+    )
     log(
         f"cached features of {n} scenes"
         + (f" (map drop up to {max_drop_rate:.0%})" if max_drop_rate else "")

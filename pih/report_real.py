@@ -36,6 +36,9 @@ RECIPES: dict[str, dict] = {
     # ... with the pretraining's future-blind map-drop augmentation kept: half of the real samples
     # and half of the synthetic ones have lanes dropped (random lanes near the agent, never by the future)
     "ft_drop": {"map_drop_augment": 0.5},
+    # ... with half of those holes placed around one road-following candidate drawn at random (the
+    # evaluation's geometry, still blind to the future: pih.scene DROP_MODES "route")
+    "ft_route": {"map_drop_augment": 0.5, "drop_modes": ("random", "route")},
 }
 
 
@@ -199,14 +202,21 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
             progress=progress,
             max_drop_rate=cfg.augment_max_drop_rate,
             drop_seed=cfg.augment_drop_seed,
+            drop_modes=bundle_recipe.drop_modes,
         )
         if bundle_recipe.map_drop_augment > 0
         else None
     )
 
     def synthetic_mix(recipe) -> list[Path]:
-        """Synthetic scenes a fine-tune mixes in: with map-drop augmentation, plain and dropped alike."""
-        return [train_cache, aug_cache] if recipe.map_drop_augment > 0 else [train_cache]
+        """Synthetic scenes a fine-tune mixes in: with map-drop augmentation, plain and dropped alike
+        (holes of the recipe's drop modes)."""
+        if recipe.map_drop_augment <= 0:
+            return [train_cache]
+        dropped = ensure_cache(
+            train_dir, work, cfg.workers, log, cfg.augment_max_drop_rate, cfg.augment_drop_seed, recipe.drop_modes
+        )
+        return [train_cache, dropped]
 
     # The bundle candidates first: the product needs them whether or not the study runs to its end.
     log(f"bundle candidates: every variant fine-tuned on all real logs with {cfg.bundle_recipe}")

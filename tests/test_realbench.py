@@ -171,3 +171,26 @@ def test_fine_tune_with_map_drop_reads_dropped_real_windows_and_reruns_on_a_new_
         progress=False,
     )
     assert ck.stat().st_mtime_ns == second  # same base and recipe: reused
+    # The same base path retrained in place (other weights): the fine-tune is stale and runs again.
+    train(dataclasses.replace(cfg, seed=5), syn, tmp_path / "base", progress=False, threads=1)
+    fine_tune(
+        base,
+        [plain["log-a"]],
+        [syn],
+        tmp_path / "ft",
+        dataclasses.replace(recipe, map_drop_augment=0.0),
+        progress=False,
+    )
+    assert ck.stat().st_mtime_ns != second
+    # Route-mode holes get caches of their own, beside the random-mode ones.
+    routed = log_caches(
+        real,
+        tmp_path / "caches",
+        model.features,
+        progress=False,
+        max_drop_rate=0.3,
+        drop_seed=1,
+        drop_modes=("random", "route"),
+    )
+    assert all(routed[n] != dropped[n] for n in routed)
+    assert json.loads((routed["log-a"] / "meta.json").read_text())["drop_mode"] == "random+route"

@@ -292,7 +292,9 @@ def fine_tune(
     )
     # The base's content, not only its path: a base retrained in place must not reuse old fine-tunes.
     stamp = json.loads(
-        json.dumps({"base": str(base_checkpoint), "base_sha256": _file_sha256(base_checkpoint), "recipe": asdict(recipe)})
+        json.dumps(
+            {"base": str(base_checkpoint), "base_sha256": _file_sha256(base_checkpoint), "recipe": asdict(recipe)}
+        )
     )
     info = out_dir / "run.json"
     if (out_dir / "model.pt").is_file() and info.is_file():

@@ -179,7 +179,10 @@ def ensure_cache(
         if (
             meta.get("source") == str(data)
             and meta.get("max_drop_rate", 0.0) == max_drop_rate
-            and (max_drop_rate == 0 or (meta.get("drop_seed") == drop_seed and meta.get("drop_mode") == "+".join(drop_modes)))
+            and (
+                max_drop_rate == 0
+                or (meta.get("drop_seed") == drop_seed and meta.get("drop_mode") == "+".join(drop_modes))
+            )
         ):
             return out
     t = time.perf_counter()

@@ -127,6 +127,18 @@ def pad_polylines(lines: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.nda
     return out, valid
 
 
+def pad_ids(rows: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row id lists -> (ids [N, S] padded with NO_LANE, valid [N, S]); S >= 1."""
+    n = len(rows)
+    s = max([len(r) for r in rows] + [1])
+    out = np.full((n, s), NO_LANE, dtype=np.int64)
+    valid = np.zeros((n, s), dtype=bool)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+        valid[i, : len(r)] = True
+    return out, valid
+
+
 def unpad(arr: np.ndarray, valid: np.ndarray) -> list[np.ndarray]:
     """Inverse of :func:`pad_polylines`: one array of the valid rows per entry."""
     return [a[v] for a, v in zip(arr, valid)]
@@ -332,41 +344,32 @@ class LaneGraph:
         right_boundary_valid: np.ndarray,
         is_intersection: list[bool],
         lane_type: list[str],
-        successors: list[list[int]],
-        predecessors: list[list[int]],
+        successors: list[list[int]] | tuple[np.ndarray, np.ndarray],
+        predecessors: list[list[int]] | tuple[np.ndarray, np.ndarray],
         left_neighbor_id: list[int | None],
         right_neighbor_id: list[int | None],
         left_mark_type: list[str] | None = None,
         right_mark_type: list[str] | None = None,
     ) -> LaneGraph:
         """:meth:`build` from boundaries already padded: [N, P, 3] with prefix masks [N, P] (a reader
-        that holds every point in one array skips a per-lane Python pass)."""
+        that holds every point in one array skips a per-lane Python pass). Successors and
+        predecessors are per-lane id lists, or already padded as :func:`pad_ids` pads them."""
         n = len(lane_id)
-        lb, lbv, rb, rbv = left_boundary_m, left_boundary_valid, right_boundary_m, right_boundary_valid
+        lbv, rbv = left_boundary_valid, right_boundary_valid
+        lb = np.where(lbv[..., None], left_boundary_m, 0.0)  # [N, P, 3] padding zeroed
+        rb = np.where(rbv[..., None], right_boundary_m, 0.0)
         short = (lbv.sum(1) < 2) | (rbv.sum(1) < 2)  # [N]
-        finite = np.where(lbv[..., None], np.isfinite(lb), True).all((1, 2)) & np.where(
-            rbv[..., None], np.isfinite(rb), True
-        ).all((1, 2))  # [N]
-        for k in np.flatnonzero(short | ~finite)[:1]:
-            _check(not short[k], f"lane {lane_id[k]} has a boundary of < 2 points")
-            _check(False, f"lane {lane_id[k]} boundary is not finite")
-        lb, rb = np.where(lbv[..., None], lb, 0.0), np.where(rbv[..., None], rb, 0.0)
+        if short.any() or not (np.isfinite(lb).all() and np.isfinite(rb).all()):
+            finite = np.isfinite(lb).all((1, 2)) & np.isfinite(rb).all((1, 2))  # [N]
+            for k in np.flatnonzero(short | ~finite)[:1]:
+                _check(not short[k], f"lane {lane_id[k]} has a boundary of < 2 points")
+                _check(False, f"lane {lane_id[k]} boundary is not finite")
         centre = 0.5 * (
             resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
             + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS)
         )  # [N, CENTERLINE_POINTS, 2]
-
-        def pad_ids(rows: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
-            s = max([len(r) for r in rows] + [1])
-            out = np.full((n, s), NO_LANE, dtype=np.int64)
-            valid = np.zeros((n, s), dtype=bool)
-            for i, r in enumerate(rows):
-                out[i, : len(r)] = r
-                valid[i, : len(r)] = True
-            return out, valid
-
-        succ, succ_v = pad_ids(successors)
-        pred, pred_v = pad_ids(predecessors)
+        succ, succ_v = successors if isinstance(successors, tuple) else pad_ids(successors)
+        pred, pred_v = predecessors if isinstance(predecessors, tuple) else pad_ids(predecessors)
         marks_l = left_mark_type if left_mark_type is not None else ["UNKNOWN"] * n
         marks_r = right_mark_type if right_mark_type is not None else ["UNKNOWN"] * n
         return LaneGraph(

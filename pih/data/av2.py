@@ -10,9 +10,11 @@ reads one format.
 from __future__ import annotations
 
 import json
+import operator
 import os
 import warnings
 from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +29,7 @@ from pih.scene import (
     LaneGraph,
     MapAreas,
     Scene,
+    pad_ids,
     unpad,
 )
 
@@ -84,8 +87,11 @@ def _read_table(path: Path, kind: str):
     if not path.is_file():
         raise DataFormatError(path, "file is missing")
     try:
-        # ParquetFile.read skips read_table's dataset discovery (half the time on a small file).
-        return pq.ParquetFile(path).read() if kind == "parquet" else feather.read_table(path)
+        # ParquetFile.read skips read_table's dataset discovery (half the time on a small file); one
+        # thread and no pre-buffering: a scenario file is small, and `pih eval` reads in several processes.
+        if kind == "parquet":
+            return pq.ParquetFile(path, pre_buffer=False).read(use_threads=False)
+        return feather.read_table(path)
     except (pa.ArrowInvalid, pa.ArrowIOError, OSError) as e:
         msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
         raise DataFormatError(path, f"not a readable {kind} file ({msg})") from None
@@ -99,6 +105,10 @@ def _require_columns(table, path: Path, columns: tuple[str, ...]) -> None:
 
 
 def _points(items: list[dict], path: Path, what: str) -> np.ndarray:
+    try:
+        return _xyz(items)
+    except Exception:  # noqa: BLE001 - a point without z, or a malformed one: the checked path below
+        pass
     try:
         pts = np.array([[p["x"], p["y"], p.get("z", 0.0)] for p in items], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as e:
@@ -117,21 +127,92 @@ class MapData:
     areas: MapAreas
 
 
-def read_map(path: Path | str) -> MapData:
-    """Read an AV2 map archive JSON. Centrelines are derived from the two lane boundaries.
+#: The three coordinates of an AV2 map point, in one C call per point.
+_XYZ = operator.itemgetter("x", "y", "z")
 
-    Repair (documented, with one DataRepairWarning): successor / predecessor / neighbour ids
-    that point at lanes absent from the archive are dropped, as the AV2 README prescribes.
+
+def _xyz(items: list) -> np.ndarray:
+    """[P, 3] coordinates of AV2 points that all have x, y and z. Raises on anything else (the
+    caller then takes its checked path, which says what is wrong)."""
+    return np.fromiter(chain.from_iterable(map(_XYZ, items)), np.float64, count=3 * len(items)).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class _LaneColumns:
+    """The lane segments of a map archive as columns, before validation of the geometry.
+
+    points [sum P, 3] every boundary point, boundary by boundary (left of lane 0, right of lane 0,
+    left of lane 1, ...); counts [2N] points per boundary; successors / predecessors (ids [N, S],
+    valid [N, S]) with dangling references already dropped (``dangling`` counts every one dropped).
     """
-    path = Path(path)
-    data = _read_json(path)
-    raw = data.get("lane_segments")
-    if not isinstance(raw, dict) or len(raw) == 0:
-        raise DataFormatError(path, "map has no lane segments")
-    try:
-        ids = [int(v["id"]) for v in raw.values()]
-    except (KeyError, TypeError, ValueError) as e:
-        raise DataFormatError(path, f"a lane segment has no valid id ({e})") from None
+
+    points: np.ndarray
+    counts: np.ndarray
+    is_intersection: list
+    lane_type: list
+    successors: tuple[np.ndarray, np.ndarray]
+    predecessors: tuple[np.ndarray, np.ndarray]
+    left_neighbor_id: list
+    right_neighbor_id: list
+    left_mark_type: list
+    right_mark_type: list
+    dangling: int
+
+
+def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
+    """:func:`_lane_columns_checked` for a well-formed archive, with whole-map list and numpy
+    passes instead of one Python pass per lane and point. None (or an exception) when anything
+    is unusual: the checked path then builds the columns or raises its one-line error."""
+    n = len(segs)
+    bounds = [b for v in segs for b in (v["left_lane_boundary"], v["right_lane_boundary"])]  # [2N]
+    counts = np.fromiter(map(len, bounds), np.int64, count=2 * n)
+    points = _xyz(list(chain.from_iterable(bounds)))  # [sum P, 3]
+    lane_type = [str(v.get("lane_type", "VEHICLE")) for v in segs]
+    if not set(lane_type) <= set(LANE_TYPES):
+        return None
+    known_ids = np.asarray(ids, dtype=np.int64)
+    known = set(ids)
+    dangling = 0
+
+    def refs(key: str) -> tuple[np.ndarray, np.ndarray]:
+        nonlocal dangling
+        rows = [v.get(key) or [] for v in segs]
+        per_lane = np.fromiter(map(len, rows), np.int64, count=n)  # [N]
+        flat = np.fromiter(map(int, chain.from_iterable(rows)), np.int64, count=int(per_lane.sum()))
+        keep = np.isin(flat, known_ids)
+        dangling += int(len(flat) - np.count_nonzero(keep))
+        owner = np.repeat(np.arange(n), per_lane)[keep]  # [K] lane of each kept reference
+        kept = np.bincount(owner, minlength=n)  # [N]
+        slot = np.arange(len(owner)) - (np.cumsum(kept) - kept)[owner]
+        out = np.full((n, max(int(kept.max()), 1)), NO_LANE, dtype=np.int64)  # [N, S]
+        valid = np.zeros(out.shape, dtype=bool)
+        out[owner, slot] = flat[keep]
+        valid[owner, slot] = True
+        return out, valid
+
+    def neighbours(key: str) -> list[int | None]:
+        nonlocal dangling
+        conv = [None if x is None else int(x) for x in (v.get(key) for v in segs)]
+        dangling += sum(1 for x in conv if x is not None and x not in known)
+        return [x if x is None or x in known else None for x in conv]
+
+    return _LaneColumns(
+        points=points,
+        counts=counts,
+        is_intersection=[bool(v.get("is_intersection", False)) for v in segs],
+        lane_type=lane_type,
+        successors=refs("successors"),
+        predecessors=refs("predecessors"),
+        left_neighbor_id=neighbours("left_neighbor_id"),
+        right_neighbor_id=neighbours("right_neighbor_id"),
+        left_mark_type=[str(v.get("left_lane_mark_type", "UNKNOWN")) for v in segs],
+        right_mark_type=[str(v.get("right_lane_mark_type", "UNKNOWN")) for v in segs],
+        dangling=dangling,
+    )
+
+
+def _lane_columns_checked(segs: list, ids: list[int], path: Path) -> _LaneColumns:
+    """The lane columns, one lane at a time: the first bad lane raises its one-line error."""
     known = set(ids)
     dangling = 0
 
@@ -159,7 +240,7 @@ def read_map(path: Path | str) -> MapData:
     # Every boundary point of the map in one array (one numpy call, not one per boundary).
     flat: list[tuple] = []
     counts: list[int] = []
-    for lane_id, v in zip(ids, raw.values()):
+    for lane_id, v in zip(ids, segs):
         for side in ("left", "right"):
             key = f"{side}_lane_boundary"
             if key not in v:
@@ -185,7 +266,44 @@ def read_map(path: Path | str) -> MapData:
         pts = np.array(flat, dtype=np.float64).reshape(-1, 3)
     except (TypeError, ValueError) as e:
         raise DataFormatError(path, f"a lane boundary has a malformed point ({e})") from None
-    n_pts = np.asarray(counts)
+    return _LaneColumns(
+        points=pts,
+        counts=np.asarray(counts, dtype=np.int64),
+        is_intersection=cols["inter"],
+        lane_type=cols["type"],
+        successors=pad_ids(cols["succ"]),
+        predecessors=pad_ids(cols["pred"]),
+        left_neighbor_id=cols["ln"],
+        right_neighbor_id=cols["rn"],
+        left_mark_type=cols["lm"],
+        right_mark_type=cols["rm"],
+        dangling=dangling,
+    )
+
+
+def read_map(path: Path | str) -> MapData:
+    """Read an AV2 map archive JSON. Centrelines are derived from the two lane boundaries.
+
+    Repair (documented, with one DataRepairWarning): successor / predecessor / neighbour ids
+    that point at lanes absent from the archive are dropped, as the AV2 README prescribes.
+    """
+    path = Path(path)
+    data = _read_json(path)
+    raw = data.get("lane_segments")
+    if not isinstance(raw, dict) or len(raw) == 0:
+        raise DataFormatError(path, "map has no lane segments")
+    try:
+        ids = [int(v["id"]) for v in raw.values()]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataFormatError(path, f"a lane segment has no valid id ({e})") from None
+    segs = list(raw.values())
+    try:
+        cols = _lane_columns_fast(segs, ids)
+    except Exception:  # noqa: BLE001 - anything unusual: the checked path says what is wrong
+        cols = None
+    if cols is None:
+        cols = _lane_columns_checked(segs, ids, path)
+    pts, n_pts = cols.points, cols.counts
     start = np.concatenate([[0], np.cumsum(n_pts)])
     finite = np.isfinite(pts).all(1)
     for k in np.flatnonzero(
@@ -196,7 +314,7 @@ def read_map(path: Path | str) -> MapData:
             path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else f"{what} has non-finite coordinates"
         )
     # Scatter into padded [N, P, 3] boundaries: boundary b of lane b // 2, left when b is even.
-    owner = np.repeat(np.arange(len(counts)), n_pts)  # [sum P] boundary of each point
+    owner = np.repeat(np.arange(len(n_pts)), n_pts)  # [sum P] boundary of each point
     slot = np.arange(len(pts)) - start[owner]  # [sum P] index within its boundary
     width = max(int(n_pts.max()), 1)
     padded = {}
@@ -207,23 +325,25 @@ def read_map(path: Path | str) -> MapData:
         b[owner[mine] // 2, slot[mine]] = pts[mine]
         v[owner[mine] // 2, slot[mine]] = True
         padded[side] = (b, v)
-    if dangling:
+    if cols.dangling:
         warnings.warn(
-            f"{path}: dropped {dangling} lane references to lanes absent from the map", DataRepairWarning, stacklevel=2
+            f"{path}: dropped {cols.dangling} lane references to lanes absent from the map",
+            DataRepairWarning,
+            stacklevel=2,
         )
     try:
         lanes = LaneGraph.from_padded(
             ids,
             *padded["left"],
             *padded["right"],
-            cols["inter"],
-            cols["type"],
-            cols["succ"],
-            cols["pred"],
-            cols["ln"],
-            cols["rn"],
-            cols["lm"],
-            cols["rm"],
+            cols.is_intersection,
+            cols.lane_type,
+            cols.successors,
+            cols.predecessors,
+            cols.left_neighbor_id,
+            cols.right_neighbor_id,
+            cols.left_mark_type,
+            cols.right_mark_type,
         )
     except SceneError as e:
         raise DataFormatError(path, str(e)) from None
@@ -321,6 +441,40 @@ def find_scenario_dirs(root: Path | str) -> list[Path]:
     return sorted({p.parent for p in root.rglob("scenario_*.parquet")})
 
 
+def _is_text(col) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_string(col.type) or pa.types.is_large_string(col.type)
+
+
+def _num_distinct(col) -> int:
+    """How many distinct values a column holds (a null counts as one value), as ``set(values)``."""
+    import pyarrow.compute as pc
+
+    if _is_text(col):
+        return int(pc.count_distinct(col, mode="all").as_py())
+    return len(set(col.to_numpy(zero_copy_only=False).tolist()))
+
+
+def _first(col):
+    """Row 0 of a column as the numpy conversion of the whole column gives it (str or None for text)."""
+    return col[0].as_py() if _is_text(col) else col.to_numpy(zero_copy_only=False)[0]
+
+
+def _str_codes(col) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted distinct values [U] as numpy str, code of each row [rows]) of a column: what
+    ``np.unique(values.astype(str), return_inverse=True)`` gives, with a text column's strings
+    converted once per distinct value instead of once per row."""
+    import pyarrow.compute as pc
+
+    if not _is_text(col):
+        return np.unique(col.to_numpy(zero_copy_only=False).astype(str), return_inverse=True)
+    enc = pc.dictionary_encode(col.combine_chunks(), null_encoding="encode")
+    values = np.asarray(enc.dictionary.to_pylist(), dtype=object).astype(str)  # None -> "None", as numpy does
+    uniq, inverse = np.unique(values, return_inverse=True)
+    return uniq, inverse[enc.indices.to_numpy(zero_copy_only=False)]
+
+
 def read_scenario(folder: Path | str) -> Scene:
     """Read one AV2 motion-forecasting scenario folder into a Scene."""
     parquet, map_path = scenario_files(folder)
@@ -328,7 +482,14 @@ def read_scenario(folder: Path | str) -> Scene:
     _require_columns(table, parquet, SCENARIO_COLUMNS)
     if table.num_rows == 0:
         raise DataFormatError(parquet, "scenario has no rows")
-    df = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    # Text columns stay Arrow columns: a numpy copy of them is one Python str per row.
+    text = {"track_id", "object_type", "scenario_id", "focal_track_id", "city", "slice_id"}
+    col = {c: table.column(c) for c in table.column_names}
+    df = {
+        c: col[c].to_numpy(zero_copy_only=False)
+        for c in (*SCENARIO_COLUMNS, *SIZE_COLUMNS)
+        if c in col and c not in text
+    }
     description = ""
     meta = table.schema.metadata or {}
     if DESCRIPTION_KEY in meta:
@@ -341,35 +502,36 @@ def read_scenario(folder: Path | str) -> Scene:
             raise DataFormatError(parquet, "pih_extras metadata is not a JSON object") from None
 
     for c in ("scenario_id", "focal_track_id", "city", "num_timestamps"):
-        if len(set(df[c].tolist())) != 1:
+        if _num_distinct(col[c]) != 1:
             raise DataFormatError(parquet, f"column {c} is not constant over the rows")
     num_t = int(df["num_timestamps"][0])
     ts = df["timestep"].astype(np.int64)
     if ts.min() < 0 or ts.max() >= num_t:
         raise DataFormatError(parquet, f"timestep outside 0..{num_t - 1}")
-    track_ids = df["track_id"].astype(str)
-    uniq, agent_idx = np.unique(track_ids, return_inverse=True)
-    key = agent_idx * num_t + ts
-    if len(np.unique(key)) != len(key):
+    uniq, agent_idx = _str_codes(col["track_id"])
+    a = len(uniq)
+    valid = np.zeros((a, num_t), dtype=bool)
+    valid[agent_idx, ts] = True
+    if int(np.count_nonzero(valid)) != len(ts):  # two rows share a (track, timestep)
+        key = agent_idx * num_t + ts
         dup = key[np.argsort(key)][np.flatnonzero(np.diff(np.sort(key)) == 0)[0]]
         raise DataFormatError(parquet, f"duplicate rows for track {uniq[dup // num_t]} at timestep {dup % num_t}")
-    a = len(uniq)
     for c in ("position_x", "position_y", "heading", "velocity_x", "velocity_y"):
-        col = df[c].astype(np.float64)
-        bad = ~np.isfinite(col)
+        bad = ~np.isfinite(df[c].astype(np.float64))
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise DataFormatError(parquet, f"{c} is not finite (track {track_ids[i]}, timestep {ts[i]})")
+            raise DataFormatError(parquet, f"{c} is not finite (track {uniq[agent_idx[i]]}, timestep {ts[i]})")
     pos = np.zeros((a, num_t, 2))
     vel = np.zeros((a, num_t, 2))
     head = np.zeros((a, num_t))
-    valid = np.zeros((a, num_t), dtype=bool)
     pos[agent_idx, ts] = np.stack([df["position_x"], df["position_y"]], -1)
     vel[agent_idx, ts] = np.stack([df["velocity_x"], df["velocity_y"]], -1)
     head[agent_idx, ts] = df["heading"]
-    valid[agent_idx, ts] = True
-    obj_type = np.empty(a, dtype=object)
-    obj_type[agent_idx] = df["object_type"].astype(str)
+    # Each agent's type is that of its last row (a later row overwrites an earlier one).
+    type_values, type_code = _str_codes(col["object_type"])
+    agent_type_code = np.zeros(a, dtype=np.int64)
+    agent_type_code[agent_idx] = type_code
+    obj_type = np.array(type_values[agent_type_code].tolist(), dtype=str)  # [A], as narrow as its values
     bad_types = set(obj_type.tolist()) - set(AGENT_TYPES)
     if bad_types:
         raise DataFormatError(parquet, f"unknown object_type {sorted(bad_types)}")
@@ -383,7 +545,7 @@ def read_scenario(folder: Path | str) -> Scene:
     num_observed = int(observed_steps.max()) + 1 if len(observed_steps) else 0
     if num_observed == 0:
         raise DataFormatError(parquet, "no row is marked observed")
-    focal = str(df["focal_track_id"][0])
+    focal = str(_first(col["focal_track_id"]))
     hits = np.flatnonzero(uniq == focal)
     if len(hits) == 0:
         raise DataFormatError(parquet, f"focal track {focal} has no rows")
@@ -397,7 +559,7 @@ def read_scenario(folder: Path | str) -> Scene:
     try:
         agents = AgentTracks(
             track_id=uniq.astype(str),
-            object_type=obj_type.astype(str),
+            object_type=obj_type,
             object_category=category,
             position_m=pos,
             heading_rad=head,
@@ -406,8 +568,8 @@ def read_scenario(folder: Path | str) -> Scene:
             size_m=size,
         )
         return Scene(
-            scenario_id=str(df["scenario_id"][0]),
-            city=str(df["city"][0]),
+            scenario_id=str(_first(col["scenario_id"])),
+            city=str(_first(col["city"])),
             timestamps_ns=timestamps,
             num_observed=num_observed,
             focal_index=int(hits[0]),
@@ -415,7 +577,7 @@ def read_scenario(folder: Path | str) -> Scene:
             lanes=map_data.lanes,
             areas=map_data.areas,
             description=description,
-            extras={**extras, "map_id": int(df["map_id"][0]), "slice_id": str(df["slice_id"][0])},
+            extras={**extras, "map_id": int(df["map_id"][0]), "slice_id": str(_first(col["slice_id"]))},
         )
     except SceneError as e:
         raise DataFormatError(parquet, str(e)) from None

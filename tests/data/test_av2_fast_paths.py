@@ -1,0 +1,196 @@
+"""The AV2 reader's whole-map fast paths give exactly what the per-lane (checked) paths give, and
+hand every unusual or broken input to the checked path, which raises the same one-line errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pih.data import av2
+from pih.errors import DataFormatError
+from tests.conftest import FORECASTING, SAMPLE_SCENES, SENSOR_LOGS
+
+
+def _map_files() -> list[Path]:
+    files = sorted(SAMPLE_SCENES.glob("*/log_map_archive_*.json"))[:6]
+    files += sorted(FORECASTING.glob("log_map_archive_*.json")) if FORECASTING.is_dir() else []
+    for log in SENSOR_LOGS[:1]:
+        files += sorted((log / "map").glob("log_map_archive_*.json"))
+    return files
+
+
+def _segments(path: Path) -> tuple[list, list[int]]:
+    raw = json.loads(path.read_text())["lane_segments"]
+    return list(raw.values()), [int(v["id"]) for v in raw.values()]
+
+
+def _assert_columns_equal(a: av2._LaneColumns, b: av2._LaneColumns) -> None:
+    for name in ("points", "counts"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y), name
+    for name in ("successors", "predecessors"):
+        for x, y in zip(getattr(a, name), getattr(b, name)):
+            assert x.dtype == y.dtype and np.array_equal(x, y), name
+    for name in ("is_intersection", "lane_type", "left_neighbor_id", "right_neighbor_id"):
+        assert getattr(a, name) == getattr(b, name), name
+    assert (a.left_mark_type, a.right_mark_type, a.dangling) == (b.left_mark_type, b.right_mark_type, b.dangling)
+
+
+@pytest.mark.parametrize("path", _map_files(), ids=lambda p: p.parent.name[:16])
+def test_fast_lane_columns_equal_the_checked_ones(path):
+    segs, ids = _segments(path)
+    fast = av2._lane_columns_fast(segs, ids)
+    assert fast is not None
+    _assert_columns_equal(fast, av2._lane_columns_checked(segs, ids, path))
+
+
+def test_fast_lane_columns_on_dangling_and_odd_references(tmp_path):
+    segs, ids = _segments(_map_files()[0])
+    segs[0]["successors"] = [ids[1], 123456789, str(ids[2])]  # a string id converts, as int() does
+    segs[1]["predecessors"] = None
+    segs[2]["left_neighbor_id"] = 987654321
+    segs[3]["right_neighbor_id"] = str(ids[0])
+    fast = av2._lane_columns_fast(segs, ids)
+    checked = av2._lane_columns_checked(segs, ids, tmp_path / "m.json")
+    assert fast is not None and fast.dangling == 2
+    _assert_columns_equal(fast, checked)
+
+
+def _write_map(src: Path, dst: Path, edit) -> Path:
+    raw = json.loads(src.read_text())
+    edit(raw)
+    dst.write_text(json.dumps(raw))
+    return dst
+
+
+def _read(path: Path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return av2.read_map(path)
+
+
+def test_points_without_z_or_as_strings_read_as_before(tmp_path):
+    """The fast path needs x, y and z on every point; other points go the checked way (z = 0)."""
+    src = _map_files()[0]
+
+    def zero_z(raw):
+        for v in raw["lane_segments"].values():
+            for side in ("left_lane_boundary", "right_lane_boundary"):
+                for p in v[side]:
+                    p["z"] = 0.0
+        for v in raw["drivable_areas"].values():
+            for p in v["area_boundary"]:
+                p["z"] = 0.0
+
+    def drop_z(raw):
+        zero_z(raw)
+        for v in raw["lane_segments"].values():
+            for p in v["left_lane_boundary"]:
+                del p["z"]
+        for v in raw["drivable_areas"].values():
+            for p in v["area_boundary"]:
+                del p["z"]
+
+    def as_strings(raw):
+        zero_z(raw)
+        first = next(iter(raw["lane_segments"].values()))
+        first["right_lane_boundary"][0]["x"] = str(first["right_lane_boundary"][0]["x"])
+
+    ref = _read(_write_map(src, tmp_path / "z.json", zero_z))
+    for name, edit in (("noz", drop_z), ("str", as_strings)):
+        got = _read(_write_map(src, tmp_path / f"{name}.json", edit))
+        for field in ("centerline_m", "left_boundary_m", "right_boundary_m", "successors", "lane_id"):
+            assert np.array_equal(getattr(got.lanes, field), getattr(ref.lanes, field)), (name, field)
+        assert np.array_equal(got.areas.drivable_area_m, ref.areas.drivable_area_m), name
+
+
+def _first_lane(raw) -> dict:
+    return next(iter(raw["lane_segments"].values()))
+
+
+@pytest.mark.parametrize(
+    ("edit", "error"),
+    [
+        (lambda v: v.pop("right_lane_boundary"), DataFormatError),
+        (lambda v: v["left_lane_boundary"][1].pop("x"), DataFormatError),
+        (lambda v: v["left_lane_boundary"].__setitem__(0, [1.0, 2.0]), DataFormatError),
+        (lambda v: v["left_lane_boundary"][0].__setitem__("y", "north"), DataFormatError),
+        (lambda v: v["left_lane_boundary"][0].__setitem__("y", None), DataFormatError),
+        (lambda v: v.__setitem__("right_lane_boundary", v["right_lane_boundary"][:1]), DataFormatError),
+        (lambda v: v.__setitem__("lane_type", "TRAM"), DataFormatError),
+        (lambda v: v.__setitem__("successors", ["abc"]), ValueError),
+        (lambda v: v.__setitem__("successors", 7), TypeError),
+    ],
+    ids=["no-boundary", "no-x", "list-point", "text-y", "null-y", "one-point", "lane-type", "bad-id", "not-a-list"],
+)
+def test_bad_lanes_raise_the_checked_paths_errors(tmp_path, edit, error):
+    src = _map_files()[0]
+    path = _write_map(src, tmp_path / "bad.json", lambda raw: edit(_first_lane(raw)))
+    with pytest.raises(error) as got:
+        _read(path)
+    segs, ids = _segments(path)
+    if error is DataFormatError and "fewer than 2" not in str(got.value) and "non-finite" not in str(got.value):
+        with pytest.raises(error) as expected:
+            av2._lane_columns_checked(segs, ids, path)
+        assert str(got.value) == str(expected.value)
+
+
+# ---------------------------------------------------------------------------- scenario parquet
+
+
+def _numpy_reference(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """(track ids, object types) of the agents as the per-row numpy reader built them."""
+    df = {c: table.column(c).to_numpy(zero_copy_only=False) for c in ("track_id", "object_type")}
+    uniq, agent_idx = np.unique(df["track_id"].astype(str), return_inverse=True)
+    obj_type = np.empty(len(uniq), dtype=object)
+    obj_type[agent_idx] = df["object_type"].astype(str)
+    return uniq.astype(str), obj_type.astype(str)
+
+
+@pytest.mark.parametrize(
+    "column",
+    [
+        pa.chunked_array([["b", None, "a", "None", "b"], ["é", "a", "", "zz"]]),
+        pa.chunked_array([pa.array(["x", "y", "x"], type=pa.large_string())]),
+        pa.chunked_array([[3, 1, 3, 22]]),
+    ],
+    ids=["text-with-nulls", "large-text", "integers"],
+)
+def test_str_codes_equal_numpy_unique(column):
+    values, codes = av2._str_codes(column)
+    ref_values, ref_codes = np.unique(column.to_numpy(zero_copy_only=False).astype(str), return_inverse=True)
+    assert values.dtype == ref_values.dtype and np.array_equal(values, ref_values)
+    assert np.array_equal(codes, ref_codes)
+
+
+def test_agent_type_is_the_last_rows_and_ids_read_as_before(tmp_path):
+    src = sorted(p for p in SAMPLE_SCENES.iterdir() if p.is_dir())[0]
+    d = tmp_path / src.name
+    shutil.copytree(src, d)
+    parquet = next(d.glob("scenario_*.parquet"))
+    table = pq.read_table(parquet)
+    focal = table.column("focal_track_id")[0].as_py()
+    tracks = table.column("track_id").to_pylist()
+    other = next(t for t in tracks if t != focal)
+    rows = [i for i, t in enumerate(tracks) if t == other]
+    types = table.column("object_type").to_pylist()
+    for i in rows[:-1]:
+        types[i] = "riderless_bicycle"  # a longer name on every row but the agent's last
+    tracks = [None if t == other else t for t in tracks]  # a null track id reads as "None"
+    i_type, i_track = table.schema.get_field_index("object_type"), table.schema.get_field_index("track_id")
+    table = table.set_column(i_type, "object_type", pa.array(types)).set_column(i_track, "track_id", pa.array(tracks))
+    pq.write_table(table, parquet)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scene = av2.read_scenario(d)
+    ids, obj_types = _numpy_reference(table)
+    assert scene.agents.track_id.dtype == ids.dtype and np.array_equal(scene.agents.track_id, ids)
+    assert scene.agents.object_type.dtype == obj_types.dtype and np.array_equal(scene.agents.object_type, obj_types)
+    assert "None" in scene.agents.track_id.tolist()

@@ -3,14 +3,24 @@
 CG(s, c): s'_i = MLP_s(s_i) * MLP_c(c); c' = masked max over i of s'_i.
 MCG_N: N CG blocks; the input of block k is the running MEAN of the original input and the
 outputs of all earlier blocks (divided by the count k + 1).
+
+Inference (autograd off) runs the same formulas in place and in chunks of sets that stay in
+the CPU cache: the stack is memory-bound at H = 64, so each avoided pass over [..., S, H]
+counts (see :meth:`MCG.forward`).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
 
 from pih.layers.mlp import MLP
+
+#: States per inference chunk of an MCG stack (~0.5 MB per [rows, S, H] tensor at H = 64):
+#: small enough that a block's temporaries stay in the L2 cache between its passes.
+CHUNK_STATES = 2048
 
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
@@ -32,9 +42,10 @@ def masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 class ContextGating(nn.Module):
     """One CG block over a set of states [..., S, H] and a context [..., H].
 
-    ``mask_bias`` [..., S, 1] is 0 for valid states and -inf-like for invalid ones, and
-    ``any_valid`` [..., 1] is 1.0 where the set has a valid state: the MCG stack computes both
-    once for all its blocks (masked_max spelled out, cheaper at batch 1).
+    ``mask_bias`` [..., S, 1] is 0 for valid states and -inf-like for invalid ones, or None when
+    every set is all valid or all invalid; ``any_valid`` [..., 1] is 1.0 where the set has a
+    valid state: the MCG stack computes both once for all its blocks. ``scale`` multiplies both
+    inputs (the stack passes running sums and 1 / count; folded into the first matmuls).
     """
 
     def __init__(self, hidden: int) -> None:
@@ -43,10 +54,19 @@ class ContextGating(nn.Module):
         self.context_mlp = MLP(hidden, hidden, hidden)
 
     def forward(
-        self, state: torch.Tensor, context: torch.Tensor, mask_bias: torch.Tensor, any_valid: torch.Tensor
+        self,
+        state: torch.Tensor,
+        context: torch.Tensor,
+        mask_bias: torch.Tensor | None,
+        any_valid: torch.Tensor,
+        scale: float = 1.0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        gated = self.state_mlp(state) * self.context_mlp(context).unsqueeze(-2)  # [..., S, H]
-        return gated, (gated + mask_bias).amax(dim=-2) * any_valid
+        gate = self.context_mlp(context, scale).unsqueeze(-2)  # [..., 1, H]
+        gated = self.state_mlp(state, scale)  # [..., S, H]
+        # In place on the fresh matmul output when autograd is off (mul would keep a copy).
+        gated = gated.mul_(gate) if not torch.is_grad_enabled() else gated * gate
+        pool = gated if mask_bias is None else gated + mask_bias
+        return gated, pool.amax(dim=-2) * any_valid
 
 
 class MCG(nn.Module):
@@ -59,16 +79,51 @@ class MCG(nn.Module):
     def forward(
         self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self._chunked(context, state, valid, need_state=True)
+        assert out[1] is not None
+        return out[0], out[1]
+
+    def fuse_context(self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Only context' (the encoders drop state'): the last block's state update is skipped."""
+        return self._chunked(context, state, valid, need_state=False)[0]
+
+    def _chunked(
+        self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor, need_state: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Inference splits the sets into chunks of ~CHUNK_STATES states (sets are independent);
+        training runs them as one batch."""
+        lead, (s, h) = state.shape[:-2], state.shape[-2:]
+        rows = math.prod(lead)
+        per = max(1, CHUNK_STATES // max(s, 1))
+        if torch.is_grad_enabled() or rows <= per:
+            return self._run(context, state, valid, need_state)
+        ctx, st, va = context.reshape(rows, h), state.reshape(rows, s, h), valid.reshape(rows, s)  # [R, (S,) H]
+        parts = [self._run(ctx[i : i + per], st[i : i + per], va[i : i + per], need_state) for i in range(0, rows, per)]
+        c_out = torch.cat([p[0] for p in parts]).reshape(*lead, h)
+        if not need_state:
+            return c_out, None
+        return c_out, torch.cat([p[1] for p in parts]).reshape(*lead, s, h)  # type: ignore[misc]
+
+    def _run(
+        self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor, need_state: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        inplace = not torch.is_grad_enabled()
+        any_v = valid.any(-1, keepdim=True)  # [..., 1]
+        # Sets that are all valid or all invalid need no mask: any_valid zeroes the empty ones.
+        uniform = bool((valid == any_v).all())
+        mask_bias = None
+        if not uniform:
+            # [..., S, 1]; finite so that 0 * max stays 0
+            mask_bias = torch.zeros(valid.shape + (1,), dtype=state.dtype, device=state.device)
+            mask_bias.masked_fill_(~valid.unsqueeze(-1), -1e9)
+        any_valid = any_v.to(state.dtype)
         s_sum, c_sum = state, context
-        s_in, c_in = state, context
-        mask_bias = torch.zeros(valid.shape + (1,), dtype=state.dtype, device=state.device).masked_fill(
-            ~valid.unsqueeze(-1), -1e9
-        )  # [..., S, 1]; finite so that 0 * max stays 0
-        any_valid = valid.any(-1, keepdim=True).to(state.dtype)  # [..., 1]
+        last = len(self.blocks) - 1
         for k, block in enumerate(self.blocks):
-            s_out, c_out = block(s_in, c_in, mask_bias, any_valid)
-            s_sum = s_sum + s_out
+            # Block k sees the running means (sum of input and k outputs) / (k + 1).
+            s_out, c_out = block(s_sum, c_sum, mask_bias, any_valid, scale=1.0 / (k + 1))
             c_sum = c_sum + c_out
-            count = k + 2  # original input plus k + 1 block outputs
-            s_in, c_in = s_sum / count, c_sum / count
-        return c_in, s_in
+            if k < last or need_state:
+                s_sum = s_sum.add_(s_out) if inplace and k > 0 else s_sum + s_out
+        count = len(self.blocks) + 1  # original input plus one output per block
+        return c_sum / count, (s_sum / count if need_state else None)

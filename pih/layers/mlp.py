@@ -3,11 +3,27 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
+def scaled_linear(x: torch.Tensor, lin: nn.Linear, scale: float = 1.0) -> torch.Tensor:
+    """``lin(scale * x)`` with the scale folded into the matmul (addmm's alpha): no extra pass
+    over ``x``. [..., I] -> [..., O]."""
+    if scale == 1.0:
+        return F.linear(x, lin.weight, lin.bias)
+    x2 = x.reshape(-1, x.shape[-1])  # [N, I]
+    out = torch.addmm(lin.bias, x2, lin.weight.t(), alpha=scale)  # [N, O]
+    return out.view(*x.shape[:-1], lin.out_features)
+
+
 class MLP(nn.Module):
-    """``layers`` linear layers; hidden ones followed by LayerNorm and ReLU, the last one plain."""
+    """``layers`` linear layers; hidden ones followed by LayerNorm and ReLU, the last one plain.
+
+    ``forward(x, scale)`` computes ``MLP(scale * x)``; the layers are called functionally (the
+    same parameters and state_dict keys as the ``nn.Sequential``), ReLU in place on the fresh
+    LayerNorm output, which saves module dispatch and one tensor per hidden layer.
+    """
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, layers: int = 2) -> None:
         super().__init__()
@@ -18,6 +34,12 @@ class MLP(nn.Module):
             if i < layers - 1:
                 mods += [nn.LayerNorm(dims[i + 1]), nn.ReLU(inplace=True)]
         self.net = nn.Sequential(*mods)
+        self._linears = [m for m in mods if isinstance(m, nn.Linear)]
+        self._norms = [m for m in mods if isinstance(m, nn.LayerNorm)]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+    def forward(self, x: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+        h = scaled_linear(x, self._linears[0], scale)
+        for norm, lin in zip(self._norms, self._linears[1:]):
+            h = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps).relu_()
+            h = F.linear(h, lin.weight, lin.bias)
+        return h

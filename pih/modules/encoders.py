@@ -37,8 +37,8 @@ class SpatialEncoder(nn.Module):
         c_tar = self.tar_encoder(x_tar * self.agent_scale, x_tar_valid)  # [B, H]
         c_obs = self.obs_encoder(x_obs * self.agent_scale, x_obs_valid)  # [B, P, H]
         c_road = self.road_encoder(x_road * self.road_scale, x_road_valid)  # [B, R, H]
-        c_tar2, _ = self.obs_fusion(c_tar, c_obs, x_obs_valid.any(-1))
-        z_spat, _ = self.road_fusion(c_tar2, c_road, x_road_valid.any(-1))
+        c_tar2 = self.obs_fusion.fuse_context(c_tar, c_obs, x_obs_valid.any(-1))
+        z_spat = self.road_fusion.fuse_context(c_tar2, c_road, x_road_valid.any(-1))
         return c_tar, z_spat
 
 
@@ -57,5 +57,4 @@ class TemporalEncoder(nn.Module):
         valid = torch.cat([x_tar_valid.unsqueeze(1), x_obs_valid], dim=1)  # [B, 1+P, T]
         h = self.project(self.cross(x))  # [B, 1+P, T, H]
         s_tar = masked_max(h, valid, dim=1)  # [B, T, H]
-        z_temp, _ = self.fusion(c_tar, s_tar, valid.any(1))
-        return z_temp
+        return self.fusion.fuse_context(c_tar, s_tar, valid.any(1))

@@ -29,25 +29,50 @@ def test_mcg_output_does_not_depend_on_invalid_states():
     torch.testing.assert_close(s1[0, valid[0]], s2[0, valid[0]])
 
 
+def _reference_mcg(mcg: MCG, ctx: torch.Tensor, state: torch.Tensor, valid: torch.Tensor):
+    """The MCG formulas spelled out: block k sees the running means of the input and k outputs."""
+    s_outs, c_outs = [], []
+    for k, block in enumerate(mcg.blocks):
+        s_in = (state + sum(s_outs)) / (k + 1)
+        c_in = (ctx + sum(c_outs)) / (k + 1)
+        gated = block.state_mlp.net(s_in) * block.context_mlp.net(c_in).unsqueeze(-2)
+        s_outs.append(gated)
+        c_outs.append(masked_max(gated, valid, dim=-2))
+    n = len(mcg.blocks) + 1
+    return (ctx + sum(c_outs)) / n, (state + sum(s_outs)) / n
+
+
 def test_mcg_input_of_each_block_is_the_running_mean():
     torch.manual_seed(0)
     mcg = MCG(4, 3)
-    seen = []
-    for block in mcg.blocks:
-        block.register_forward_pre_hook(lambda mod, args: seen.append((args[0].clone(), args[1].clone())))
     ctx, state = torch.randn(1, 4), torch.randn(1, 3, 4)
     valid = torch.ones(1, 3, dtype=torch.bool)
+    c_ref, s_ref = _reference_mcg(mcg, ctx, state, valid)
     c_out, s_out = mcg(ctx, state, valid)
-    outs = []
-    bias, any_v = torch.zeros(1, 3, 1), torch.ones(1, 1)
-    for k, block in enumerate(mcg.blocks):
-        s_in = (state + sum(o[0] for o in outs)) / (k + 1)
-        c_in = (ctx + sum(o[1] for o in outs)) / (k + 1)
-        torch.testing.assert_close(seen[k][0], s_in)
-        torch.testing.assert_close(seen[k][1], c_in)
-        outs.append(block(s_in, c_in, bias, any_v))
-    torch.testing.assert_close(s_out, (state + sum(o[0] for o in outs)) / 4)
-    torch.testing.assert_close(c_out, (ctx + sum(o[1] for o in outs)) / 4)
+    torch.testing.assert_close(s_out, s_ref)
+    torch.testing.assert_close(c_out, c_ref)
+
+
+def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch):
+    """Autograd off, the stack runs in place and in chunks of sets; the result is the same."""
+    import pih.layers.context_gating as cg
+
+    monkeypatch.setattr(cg, "CHUNK_STATES", 16)  # several chunks of 3 sets
+    torch.manual_seed(0)
+    mcg = MCG(8, 4)
+    ctx, state = torch.randn(2, 5, 8), torch.randn(2, 5, 6, 8)
+    cases = {
+        "ragged": torch.rand(2, 5, 6) < 0.6,
+        "uniform": torch.tensor([True, False, True, True, False]).view(1, 5, 1).expand(2, 5, 6),
+    }
+    for name, valid in cases.items():
+        c_ref, s_ref = _reference_mcg(mcg, ctx, state, valid)
+        with torch.no_grad():
+            c_out, s_out = mcg(ctx, state, valid)
+            c_only = mcg.fuse_context(ctx, state, valid)
+        torch.testing.assert_close(c_out, c_ref, msg=name)
+        torch.testing.assert_close(c_only, c_ref, msg=name)
+        torch.testing.assert_close(s_out, s_ref, msg=name)
 
 
 def test_context_gating_is_a_product_and_a_max():

@@ -297,18 +297,20 @@ def scene_features(scene: Scene, cfg: FeatureConfig = FeatureConfig(), with_futu
     steps = np.arange(cur - cfg.obs_steps + 1, cur + 1)
     steps_ok = steps >= 0
 
-    x_tar, x_tar_valid = agent_features(scene, np.array([f]), frame, steps, steps_ok)
     # Neighbours: the P nearest other agents valid at the current step.
     others = np.flatnonzero(ag.valid[:, cur] & (np.arange(ag.num_agents) != f))
     dist = np.linalg.norm(ag.position_m[others, cur] - ag.position_m[f, cur], axis=-1)
     others = others[np.argsort(dist, kind="stable")][: cfg.num_neighbours]
+    # The target and its neighbours in one pass (rows are independent: the same values as one
+    # pass each, in half the numpy calls).
+    feats, feats_valid = agent_features(scene, np.concatenate([[f], others]), frame, steps, steps_ok)  # [1+k, T, I_A]
+    x_tar, x_tar_valid = feats[:1], feats_valid[:1]
     p = cfg.num_neighbours
     x_obs = np.zeros((p, cfg.obs_steps, len(AGENT_FEATURES)), dtype=np.float32)
     x_obs_valid = np.zeros((p, cfg.obs_steps), dtype=bool)
     obs_index = np.full(p, -1, dtype=np.int64)
     if len(others):
-        fo, vo = agent_features(scene, others, frame, steps, steps_ok)
-        x_obs[: len(others)], x_obs_valid[: len(others)] = fo, vo
+        x_obs[: len(others)], x_obs_valid[: len(others)] = feats[1:], feats_valid[1:]
         obs_index[: len(others)] = others
 
     x_road, x_road_valid, road_lane_id = road_features(scene.lanes, frame, cfg)

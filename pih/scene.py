@@ -288,8 +288,13 @@ class LaneGraph:
     @cached_property
     def successor_index(self) -> list[list[int]]:
         """Successor lanes as row indices, one list per lane (for graph search)."""
-        idx = self.index_by_id
-        return [[idx[int(s)] for s in row[m]] for row, m in zip(self.successors, self.successors_valid)]
+        order = np.argsort(self.lane_id, kind="stable")
+        rows = order[np.searchsorted(self.lane_id[order], self.successors[self.successors_valid])]  # [K] row-major
+        flat, out, start = rows.tolist(), [], 0
+        for count in self.successors_valid.sum(1).tolist():
+            out.append(flat[start : start + count])
+            start += count
+        return out
 
     @cached_property
     def lane_length_m(self) -> np.ndarray:

@@ -217,3 +217,46 @@ def test_resample_polylines_matches_one_at_a_time_including_degenerate_lines():
     np.testing.assert_allclose(batch[:, 0], pts[:, 0, :2])  # starts at the first point ...
     ends = pts[np.arange(len(lines)), valid.sum(1) - 1, :2]
     np.testing.assert_allclose(batch[:, -1], ends, atol=1e-9)  # ... and ends at the last valid one
+
+
+def test_successor_index_matches_a_lookup_per_successor(sample_scenes):
+    """The vectorised successor rows equal one dict lookup per successor, also on a sub-graph
+    whose valid masks are no longer prefixes."""
+    for scene in sample_scenes[:5]:
+        lanes = scene.lanes
+        for graph in (lanes, lanes.select(np.arange(lanes.num_lanes) % 3 != 1)):
+            idx = {int(i): k for k, i in enumerate(graph.lane_id)}
+            expected = [[idx[int(s)] for s in row[m]] for row, m in zip(graph.successors, graph.successors_valid)]
+            assert graph.successor_index == expected
+    assert LaneGraph.build([], [], [], [], [], [], [], [], []).successor_index == []
+
+
+def test_from_padded_takes_padded_successors_and_still_names_a_bad_lane():
+    from pih.scene import pad_ids
+
+    lanes = straight_lanes()
+    args = dict(
+        lane_id=lanes.lane_id,
+        left_boundary_m=lanes.left_boundary_m,
+        left_boundary_valid=lanes.left_boundary_valid,
+        right_boundary_m=lanes.right_boundary_m,
+        right_boundary_valid=lanes.right_boundary_valid,
+        is_intersection=lanes.is_intersection,
+        lane_type=lanes.lane_type,
+        left_neighbor_id=[None] * lanes.num_lanes,
+        right_neighbor_id=[None] * lanes.num_lanes,
+    )
+    succ = [list(r[m]) for r, m in zip(lanes.successors, lanes.successors_valid)]
+    pred = [list(r[m]) for r, m in zip(lanes.predecessors, lanes.predecessors_valid)]
+    a = LaneGraph.from_padded(**args, successors=succ, predecessors=pred)
+    b = LaneGraph.from_padded(**args, successors=pad_ids(succ), predecessors=pad_ids(pred))
+    for f in dataclasses.fields(LaneGraph):
+        assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
+    bad = lanes.left_boundary_m.copy()
+    bad[1, 0, 0] = np.nan
+    with pytest.raises(SceneError, match=f"lane {lanes.lane_id[1]} boundary is not finite"):
+        LaneGraph.from_padded(**{**args, "left_boundary_m": bad}, successors=succ, predecessors=pred)
+    short = lanes.left_boundary_valid.copy()
+    short[0, 1:] = False
+    with pytest.raises(SceneError, match=f"lane {lanes.lane_id[0]} has a boundary of < 2 points"):
+        LaneGraph.from_padded(**{**args, "left_boundary_valid": short}, successors=succ, predecessors=pred)

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pih.layers.chunks import chunked, rows_per_chunk
 from pih.layers.mlp import MLP
 
 
@@ -24,7 +25,8 @@ def neighbourhood(x: torch.Tensor) -> torch.Tensor:
 class PolylineEncoder(nn.Module):
     """[..., S, I] sequences (time steps or road waypoints) with valid [..., S] -> [..., H].
 
-    Invalid points must be zero in ``x`` (the feature builder guarantees it).
+    Invalid points must be zero in ``x`` (the feature builder guarantees it). ``scale`` [I]
+    multiplies the input channels; it is folded into the convolution's weight (no pass over x).
     """
 
     def __init__(self, in_dim: int, hidden: int) -> None:
@@ -32,7 +34,7 @@ class PolylineEncoder(nn.Module):
         self.conv = nn.Linear(3 * in_dim, hidden)  # kernel-3 convolution over S
         self.out = MLP(hidden, hidden, hidden)
 
-    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, valid: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
         # Only sequences with a valid point are encoded (about half the road segments and two
         # thirds of the neighbour slots are padding); an empty one encodes a zero pool, as before.
         lead = valid.shape[:-1]
@@ -42,15 +44,23 @@ class PolylineEncoder(nn.Module):
         out = empty.expand(len(vs), -1)
         if bool(rows.any()):
             keep = torch.nonzero(rows).squeeze(-1)
-            h = torch.relu(self.conv(neighbourhood(xs[keep])))  # [N', S, H]
-            pooled = h.masked_fill(~vs[keep].unsqueeze(-1), -1e9).amax(dim=-2)  # [N', H]
+            weight = self.conv.weight if scale is None else self.conv.weight * scale.repeat(3)
+            per = rows_per_chunk(xs.shape[-2] * self.conv.out_features)
+            pooled = chunked(lambda xc, vc: self._pool(xc, vc, weight), per, xs[keep], vs[keep])  # [N', H]
             out = out.index_put((keep,), self.out(pooled))
         return out.reshape(*lead, -1)
+
+    def _pool(self, x: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """relu(conv) max-pooled over the valid points: [N, S, I] -> [N, H]. Every sequence has
+        a valid point and relu is monotone, so the relu is applied after the max (on [N, H])."""
+        h = F.linear(neighbourhood(x), weight, self.conv.bias)  # [N, S, H]
+        h = h.masked_fill_(~valid.unsqueeze(-1), torch.finfo(h.dtype).min)
+        return h.amax(dim=-2).relu()  # [N, H], small: out of place (amax keeps its output)
 
 
 class PointSetEncoder(nn.Module):
     """PointNet-style encoder of a fixed-length path: per-point linear + ReLU, max over the
-    points, then an MLP. [..., M, I] -> [..., H]."""
+    points, then an MLP. [..., M, I] -> [..., H]. (max then ReLU: the same, on M times less.)"""
 
     def __init__(self, in_dim: int, hidden: int) -> None:
         super().__init__()
@@ -58,7 +68,10 @@ class PointSetEncoder(nn.Module):
         self.out = MLP(hidden, hidden, hidden)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(torch.relu(self.point(x)).amax(dim=-2))
+        xs = x.reshape(-1, *x.shape[-2:])  # [N, M, I]
+        per = rows_per_chunk(x.shape[-2] * self.point.out_features)
+        pooled = chunked(lambda xc: self.point(xc).amax(dim=-2).relu(), per, xs)  # [N, H]
+        return self.out(pooled).reshape(*x.shape[:-2], -1)
 
 
 #: Path points enter the network in units of 20 m (paths reach ~60 m).

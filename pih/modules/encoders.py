@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from pih.features import AGENT_FEATURES, ROAD_FEATURES
-from pih.layers import MCG, CrossNetwork, PolylineEncoder, masked_max
+from pih.layers import MCG, CrossNetwork, PolylineEncoder
 
 # Input scaling by channel name (metres, m/s, m/s^2 to order-one numbers).
 _AGENT_SCALE = {"x": 20.0, "y": 20.0, "vx": 10.0, "vy": 10.0, "ax": 5.0, "ay": 5.0}
@@ -34,9 +34,9 @@ class SpatialEncoder(nn.Module):
         self.road_fusion = MCG(hidden, mcg_blocks)
 
     def forward(self, x_tar, x_tar_valid, x_obs, x_obs_valid, x_road, x_road_valid):
-        c_tar = self.tar_encoder(x_tar * self.agent_scale, x_tar_valid)  # [B, H]
-        c_obs = self.obs_encoder(x_obs * self.agent_scale, x_obs_valid)  # [B, P, H]
-        c_road = self.road_encoder(x_road * self.road_scale, x_road_valid)  # [B, R, H]
+        c_tar = self.tar_encoder(x_tar, x_tar_valid, self.agent_scale)  # [B, H]
+        c_obs = self.obs_encoder(x_obs, x_obs_valid, self.agent_scale)  # [B, P, H]
+        c_road = self.road_encoder(x_road, x_road_valid, self.road_scale)  # [B, R, H]
         c_tar2 = self.obs_fusion.fuse_context(c_tar, c_obs, x_obs_valid.any(-1))
         z_spat = self.road_fusion.fuse_context(c_tar2, c_road, x_road_valid.any(-1))
         return c_tar, z_spat
@@ -53,8 +53,20 @@ class TemporalEncoder(nn.Module):
         self.fusion = MCG(hidden, mcg_blocks)
 
     def forward(self, c_tar, x_tar, x_tar_valid, x_obs, x_obs_valid):
-        x = torch.cat([x_tar.unsqueeze(1), x_obs], dim=1) * self.agent_scale  # [B, 1+P, T, I]
+        x = torch.cat([x_tar.unsqueeze(1), x_obs], dim=1)  # [B, 1+P, T, I]
         valid = torch.cat([x_tar_valid.unsqueeze(1), x_obs_valid], dim=1)  # [B, 1+P, T]
-        h = self.project(self.cross(x))  # [B, 1+P, T, H]
-        s_tar = masked_max(h, valid, dim=1)  # [B, T, H]
+        s_tar = self.agent_max(x, valid)  # [B, T, H]
         return self.fusion.fuse_context(c_tar, s_tar, valid.any(1))
+
+    def agent_max(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """S_tar [B, T, H]: max over agents of project(cross(x)) at each step, 0 where no agent is
+        valid. Only the valid (agent, step) rows are computed (about a third of the slots are
+        real); the max is a scatter into the (batch, step) cells."""
+        b, _, t, _ = x.shape
+        rows = valid.nonzero()  # [N, 3] (batch, agent, step)
+        h = self.project(self.cross(x[rows[:, 0], rows[:, 1], rows[:, 2]] * self.agent_scale))  # [N, H]
+        cell = (rows[:, 0] * t + rows[:, 2]).unsqueeze(-1).expand_as(h)  # [N, H] index into [B*T, H]
+        neg = torch.finfo(h.dtype).min
+        out = h.new_full((b * t, h.shape[-1]), neg).scatter_reduce(0, cell, h, "amax")  # [B*T, H]
+        out = out.view(b, t, -1)
+        return torch.where(valid.any(1).unsqueeze(-1), out, torch.zeros_like(out))

@@ -1,0 +1,26 @@
+"""Inference in cache-sized chunks: the network's layers are thin (H = 64), so on a CPU their
+elementwise passes are memory-bound; running a large batch of independent rows in slices of
+~0.5 MB activations keeps each slice's temporaries in the L2 cache between passes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+#: Float32 elements per chunk activation (2048 states of H = 64, ~0.5 MB).
+CHUNK_ELEMENTS = 2048 * 64
+
+
+def rows_per_chunk(row_elements: int) -> int:
+    """Rows per chunk when one row of the widest activation holds ``row_elements`` numbers."""
+    return max(1, CHUNK_ELEMENTS // max(row_elements, 1))
+
+
+def chunked(fn: Callable[..., torch.Tensor], per: int, *xs: torch.Tensor) -> torch.Tensor:
+    """``fn(*xs)`` for a row-wise ``fn`` (dim 0 of every input and of the output), evaluated in
+    slices of ``per`` rows when autograd is off; the same result, concatenated."""
+    n = xs[0].shape[0]
+    if torch.is_grad_enabled() or n <= per:
+        return fn(*xs)
+    return torch.cat([fn(*(x[i : i + per] for x in xs)) for i in range(0, n, per)])

@@ -23,6 +23,9 @@ def _scale_vector(names: tuple[str, ...], scales: dict[str, float]) -> torch.Ten
 class SpatialEncoder(nn.Module):
     """1-D conv + max pool per polyline -> C_tar, C_obs, C_road; two MCG fusions -> Z_spat."""
 
+    agent_scale: torch.Tensor  # buffers
+    road_scale: torch.Tensor
+
     def __init__(self, hidden: int, mcg_blocks: int) -> None:
         super().__init__()
         self.register_buffer("agent_scale", _scale_vector(AGENT_FEATURES, _AGENT_SCALE), persistent=False)
@@ -44,6 +47,8 @@ class SpatialEncoder(nn.Module):
 
 class TemporalEncoder(nn.Module):
     """DCN-v2 per time step on X_tar and X_obs, max over agents -> S_tar [B, T, H]; MCG -> Z_temp."""
+
+    agent_scale: torch.Tensor  # buffer
 
     def __init__(self, hidden: int, mcg_blocks: int, cross_layers: int) -> None:
         super().__init__()

@@ -258,8 +258,13 @@ def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple
 def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
     """Drop points closer than ``min_step_m`` to the last kept one, so that observation noise of
     a slow or standing agent does not add arc length to its path."""
-    kept = [points[0]]
-    for p in points[1:]:
+    step = np.hypot(*np.diff(points, axis=0).T)  # [P-1] distance of each point to the one before
+    # Up to the first short step every point is kept (each is measured from its kept predecessor);
+    # only the rest needs the point-by-point walk.
+    short = np.flatnonzero(step < min_step_m)
+    first = int(short[0]) + 1 if len(short) else len(points)
+    kept = list(points[:first])
+    for p in points[first:]:
         if np.hypot(*(p - kept[-1])) >= min_step_m:
             kept.append(p)
     if len(kept) == 1 or np.hypot(*(points[-1] - kept[-1])) > 1e-9:

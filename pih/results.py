@@ -144,18 +144,25 @@ def _one_line(e: BaseException) -> str:
     return msg if isinstance(e, PiHError) and msg else (f"{type(e).__name__}: {msg}" if msg else type(e).__name__)
 
 
-def _fill(row: dict, acc: MetricAccumulator, k: int, top: float) -> None:
-    """Copy sample ``k`` of ``acc`` into ``row``."""
+def _fill_rows(rows: list[dict], acc: MetricAccumulator, top: np.ndarray) -> None:
+    """Copy the samples of ``acc`` into ``rows`` (one row per sample, in order; each column of the
+    accumulator is gathered once, not once per row)."""
+    cols = {}
     for prefix, block in (("k", "K6"), ("1", "K1")):
-        row[f"minADE_{block}"] = float(acc.column(f"{prefix}_ade")[k])
-        row[f"minFDE_{block}"] = float(acc.column(f"{prefix}_fde")[k])
-        row[f"MR_{block}"] = float(acc.column(f"{prefix}_miss")[k])
-        row[f"brier_minFDE_{block}"] = float(acc.column(f"{prefix}_brier")[k])
-    de, counted = acc.column("lat_de")[k], acc.column("lat_counted")[k]
+        cols[f"minADE_{block}"] = acc.column(f"{prefix}_ade")
+        cols[f"minFDE_{block}"] = acc.column(f"{prefix}_fde")
+        cols[f"MR_{block}"] = acc.column(f"{prefix}_miss")
+        cols[f"brier_minFDE_{block}"] = acc.column(f"{prefix}_brier")
+    de, counted = acc.column("lat_de"), acc.column("lat_counted")
     for j, col in enumerate(LATERAL_COLUMNS):
-        row[col] = float(de[j]) if counted[j] else float("nan")
-    row["lateral_DE"] = float(de[counted].mean()) if counted.any() else float("nan")
-    row["top_score"] = float(top)
+        cols[col] = np.where(counted[:, j], de[:, j], np.nan)
+    with np.errstate(invalid="ignore"):  # rows that count no arc length: NaN, as before
+        cols["lateral_DE"] = np.where(counted.any(1), (de * counted).sum(1) / counted.sum(1), np.nan)
+    cols["top_score"] = np.asarray(top, dtype=np.float64)
+    values = {c: v.astype(np.float64).tolist() for c, v in cols.items()}
+    for i, row in enumerate(rows):
+        for c, v in values.items():
+            row[c] = v[i]
 
 
 def _prepare(
@@ -262,8 +269,7 @@ def _score_chunk(rows: list[dict], chunk: list[tuple[int, SceneFeatures]], model
     acc = MetricAccumulator(k=sel.num_modes)
     acc.add(pred, scores, valid, gt, gt_valid)
     top = np.where(valid, scores, -np.inf).max(-1)
-    for k, (j, _) in enumerate(chunk):
-        _fill(rows[j], acc, k, top[k])
+    _fill_rows([rows[j] for j, _ in chunk], acc, top)
 
 
 # ------------------------------------------------------------------------------ pooled metrics

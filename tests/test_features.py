@@ -147,3 +147,30 @@ def test_upgraded_cache_equals_a_fresh_build(tmp_path):
     up = load_cache(tmp_path / "c")
     for n in ("x_tar", "x_obs"):
         np.testing.assert_allclose(np.array(up.arrays[n]), fresh[n], atol=2e-3)
+
+
+def _distance_gated_one_by_one(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
+    """The point-by-point rule, as distance_gated first wrote it (the reference)."""
+    kept = [points[0]]
+    for p in points[1:]:
+        if np.hypot(*(p - kept[-1])) >= min_step_m:
+            kept.append(p)
+    if len(kept) == 1 or np.hypot(*(points[-1] - kept[-1])) > 1e-9:
+        kept.append(points[-1])
+    return np.stack(kept)
+
+
+def test_distance_gated_equals_the_point_by_point_rule():
+    from pih.features import distance_gated
+
+    rng = np.random.default_rng(3)
+    cases = [np.zeros((1, 2)), np.zeros((5, 2)), np.array([[0.0, 0.0], [0.3, 0.0], [0.6, 0.0], [0.61, 0.0]])]
+    for _ in range(300):
+        n = int(rng.integers(2, 32))
+        speed = rng.choice([0.0, 0.05, 0.4, 1.0, 3.0])
+        steps = rng.normal(size=(n, 2)) * rng.uniform(0.1, 1.0) + speed * np.array([1.0, 0.0])
+        steps[rng.random(n) < 0.2] = 0.0  # standing still for a step now and then
+        cases.append(np.cumsum(steps, 0))
+    for pts in cases:
+        got, want = distance_gated(pts), _distance_gated_one_by_one(pts)
+        assert got.shape == want.shape and np.array_equal(got, want)

@@ -179,3 +179,45 @@ def test_cli_per_scene_file_and_one_line_errors(few_scenes, tmp_path):
         )
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("pih: error: "), r.stderr
+
+
+def _fill_one(row: dict, acc, k: int, top: float) -> None:
+    """Sample ``k`` of ``acc`` into ``row`` the way rows were first filled (the reference)."""
+    from pih.results import LATERAL_COLUMNS
+
+    for prefix, block in (("k", "K6"), ("1", "K1")):
+        row[f"minADE_{block}"] = float(acc.column(f"{prefix}_ade")[k])
+        row[f"minFDE_{block}"] = float(acc.column(f"{prefix}_fde")[k])
+        row[f"MR_{block}"] = float(acc.column(f"{prefix}_miss")[k])
+        row[f"brier_minFDE_{block}"] = float(acc.column(f"{prefix}_brier")[k])
+    de, counted = acc.column("lat_de")[k], acc.column("lat_counted")[k]
+    for j, col in enumerate(LATERAL_COLUMNS):
+        row[col] = float(de[j]) if counted[j] else float("nan")
+    row["lateral_DE"] = float(de[counted].mean()) if counted.any() else float("nan")
+    row["top_score"] = float(top)
+
+
+def test_rows_filled_per_batch_equal_rows_filled_one_by_one():
+    from pih.metrics import MetricAccumulator
+
+    rng = np.random.default_rng(5)
+    b, k, f = 40, 6, 30
+    gt = np.cumsum(rng.normal(size=(b, f, 2)) + np.array([1.0, 0.0]) * rng.uniform(0, 3, size=(b, 1, 1)), 1)
+    gt[:5] *= 0.01  # standing targets: no arc length is counted
+    pred = gt[:, None] + rng.normal(size=(b, k, f, 2)) * rng.uniform(0.1, 3.0)
+    scores = rng.dirichlet(np.ones(k), size=b)
+    valid = rng.random((b, k)) < 0.8
+    valid[:, 0] = True
+    acc = MetricAccumulator(k=k)
+    acc.add(pred, scores, valid, gt, np.ones((b, f), dtype=bool))
+    top = np.where(valid, scores, -np.inf).max(-1)
+    batch = [results.empty_row(f"p{i}", "") for i in range(b)]
+    results._fill_rows(batch, acc, top)
+    for i, row in enumerate(batch):
+        ref = results.empty_row(f"p{i}", "")
+        _fill_one(ref, acc, i, top[i])
+        assert list(row) == list(ref)
+        for c in ref:
+            same = row[c] == ref[c] or (isinstance(ref[c], float) and math.isnan(ref[c]) and math.isnan(row[c]))
+            assert same and type(row[c]) is type(ref[c]), (i, c, row[c], ref[c])
+    assert any(math.isnan(r["lateral_DE"]) for r in batch) and not all(math.isnan(r["lateral_DE"]) for r in batch)

@@ -25,6 +25,19 @@ class Selection:
     assignment: torch.Tensor
 
 
+def _sq_dist(x: torch.Tensor, x_sq: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """Squared distances [B, N, K] of points ``x`` [B, N, D] (``x_sq`` [B, N, 1] their squared
+    norms) to ``centres`` [B, K, D], as |x|^2 + |c|^2 - 2 x.c in one batched matmul (what
+    ``cdist`` does for sets this size, without its concatenations and square root)."""
+    c_sq = centres.square().sum(-1).unsqueeze(1)  # [B, 1, K]
+    return torch.baddbmm(x_sq + c_sq, x, centres.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
+
+
+def _members(assign: torch.Tensor, valid: torch.Tensor, k: int, dtype: torch.dtype) -> torch.Tensor:
+    """One-hot cluster membership [B, N, K] of the valid inputs (``assign`` [B, N])."""
+    return ((assign.unsqueeze(-1) == torch.arange(k, device=assign.device)) & valid.unsqueeze(-1)).to(dtype)
+
+
 def select_trajectories(
     trajs: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor, k: int, iterations: int = 8
 ) -> Selection:
@@ -37,30 +50,29 @@ def select_trajectories(
     centres_idx = torch.zeros(b, k, dtype=torch.long, device=x.device)
     first = w.masked_fill(~valid, -1.0).argmax(-1)
     centres_idx[:, 0] = first
-    min_d2 = ((x - x[bi, first].unsqueeze(1)) ** 2).sum(-1)  # [B, N]
+    min_d2 = (x - x[bi, first].unsqueeze(1)).square_().sum(-1)  # [B, N]
+    w_eps, invalid = w + 1e-6, ~valid
     for j in range(1, k):
-        score = (min_d2 * (w + 1e-6)).masked_fill(~valid, -1.0)
-        nxt = score.argmax(-1)
+        nxt = (min_d2 * w_eps).masked_fill_(invalid, -1.0).argmax(-1)
         centres_idx[:, j] = nxt
-        min_d2 = torch.minimum(min_d2, ((x - x[bi, nxt].unsqueeze(1)) ** 2).sum(-1))
+        min_d2 = torch.minimum(min_d2, (x - x[bi, nxt].unsqueeze(1)).square_().sum(-1))
     centres = x[bi.unsqueeze(1), centres_idx]  # [B, K, F*2]
     n_valid = valid.sum(-1)  # [B]
     # With fewer valid inputs than K, repeated seeds collapse: keep only distinct ones.
     centre_ok = torch.arange(k, device=x.device).unsqueeze(0) < n_valid.unsqueeze(1)  # [B, K]
+    no_centre = ~centre_ok.unsqueeze(1)  # [B, 1, K]
+    x_sq = x.square().sum(-1, keepdim=True)  # [B, N, 1]
     for _ in range(iterations):
-        d2 = torch.cdist(x, centres) ** 2  # [B, N, K]
-        d2 = d2.masked_fill(~centre_ok.unsqueeze(1), float("inf"))
-        assign = d2.argmin(-1)  # [B, N]
-        onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype) * valid.unsqueeze(-1)  # [B, N, K]
+        assign = _sq_dist(x, x_sq, centres).masked_fill_(no_centre, float("inf")).argmin(-1)  # [B, N]
+        onehot = _members(assign, valid, k, x.dtype)  # [B, N, K]
         count = onehot.sum(1)  # [B, K]
-        means = torch.einsum("bnk,bnd->bkd", onehot, x) / count.clamp(min=1).unsqueeze(-1)
+        means = torch.bmm(onehot.transpose(1, 2), x) / count.clamp(min=1).unsqueeze(-1)  # [B, K, F*2]
         centres = torch.where(count.unsqueeze(-1) > 0, means, centres)
-    d2 = (torch.cdist(x, centres) ** 2).masked_fill(~centre_ok.unsqueeze(1), float("inf"))
-    assign = d2.argmin(-1)
-    onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype) * valid.unsqueeze(-1)
+    assign = _sq_dist(x, x_sq, centres).masked_fill_(no_centre, float("inf")).argmin(-1)
+    onehot = _members(assign, valid, k, x.dtype)
     count = onehot.sum(1)
-    means = torch.einsum("bnk,bnd->bkd", onehot, x) / count.clamp(min=1).unsqueeze(-1)
-    scores = torch.einsum("bnk,bn->bk", onehot, w)
+    means = torch.bmm(onehot.transpose(1, 2), x) / count.clamp(min=1).unsqueeze(-1)
+    scores = (onehot * w.unsqueeze(-1)).sum(1)  # [B, K]
     mode_valid = count > 0
     scores = scores / scores.sum(-1, keepdim=True).clamp(min=1e-12)
     # Order modes by score, best first.

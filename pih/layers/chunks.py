@@ -20,7 +20,13 @@ def rows_per_chunk(row_elements: int) -> int:
 def chunked(fn: Callable[..., torch.Tensor], per: int, *xs: torch.Tensor) -> torch.Tensor:
     """``fn(*xs)`` for a row-wise ``fn`` (dim 0 of every input and of the output), evaluated in
     slices of ``per`` rows when autograd is off; the same result, concatenated."""
+    return chunked_tuple(lambda *c: (fn(*c),), per, *xs)[0]
+
+
+def chunked_tuple(fn: Callable[..., tuple], per: int, *xs: torch.Tensor) -> tuple:
+    """:func:`chunked` for an ``fn`` returning a tuple of row-wise tensors (or None)."""
     n = xs[0].shape[0]
     if torch.is_grad_enabled() or n <= per:
         return fn(*xs)
-    return torch.cat([fn(*(x[i : i + per] for x in xs)) for i in range(0, n, per)])
+    parts = [fn(*(x[i : i + per] for x in xs)) for i in range(0, n, per)]
+    return tuple(None if p[0] is None else torch.cat(list(p)) for p in zip(*parts))

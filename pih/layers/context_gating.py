@@ -16,11 +16,8 @@ import math
 import torch
 from torch import nn
 
+from pih.layers.chunks import chunked_tuple, rows_per_chunk
 from pih.layers.mlp import MLP
-
-#: States per inference chunk of an MCG stack (~0.5 MB per [rows, S, H] tensor at H = 64):
-#: small enough that a block's temporaries stay in the L2 cache between its passes.
-CHUNK_STATES = 2048
 
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
@@ -90,19 +87,12 @@ class MCG(nn.Module):
     def _chunked(
         self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor, need_state: bool
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Inference splits the sets into chunks of ~CHUNK_STATES states (sets are independent);
-        training runs them as one batch."""
+        """Inference runs the sets (independent of each other) in cache-sized chunks."""
         lead, (s, h) = state.shape[:-2], state.shape[-2:]
         rows = math.prod(lead)
-        per = max(1, CHUNK_STATES // max(s, 1))
-        if torch.is_grad_enabled() or rows <= per:
-            return self._run(context, state, valid, need_state)
         ctx, st, va = context.reshape(rows, h), state.reshape(rows, s, h), valid.reshape(rows, s)  # [R, (S,) H]
-        parts = [self._run(ctx[i : i + per], st[i : i + per], va[i : i + per], need_state) for i in range(0, rows, per)]
-        c_out = torch.cat([p[0] for p in parts]).reshape(*lead, h)
-        if not need_state:
-            return c_out, None
-        return c_out, torch.cat([p[1] for p in parts]).reshape(*lead, s, h)  # type: ignore[misc]
+        c_out, s_out = chunked_tuple(lambda c, x, v: self._run(c, x, v, need_state), rows_per_chunk(s * h), ctx, st, va)
+        return c_out.reshape(*lead, h), (None if s_out is None else s_out.reshape(*lead, s, h))
 
     def _run(
         self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor, need_state: bool

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from pih.layers import MCG, MLP, PointSetEncoder, waypoint_inputs
+from pih.layers.chunks import chunked_tuple, rows_per_chunk
 
 
 class LateralPredictor(nn.Module):
@@ -35,6 +36,10 @@ class LateralPredictor(nn.Module):
         return self.anchor_encoder(waypoint_inputs(anchors, self.arc_frac, 1.0 if is_road else 0.0))
 
     def forward(self, z_tar: torch.Tensor, e_p: torch.Tensor, valid: torch.Tensor):
+        # Scenes are independent: inference runs MCG and head per cache-sized chunk of scenes.
+        return chunked_tuple(self._rows, rows_per_chunk(e_p.shape[1] * e_p.shape[2]), z_tar, e_p, valid)
+
+    def _rows(self, z_tar: torch.Tensor, e_p: torch.Tensor, valid: torch.Tensor):
         b, l = e_p.shape[:2]
         _, e_p2 = self.fusion(z_tar, e_p, valid)  # [B, L, H]
         out = self.head(e_p2)

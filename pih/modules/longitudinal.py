@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from pih.layers import MCG, MLP, waypoint_inputs
+from pih.layers.chunks import chunked_tuple, rows_per_chunk
 
 
 class LongitudinalPredictor(nn.Module):
@@ -25,6 +26,11 @@ class LongitudinalPredictor(nn.Module):
         self.head = MLP(hidden, hidden, 3)
 
     def forward(self, context: torch.Tensor, candidates: torch.Tensor, arc_frac: torch.Tensor, valid: torch.Tensor):
+        # Rows (paths) are independent: inference runs encoder, MCG and head per cache-sized chunk.
+        per = rows_per_chunk(candidates.shape[-2] * self.head.net[0].in_features)
+        return chunked_tuple(self._rows, per, context, candidates, arc_frac, valid)
+
+    def _rows(self, context: torch.Tensor, candidates: torch.Tensor, arc_frac: torch.Tensor, valid: torch.Tensor):
         e_g = self.goal_encoder(waypoint_inputs(candidates, arc_frac))  # [N, G, H]
         _, e_g2 = self.fusion(context, e_g, valid)
         out = self.head(e_g2)

@@ -55,9 +55,9 @@ def test_mcg_input_of_each_block_is_the_running_mean():
 
 def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch):
     """Autograd off, the stack runs in place and in chunks of sets; the result is the same."""
-    import pih.layers.context_gating as cg
+    import pih.layers.chunks as chunks
 
-    monkeypatch.setattr(cg, "CHUNK_STATES", 16)  # several chunks of 3 sets
+    monkeypatch.setattr(chunks, "CHUNK_ELEMENTS", 16 * 8)  # several chunks of 2 sets
     torch.manual_seed(0)
     mcg = MCG(8, 4)
     ctx, state = torch.randn(2, 5, 8), torch.randn(2, 5, 6, 8)

@@ -21,13 +21,14 @@ class LongitudinalPredictor(nn.Module):
 
     def __init__(self, hidden: int, mcg_blocks: int) -> None:
         super().__init__()
+        self.hidden = hidden
         self.goal_encoder = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden))
         self.fusion = MCG(hidden, mcg_blocks)
         self.head = MLP(hidden, hidden, 3)
 
     def forward(self, context: torch.Tensor, candidates: torch.Tensor, arc_frac: torch.Tensor, valid: torch.Tensor):
         # Rows (paths) are independent: inference runs encoder, MCG and head per cache-sized chunk.
-        per = rows_per_chunk(candidates.shape[-2] * self.head.net[0].in_features)
+        per = rows_per_chunk(candidates.shape[-2] * self.hidden)
         return chunked_tuple(self._rows, per, context, candidates, arc_frac, valid)
 
     def _rows(self, context: torch.Tensor, candidates: torch.Tensor, arc_frac: torch.Tensor, valid: torch.Tensor):

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from pih.data import av1, av2, scenarionet
+from pih.data import av1, av2, packed, scenarionet
 from pih.errors import DataFormatError
 from pih.scene import Scene
 
@@ -66,6 +66,7 @@ FORMATS: tuple[SceneFormat, ...] = (
     SceneFormat("av2", av2.is_scenario_dir, _av2_find, av2.read_scenario, _av2_select),
     SceneFormat.of(scenarionet),
     SceneFormat.of(av1),
+    SceneFormat.of(packed),
 )
 
 

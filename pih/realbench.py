@@ -198,6 +198,8 @@ class FineTuneRecipe:
     map_drop_augment: float = 0.0
     # Future-blind drop modes of the map-drop caches read for map_drop_augment (pih.cache.TRAIN_DROP_MODES).
     drop_modes: tuple[str, ...] = ("random",)
+    # Top drop rate of those caches; None: the study's augment_max_drop_rate.
+    max_drop_rate: float | None = None
     seed: int = 0
     threads: int = 2
 
@@ -367,7 +369,13 @@ def run_lolo(
     caches = log_caches(real_dir, work / "caches", base_cfg.model.features, progress=progress)
     aug = (
         log_caches(
-            real_dir, work / "caches", base_cfg.model.features, progress, max_drop_rate, drop_seed, recipe.drop_modes
+            real_dir,
+            work / "caches",
+            base_cfg.model.features,
+            progress,
+            max_drop_rate if recipe.max_drop_rate is None else recipe.max_drop_rate,
+            drop_seed,
+            recipe.drop_modes,
         )
         if recipe.map_drop_augment > 0
         else None

@@ -172,7 +172,7 @@ def ensure_cache(
 
     name = data.name + ("_mapdrop" if max_drop_rate > 0 else "")
     if max_drop_rate > 0 and tuple(drop_modes) != ("random",):
-        name += "_" + "+".join(drop_modes)
+        name += f"_{'+'.join(drop_modes)}{max_drop_rate:g}"
     out = work / "cache" / name
     if (out / "meta.json").is_file():
         meta = json.loads((out / "meta.json").read_text())

@@ -36,9 +36,9 @@ RECIPES: dict[str, dict] = {
     # ... with the pretraining's future-blind map-drop augmentation kept: half of the real samples
     # and half of the synthetic ones have lanes dropped (random lanes near the agent, never by the future)
     "ft_drop": {"map_drop_augment": 0.5},
-    # ... with half of those holes placed around one road-following candidate drawn at random (the
-    # evaluation's geometry, still blind to the future: pih.scene DROP_MODES "route")
-    "ft_route": {"map_drop_augment": 0.5, "drop_modes": ("random", "route")},
+    # ... with the holes placed around one road-following candidate drawn at random (the evaluation's
+    # geometry, still blind to the future: pih.scene DROP_MODES "route"), at rates up to 20 %
+    "ft_route": {"map_drop_augment": 0.5, "drop_modes": ("route",), "max_drop_rate": 0.2},
 }
 
 
@@ -65,6 +65,12 @@ class RealReportConfig:
     map_drop_augment: float = 0.5
     augment_max_drop_rate: float = 0.1
     augment_drop_seed: int = 1
+    # Second pretraining phase (0 steps: none): synthetic scenes only, a map_drop_augment share of them
+    # holed by the future-blind refine_drop_modes at rates up to refine_max_drop_rate.
+    refine_steps: int = 0
+    refine_lr: float = 2e-4
+    refine_drop_modes: tuple[str, ...] = ("route",)
+    refine_max_drop_rate: float = 0.2
     recipes: tuple[str, ...] = ("ft", "ft_mirror")
     lolo_variant: str = "full"
     bundle_recipe: str = "ft"
@@ -78,6 +84,14 @@ class RealReportConfig:
         bad = [r for r in (*self.recipes, self.bundle_recipe) if r not in RECIPES]
         if bad:
             raise PiHError(f"recipes: unknown recipe {bad[0]!r}; choose from {', '.join(RECIPES)}")
+        from pih.cache import TRAIN_DROP_MODES
+
+        if self.refine_steps > 0 and not (
+            self.refine_drop_modes and all(m in TRAIN_DROP_MODES for m in self.refine_drop_modes)
+        ):
+            raise PiHError(f"refine_drop_modes must be future-blind modes: {', '.join(TRAIN_DROP_MODES)}")
+        if self.refine_steps > 0 and not (0.0 < self.refine_max_drop_rate <= 1.0):
+            raise PiHError(f"refine_max_drop_rate = {self.refine_max_drop_rate} is outside (0, 1]")
         if self.lolo_variant not in self.variants:
             raise PiHError(f"lolo_variant {self.lolo_variant!r} is not one of variants {list(self.variants)}")
         if not self.data:
@@ -102,6 +116,23 @@ class RealReportConfig:
             augment_drop_seed=self.augment_drop_seed,
         )
 
+    def refine_recipe(self):
+        """The second pretraining phase as a fine-tune of the pretrained model on synthetic scenes."""
+        from pih.realbench import FineTuneRecipe
+
+        return FineTuneRecipe(
+            name="refine",
+            steps=self.refine_steps,
+            batch_size=self.batch_size,
+            lr=self.refine_lr,
+            synthetic_share=0.0,
+            map_drop_augment=self.map_drop_augment,
+            drop_modes=tuple(self.refine_drop_modes),
+            max_drop_rate=self.refine_max_drop_rate,
+            seed=self.seed,
+            threads=self.threads,
+        )
+
     def recipe(self, name: str):
         from pih.realbench import FineTuneRecipe
 
@@ -115,6 +146,11 @@ class RealReportConfig:
             threads=self.threads,
             **RECIPES[name],
         )
+
+
+def _recipe_rate(cfg: RealReportConfig, recipe) -> float:
+    """Top drop rate of a recipe's map-drop caches (its own, or the study's)."""
+    return cfg.augment_max_drop_rate if recipe.max_drop_rate is None else recipe.max_drop_rate
 
 
 def load_real_config(raw: dict, path: Path) -> RealReportConfig:
@@ -182,6 +218,31 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     pre = {
         v: ensure_trained(base_cfg, v, train_cache, val_cache, work, log, augment_cache=aug_cache) for v in cfg.variants
     }
+    if cfg.refine_steps > 0:
+        refine_cache = ensure_cache(
+            train_dir,
+            work,
+            cfg.workers,
+            log,
+            cfg.refine_max_drop_rate,
+            cfg.augment_drop_seed,
+            tuple(cfg.refine_drop_modes),
+        )
+        for v in cfg.variants:
+            t = time.perf_counter()
+            ck = fine_tune(
+                Path(pre[v]["checkpoint"]),
+                [train_cache],
+                [],
+                work / "refine" / v,
+                cfg.refine_recipe(),
+                progress=progress,
+                augment_caches=[refine_cache],
+            )
+            info = ck.parent / "run.json"
+            wall = json.loads(info.read_text())["wall_s"] if info.is_file() else time.perf_counter() - t
+            log(f"{v}: second pretraining phase ({cfg.refine_steps} steps, {'+'.join(cfg.refine_drop_modes)} holes)")
+            pre[v] = {**pre[v], "checkpoint": str(ck), "refine_wall_s": wall, "refine_steps": cfg.refine_steps}
 
     real_dir = work / "real_set"
     if not (real_dir / SET_FILE).is_file():
@@ -200,7 +261,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
             lolo_work / "caches",
             feature_cfg,
             progress=progress,
-            max_drop_rate=cfg.augment_max_drop_rate,
+            max_drop_rate=_recipe_rate(cfg, bundle_recipe),
             drop_seed=cfg.augment_drop_seed,
             drop_modes=bundle_recipe.drop_modes,
         )
@@ -214,7 +275,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         if recipe.map_drop_augment <= 0:
             return [train_cache]
         dropped = ensure_cache(
-            train_dir, work, cfg.workers, log, cfg.augment_max_drop_rate, cfg.augment_drop_seed, recipe.drop_modes
+            train_dir, work, cfg.workers, log, _recipe_rate(cfg, recipe), cfg.augment_drop_seed, recipe.drop_modes
         )
         return [train_cache, dropped]
 
@@ -306,7 +367,14 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         "robustness": sweeps,
         "robustness_relative": rel,
         "route_pull": pull,
-        "pretraining": {v: {k: r[k] for k in ("wall_s", "steps", "batch_size", "checkpoint")} for v, r in pre.items()},
+        "pretraining": {
+            v: {
+                k: r[k]
+                for k in ("wall_s", "steps", "batch_size", "checkpoint", "refine_steps", "refine_wall_s")
+                if k in r
+            }
+            for v, r in pre.items()
+        },
         "wall_s": time.perf_counter() - t_start,
     }
     write_json(raw, out / "results.json")
@@ -354,7 +422,15 @@ def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
         f"Each fold fine-tunes the synthetic-pretrained `{cfg.lolo_variant}` model on the other logs' windows "
         f"({cfg.ft_steps} steps x {cfg.batch_size}, lr {cfg.ft_lr}, a {cfg.ft_synthetic_share:.0%} share of each batch "
         "from the synthetic training set) and scores the held-out log. `synthetic-only` is the pretrained model "
-        "itself (it has seen no real data). Recipes: "
+        "itself (it has seen no real data)"
+        + (
+            f"; its pretraining ended with {cfg.refine_steps} steps on synthetic scenes, a {cfg.map_drop_augment:.0%} "
+            f"share of them holed by `{'+'.join(cfg.refine_drop_modes)}` drops at rates up to "
+            f"{cfg.refine_max_drop_rate:.0%}"
+            if cfg.refine_steps > 0
+            else ""
+        )
+        + ". Recipes: "
         + "; ".join(
             f"`{r}` " + (", ".join(f"{k}={v}" for k, v in RECIPES[r].items()) or "as described") for r in cfg.recipes
         )
@@ -438,6 +514,11 @@ def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
     L += ["", "## Cost", ""]
     for v, r in raw["pretraining"].items():
         L.append(f"- pretraining `{v}`: {r['steps']} steps x {r['batch_size']}, {r['wall_s'] / 60:.1f} min")
+        if r.get("refine_steps"):
+            L.append(
+                f"- second pretraining phase `{v}`: {r['refine_steps']} steps x {r['batch_size']}, "
+                f"{r['refine_wall_s'] / 60:.1f} min"
+            )
     for name, w in raw["lolo"]["wall_s"].items():
         L.append(f"- leave-one-log-out `{name}` ({len(folds)} folds, scoring included): {w / 60:.1f} min")
     for v, r in raw["bundle"].items():

@@ -54,7 +54,9 @@ class PolylineEncoder(nn.Module):
         """relu(conv) max-pooled over the valid points: [N, S, I] -> [N, H]. Every sequence has
         a valid point and relu is monotone, so the relu is applied after the max (on [N, H])."""
         h = F.linear(neighbourhood(x), weight, self.conv.bias)  # [N, S, H]
-        h = h.masked_fill_(~valid.unsqueeze(-1), torch.finfo(h.dtype).min)
+        # An added -max-float bias masks invalid points (a broadcast masked_fill_ is ~10x slower).
+        neg = torch.zeros(valid.shape + (1,), dtype=h.dtype, device=h.device)  # [N, S, 1]
+        h = h.add_(neg.masked_fill_(~valid.unsqueeze(-1), torch.finfo(h.dtype).min))
         return h.amax(dim=-2).relu()  # [N, H], small: out of place (amax keeps its output)
 
 

@@ -210,6 +210,45 @@ def cache_cmd(
     print(f"cached {n} scenes in {out}")
 
 
+@app.command("pack")
+def pack_cmd(
+    data: Annotated[
+        Path, typer.Option(help="A scene or a folder of scenes in any format PiH reads (searched recursively).")
+    ],
+    out: Annotated[Path, typer.Option(help="Folder to write <scenario id>.pihscene files into (must be empty).")],
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite", help="Write into a non-empty --out: replace its .pihscene files (other files stay)."
+        ),
+    ] = False,
+) -> None:
+    """Pack scenes into .pihscene files: a fast re-readable copy of a dataset read again and again.
+
+    A packed scene reads in well under a millisecond (an AV2 scenario takes several), so convert a
+    dataset you view or evaluate repeatedly once, then pass --out to pih eval, pih view or pih cache.
+    The originals stay the source of truth: re-pack after they change. Unreadable scenes are skipped
+    and counted.
+    """
+    from pih.data.packed import pack_scenes
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a repaired scene is packed as read; its warnings were the reader's
+        res = pack_scenes(data, out, workers=max(1, workers), overwrite=overwrite, progress=sys.stderr.isatty())
+    size_mb = sum(p.stat().st_size for p in res.written) / 1e6
+    total = len(res.written) + len(res.skipped)
+    print(f"packed {len(res.written)} of {total} scenes into {out} ({size_mb:.1f} MB)")
+    if res.removed:
+        print(f"removed {res.removed} stale packed scene(s) from {out}")
+    if res.skipped:
+        print(f"skipped {len(res.skipped)} unreadable scene(s); the first:", file=sys.stderr)
+        for reason in res.skipped[:5]:
+            print(f"  {reason}", file=sys.stderr)
+    if not res.written:
+        _fail(f"no scene under {data} could be read")
+
+
 @anchors_app.command("fit")
 def anchors_fit_cmd(
     cache: Annotated[Path, typer.Option(help="A feature cache (pih cache) of training scenes.")],

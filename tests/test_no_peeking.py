@@ -122,3 +122,31 @@ def test_synthetic_scene_reads_no_future_sample():
     )
     assert_same_inputs(scene, moved)
     assert_future_moved(scene, moved)
+
+
+def test_packed_scene_reads_no_future_sample(tmp_path):
+    """Perturb every sample after the current step in the raw .pihscene bytes (checksum redone): no input moves."""
+    import json
+    import zlib
+
+    from pih.data import packed, synth
+
+    path = packed.write(synth.generate_scene(5, 0, behaviour="left_turn"), tmp_path / "s.pihscene")
+    base = packed.read(path)
+    buf = bytearray(path.read_bytes())
+    _magic, _version, hlen, hcrc, _dcrc = packed.PREAMBLE.unpack_from(buf, 0)
+    header = json.loads(bytes(buf[packed.PREAMBLE.size : packed.PREAMBLE.size + hlen]))
+    arrays = {
+        key: np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
+        for key, dtype, shape, offset in header["arrays"]
+    }
+    fut = (np.arange(base.num_timesteps) > base.current_step)[None] & arrays["agents.valid"]
+    arrays["agents.position_m"][fut] += np.array([1.0, 0.5])
+    arrays["agents.velocity_mps"][fut] += 3.0
+    arrays["agents.heading_rad"][fut] += 0.3
+    start = packed._align(packed.PREAMBLE.size + hlen)
+    packed.PREAMBLE.pack_into(buf, 0, packed.MAGIC, packed.VERSION, hlen, hcrc, zlib.crc32(buf[start:]))
+    path.write_bytes(buf)
+    moved = packed.read(path)
+    assert_same_inputs(base, moved)
+    assert_future_moved(base, moved)

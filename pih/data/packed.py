@@ -419,3 +419,100 @@ def find(root: Path | str) -> list[Path]:
 def select(files: list[str]) -> list[str]:
     """The packed scenes among ``files`` (one walk of a tree, see pih.data.formats)."""
     return [p for p in files if _is_packed_file(p)]
+
+
+# ------------------------------------------------------------------------------- pih pack
+
+
+@dataclasses.dataclass(frozen=True)
+class PackResult:
+    """What :func:`pack_scenes` did: the files written, the sources it skipped (with why), stale files removed."""
+
+    written: list[Path]
+    skipped: list[str]  # "<source>: <reason>"
+    removed: int
+
+
+def _pack_one(job: tuple[str, str]) -> tuple[str | None, str | None]:
+    """Read the scene at ``job[0]`` (any format) and pack it into the temporary file ``job[1]``:
+    (scenario id, None), or (None, the one-line reason it was skipped)."""
+    from pih.data.formats import read_or_reason
+
+    src, tmp = job
+    scene = read_or_reason(src)
+    if isinstance(scene, str):
+        return None, scene if scene.startswith(src) else f"{src}: {scene}"
+    try:
+        payload = to_bytes(scene, src)
+        with open(tmp, "wb") as f:
+            f.write(payload)
+    except DataFormatError as e:
+        return None, str(e)
+    return scene.scenario_id, None
+
+
+def _inside(path: Path, root: Path) -> bool:
+    return path == root or path.is_relative_to(root)
+
+
+def pack_scenes(
+    data: Path | str, out: Path | str, workers: int = 2, overwrite: bool = False, progress: bool = True
+) -> PackResult:
+    """Pack every scene at or below ``data`` (any format) into ``out/<safe scenario id>.pihscene``.
+
+    Unreadable scenes are skipped and listed. ``out`` must be empty unless ``overwrite``: then its
+    packed scenes are replaced and those of no packed source are removed (nothing else is touched).
+    Each file is written under a temporary name and renamed into place, so a reader never sees half a file.
+    """
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    from pih.data.formats import find_scenes
+    from pih.paths import safe_name
+
+    data, out = Path(data), Path(out)
+    if out.exists() and not out.is_dir():
+        raise DataFormatError(out, "exists and is not a folder")
+    if _inside(out.resolve(), data.resolve()):
+        raise DataFormatError(out, f"lies inside --data {data}: pack into a folder of its own")
+    old = sorted(p for p in out.iterdir()) if out.is_dir() else []
+    if old and not overwrite:
+        raise DataFormatError(out, "is not empty (pass --overwrite to replace the packed scenes in it)")
+    sources = [str(p) for p in find_scenes(data)]
+    if not sources:
+        raise DataFormatError(data, "no scenes found")
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(src, str(out / f".pack-{i:08d}.{os.getpid()}.tmp")) for i, src in enumerate(sources)]
+    written: list[Path] = []
+    skipped: list[str] = []
+    used: set[str] = set()
+    ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
+    pool = ctx.Pool(workers) if workers > 1 and len(jobs) > 1 else None
+    results = pool.imap(_pack_one, jobs, chunksize=8) if pool else map(_pack_one, jobs)
+    try:
+        for (_src, tmp), (sid, reason) in tqdm(
+            zip(jobs, results), total=len(jobs), desc="pack", unit="scene", disable=not progress
+        ):
+            if sid is None:
+                skipped.append(str(reason))
+                continue
+            stem, k = safe_name(sid), 1
+            while stem.lower() in used:  # the same id twice (or twice but for case): number the later ones
+                k += 1
+                stem = safe_name(f"{sid}_{k}")
+            used.add(stem.lower())
+            dest = out / f"{stem}{SUFFIX}"
+            os.replace(tmp, dest)
+            written.append(dest)
+    finally:
+        if pool:
+            pool.terminate()
+            pool.join()
+        for _src, tmp in jobs:
+            Path(tmp).unlink(missing_ok=True)
+    kept = set(written)
+    stale = [p for p in old if p.is_file() and _is_packed_file(p.name) and p not in kept]
+    for p in stale:
+        p.unlink()
+    return PackResult(written, skipped, len(stale))

@@ -357,3 +357,88 @@ def test_packed_folder_reads_like_its_source(tmp_path):
         scene = read_quiet(d)
         p = packed.write(scene, tmp_path / f"{scene.scenario_id}.pihscene")
         assert_same_features(read_scene(d), read_scene(p))
+
+
+# ------------------------------------------------------------------------------------ pih pack
+
+
+@pytest.fixture()
+def small_tree(tmp_path):
+    """An AV2 scene, a packed scene whose id is not a safe name (nested), and an unreadable AV2 folder."""
+    root = tmp_path / "src"
+    a = write_scenario(straight_scene().replace(scenario_id="one"), root / "a")
+    (root / "deep").mkdir(parents=True)
+    b = packed.write(straight_scene(speed_mps=5.0).replace(scenario_id="../two"), root / "deep" / "b.pihscene")
+    bad = root / "bad" / "scen"
+    bad.mkdir(parents=True)
+    (bad / "scenario_x.parquet").write_text("garbage")
+    (bad / "log_map_archive_x.json").write_text("{}")
+    return root, a, b, bad
+
+
+def invoke(*args: str):
+    from typer.testing import CliRunner
+
+    from pih.cli import app
+
+    return CliRunner().invoke(app, list(args))
+
+
+def test_pack_cli_packs_a_folder_and_skips_bad_scenes(small_tree, tmp_path):
+    root, a, b, bad = small_tree
+    out = tmp_path / "packed"
+    r = invoke("pack", "--data", str(root), "--out", str(out))
+    assert r.exit_code == 0, r.output
+    assert "packed 2 of 3 scenes" in r.output and "skipped 1 unreadable" in r.output
+    assert str(bad) in r.output
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["_two.pihscene", "one.pihscene"]  # "../two" made safe, no temporary files left
+    assert find_scenes(out) == [out / "_two.pihscene", out / "one.pihscene"]
+    for src, dst in ((a, "one"), (b, "_two")):
+        assert_same_scene(read_scene(src), packed.read(out / f"{dst}.pihscene"))  # extras["format"] included
+    # A non-empty --out is refused, then replaced with --overwrite (stale packed files go, others stay).
+    r = invoke("pack", "--data", str(a), "--out", str(out))
+    assert r.exit_code != 0 and "not empty" in str(r.exception)
+    (out / "notes.txt").write_text("mine")
+    r = invoke("pack", "--data", str(a), "--out", str(out), "--overwrite", "--workers", "1")
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "one.pihscene"]
+    assert "removed 1 stale" in r.output
+
+
+def test_pack_numbers_repeated_ids_and_refuses_out_inside_data(small_tree, tmp_path):
+    root, a, _b, _bad = small_tree
+    write_scenario(straight_scene().replace(scenario_id="one"), root / "z")  # the same id again
+    out = tmp_path / "packed"
+    res = packed.pack_scenes(root, out, workers=2, progress=False)
+    assert sorted(p.name for p in res.written) == ["_two.pihscene", "one.pihscene", "one_2.pihscene"]
+    assert len(res.skipped) == 1 and "scenario_x.parquet" in res.skipped[0]
+    with pytest.raises(DataFormatError, match="lies inside --data"):
+        packed.pack_scenes(root, root / "packed", progress=False)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataFormatError, match="no scenes found"):
+        packed.pack_scenes(tmp_path / "empty", tmp_path / "again", progress=False)
+    again = packed.pack_scenes(out, tmp_path / "again", progress=False)  # a packed folder re-packs
+    assert sorted(p.name for p in again.written) == sorted(p.name for p in res.written) and not again.skipped
+
+
+def test_pack_errors_are_one_line_with_exit_code_2(small_tree, tmp_path):
+    import subprocess
+    import sys
+
+    root, a, _b, _bad = small_tree
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x.txt").write_text("x")
+    for args in (("--data", str(a), "--out", str(tmp_path / "full")), ("--data", str(root / "bad"), "--out", "o")):
+        r = subprocess.run(
+            [sys.executable, "-m", "pih.cli", "pack", *args], capture_output=True, text=True, timeout=300, cwd=tmp_path
+        )
+        lines = [x for x in r.stderr.strip().splitlines() if not x.startswith(("pih: warning", "skipped", "  "))]
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("pih: error: "), r.stderr
+
+
+def test_pack_help_says_what_it_is_for():
+    r = invoke("pack", "--help")
+    assert r.exit_code == 0
+    text = " ".join(r.output.split())
+    assert "fast re-readable copy" in text and "source of truth" in text and "--overwrite" in text

@@ -36,6 +36,18 @@ def masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.nan_to_num(probs, nan=0.0) * valid
 
 
+def valid_first(state: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sets [..., S, H] with valid [..., S] -> the valid states moved first (in order) and the
+    slots past the largest set's count cut off: [..., S', H], [..., S'] (S' >= 1)."""
+    s = valid.shape[-1]
+    keep = max(int(valid.sum(-1).max()) if valid.numel() else 0, 1)
+    if keep >= s:
+        return state, valid
+    order = torch.argsort((~valid).to(torch.uint8), dim=-1, stable=True)[..., :keep]  # [..., S']
+    state = torch.gather(state, -2, order.unsqueeze(-1).expand(*order.shape, state.shape[-1]))
+    return state, torch.gather(valid, -1, order)
+
+
 class ContextGating(nn.Module):
     """One CG block over a set of states [..., S, H] and a context [..., H].
 
@@ -81,7 +93,9 @@ class MCG(nn.Module):
         return out[0], out[1]
 
     def fuse_context(self, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Only context' (the encoders drop state'): the last block's state update is skipped."""
+        """Only context' (the encoders drop state'): the last block's state update is skipped,
+        and the padding states, which context' does not depend on, are dropped first."""
+        state, valid = valid_first(state, valid)
         return self._chunked(context, state, valid, need_state=False)[0]
 
     def _chunked(

@@ -62,7 +62,8 @@ def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch
     mcg = MCG(8, 4)
     ctx, state = torch.randn(2, 5, 8), torch.randn(2, 5, 6, 8)
     cases = {
-        "ragged": torch.rand(2, 5, 6) < 0.6,
+        "ragged": (torch.rand(2, 5, 6) < 0.6) & (torch.arange(6) < 4),  # last two slots padding
+        "empty": torch.zeros(2, 5, 6, dtype=torch.bool),
         "uniform": torch.tensor([True, False, True, True, False]).view(1, 5, 1).expand(2, 5, 6),
     }
     for name, valid in cases.items():

@@ -105,3 +105,72 @@ def test_a_few_steps_fit_a_tiny_set():
     out = m.eval()(b)
     fde = (out.trajectories[:, :, -1] - b.future_xy[:, None, -1]).norm(dim=-1).min(-1).values
     assert fde.max() < 3.0
+
+
+# ---------------------------------------------------------------- fast inference vs plain formulas
+
+
+def _plain_mcg(mcg, context, state, valid):
+    """MCG_N spelled out: block k sees the running means; masked max over the valid states."""
+    from pih.layers import masked_max
+
+    s_outs, c_outs = [], []
+    for k, block in enumerate(mcg.blocks):
+        s_in, c_in = (state + sum(s_outs)) / (k + 1), (context + sum(c_outs)) / (k + 1)
+        gated = block.state_mlp.net(s_in) * block.context_mlp.net(c_in).unsqueeze(-2)
+        s_outs.append(gated)
+        c_outs.append(masked_max(gated, valid, dim=-2))
+    n = len(mcg.blocks) + 1
+    return (context + sum(c_outs)) / n, (state + sum(s_outs)) / n
+
+
+def _plain_polyline(enc, x, valid, scale=None):
+    from pih.layers.polyline import neighbourhood
+
+    x = x if scale is None else x * scale
+    h = torch.relu(enc.conv(neighbourhood(x)))
+    h = h.masked_fill(~valid.unsqueeze(-1), -1e9).amax(-2) * valid.any(-1, keepdim=True)
+    return enc.out.net(h)
+
+
+def _plain_agent_max(enc, x, valid):
+    from pih.layers import masked_max
+
+    return masked_max(enc.project(enc.cross(x * enc.agent_scale)), valid, dim=1)
+
+
+def test_fast_inference_equals_the_plain_formulas_on_the_sample_scenes(monkeypatch):
+    """Inference runs in place, in cache-sized chunks, without padding states and on the valid
+    temporal rows only; on a batch of the sample scenes it gives the outputs of the plain layer
+    formulas (dense, masked, one pass per batch) within float32 rounding."""
+    import pih.layers.chunks as chunks
+    from pih.bench import default_bench_scenes
+    from pih.layers import MCG, MLP, PointSetEncoder, PolylineEncoder
+    from pih.modules.encoders import TemporalEncoder
+    from pih.paths import sample_scenes_dir
+
+    pred = Predictor.from_checkpoint()
+    scenes = default_bench_scenes(sample_scenes_dir())
+    batch = collate([pred.features(scenes[i % len(scenes)]) for i in range(64)])
+
+    def infer():
+        with torch.inference_mode():
+            return pred.model(batch).numpy()
+
+    fast = infer()
+    monkeypatch.setattr(chunks, "CHUNK_ELEMENTS", 10**12)
+    monkeypatch.setattr(MLP, "forward", lambda self, x, scale=1.0: self.net(x * scale))
+    monkeypatch.setattr(MCG, "forward", _plain_mcg)
+    monkeypatch.setattr(MCG, "fuse_context", lambda self, c, s, v: _plain_mcg(self, c, s, v)[0])
+    monkeypatch.setattr(PolylineEncoder, "forward", _plain_polyline)
+    monkeypatch.setattr(PointSetEncoder, "forward", lambda self, x: self.out.net(torch.relu(self.point(x)).amax(-2)))
+    monkeypatch.setattr(TemporalEncoder, "agent_max", _plain_agent_max)
+    plain = infer()
+    for name, a in fast.items():
+        b = plain[name]
+        if a.dtype.kind == "f":
+            finite = np.isfinite(b)
+            assert (np.isfinite(a) == finite).all(), name
+            np.testing.assert_allclose(a[finite], b[finite], rtol=0, atol=1e-4, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)

@@ -38,3 +38,44 @@ def test_deterministic():
     v = torch.ones(3, 48, dtype=torch.bool)
     a, b = select_trajectories(trajs, w, v, 6), select_trajectories(trajs, w, v, 6)
     torch.testing.assert_close(a.trajectories, b.trajectories)
+
+
+def _cdist_kmeans(trajs, weights, valid, k, iterations=8):
+    """The selector's Lloyd iterations written with cdist and one_hot (the plain formulas)."""
+    b, n, f, _ = trajs.shape
+    x = trajs.reshape(b, n, f * 2)
+    w = torch.where(valid, weights, torch.zeros_like(weights))
+    bi = torch.arange(b)
+    idx = torch.zeros(b, k, dtype=torch.long)
+    idx[:, 0] = w.masked_fill(~valid, -1.0).argmax(-1)
+    min_d2 = ((x - x[bi, idx[:, 0]].unsqueeze(1)) ** 2).sum(-1)
+    for j in range(1, k):
+        idx[:, j] = (min_d2 * (w + 1e-6)).masked_fill(~valid, -1.0).argmax(-1)
+        min_d2 = torch.minimum(min_d2, ((x - x[bi, idx[:, j]].unsqueeze(1)) ** 2).sum(-1))
+    centres = x[bi.unsqueeze(1), idx]
+    ok = torch.arange(k).unsqueeze(0) < valid.sum(-1).unsqueeze(1)
+    for it in range(iterations + 1):
+        assign = (torch.cdist(x, centres) ** 2).masked_fill(~ok.unsqueeze(1), float("inf")).argmin(-1)
+        onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype) * valid.unsqueeze(-1)
+        count = onehot.sum(1)
+        means = torch.einsum("bnk,bnd->bkd", onehot, x) / count.clamp(min=1).unsqueeze(-1)
+        if it < iterations:
+            centres = torch.where(count.unsqueeze(-1) > 0, means, centres)
+    return assign.masked_fill(~valid, -1), means, torch.einsum("bnk,bn->bk", onehot, w)
+
+
+def test_matches_the_cdist_formulation():
+    torch.manual_seed(3)
+    trajs = torch.randn(16, 48, 30, 2).cumsum(2)
+    w, valid = torch.rand(16, 48), torch.rand(16, 48) < 0.8
+    sel = select_trajectories(trajs, w, valid, 6)
+    assign, means, scores = _cdist_kmeans(trajs, w, valid, 6)
+    # The selector orders modes by score: map its clusters back through the assignment.
+    for i in range(16):
+        for c in range(6):
+            members = assign[i] == c
+            if members.any():
+                (mode,) = set(sel.assignment[i][members].tolist())
+                torch.testing.assert_close(sel.trajectories[i, mode].reshape(-1), means[i, c])
+    torch.testing.assert_close(sel.scores.sum(-1), torch.ones(16))
+    torch.testing.assert_close(sel.scores.sort(-1).values, (scores / scores.sum(-1, keepdim=True)).sort(-1).values)

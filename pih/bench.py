@@ -1,5 +1,10 @@
 """`pih bench`: per-stage latency at batch 1, batched throughput, FLOPs vs the machine's own
-matmul rate, and training throughput, measured in one run on the same scenes."""
+matmul rate, and training throughput, measured in one run on the same scenes.
+
+FLOPs are those torch's FlopCounterMode counts (matmuls) in one batch-64 inference, less the
+selector's; the network time they are divided by is predictor.run on the featurised batch
+(collate, network and selector), so achieved_gflops / matmul_gflops (matmul_share) is a lower
+bound of the network's share of the machine's dense matmul rate."""
 
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from pih.features import collate
+from pih.modules.selector import select_trajectories
 from pih.predictor import Predictor, SelectorSettings
 from pih.scene import Scene
 
@@ -61,11 +67,25 @@ def run_bench(
         predictor.run([predictor.features(s) for s in batch_scenes], sel)
 
     pipe_ms = _median_ms(pipeline, max(3, repeats // 10))
-    net_ms = _median_ms(lambda: predictor.run(feats, sel), max(3, repeats // 10))
+    # Network time: collate + network + selector of predictor.run (the selector's share is
+    # reported apart; achieved_gflops keeps it in the denominator, the conservative figure).
+    sel_ms: list[float] = []
+
+    def network() -> None:
+        t: dict[str, float] = {}
+        predictor.run(feats, sel, t)
+        sel_ms.append(t["selector_ms"])
+
+    net_ms = _median_ms(network, max(3, repeats // 10))
     batch_t = collate(feats)
     with FlopCounterMode(display=False) as counter, torch.inference_mode():
-        predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
-    flops = counter.get_total_flops()
+        out = predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
+    # The K-means selector runs inside forward but is not network work: its matmuls are not counted.
+    with FlopCounterMode(display=False) as sel_counter, torch.inference_mode():
+        select_trajectories(
+            out.decoded.flatten(1, 2), out.joint_prob.flatten(1), out.mode_valid.flatten(1), sel.num_modes
+        )
+    flops = counter.get_total_flops() - sel_counter.get_total_flops()
 
     # Training throughput (teacher-forced loss + backward + Adam step) on a copy of the model.
     import copy
@@ -80,12 +100,15 @@ def run_bench(
         opt.step()
 
     train_ms = _median_ms(train_step, train_steps)
+    mm_gflops = matmul_gflops()
     return {
         "latency_ms": latency,
         "throughput_scenes_per_s": batch / (pipe_ms * 1e-3),
         "network_gflop_per_scene": flops / batch / 1e9,
         "achieved_gflops": flops / (net_ms * 1e-3) / 1e9,
-        "matmul_gflops": matmul_gflops(),
+        "matmul_gflops": mm_gflops,
+        "matmul_share": flops / (net_ms * 1e-3) / 1e9 / mm_gflops,
+        "batch_ms": {"run": net_ms, "selector": float(np.median(sel_ms))},
         "train_samples_per_s": batch / (train_ms * 1e-3),
         "batch": batch,
         "num_scenes": len(scenes),

@@ -16,6 +16,15 @@ from pih.scene import transform_scene, without_lanes
 from tests.helpers import straight_scene
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread: quick and steady on a shared machine (timings are per thread count)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def make_model(variant: str = "full", seed: int = 0) -> PiH:
     torch.manual_seed(seed)
     cfg = variant_config(variant)
@@ -139,7 +148,7 @@ def _plain_agent_max(enc, x, valid):
     return masked_max(enc.project(enc.cross(x * enc.agent_scale)), valid, dim=1)
 
 
-def test_fast_inference_equals_the_plain_formulas_on_the_sample_scenes(monkeypatch):
+def test_fast_inference_equals_the_plain_formulas_on_the_sample_scenes(monkeypatch, one_thread):
     """Inference runs in place, in cache-sized chunks, without padding states and on the valid
     temporal rows only; on a batch of the sample scenes it gives the outputs of the plain layer
     formulas (dense, masked, one pass per batch) within float32 rounding."""

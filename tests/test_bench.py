@@ -1,0 +1,31 @@
+"""`pih bench` figures: FLOPs counted without the selector, the share of the matmul rate."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from pih.bench import run_bench
+from pih.checkpoint import TrainConfig
+from pih.features import collate
+from pih.predictor import Predictor
+from tests.helpers import straight_scene
+from tests.test_model import make_model, one_thread  # noqa: F401 (fixture)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_bench_counts_network_flops_and_reports_the_share():
+    pred = Predictor(make_model(), TrainConfig(model=make_model().cfg))
+    scenes = [straight_scene(speed_mps=v) for v in (3.0, 9.0)]
+    res = run_bench(pred, scenes, repeats=3, batch=4, train_steps=1)
+    feats = [pred.features(scenes[i % 2]) for i in range(4)]
+    with FlopCounterMode(display=False) as counter, torch.inference_mode():
+        pred.model(collate(feats))
+    # The selector's matmuls (distances, means) are left out of the network's FLOPs.
+    assert 0 < res["network_gflop_per_scene"] * 4e9 < counter.get_total_flops()
+    assert res["matmul_share"] == pytest.approx(res["achieved_gflops"] / res["matmul_gflops"])
+    assert 0 < res["batch_ms"]["selector"] < res["batch_ms"]["run"]
+    assert res["achieved_gflops"] == pytest.approx(
+        res["network_gflop_per_scene"] * 4 / (res["batch_ms"]["run"] * 1e-3), rel=1e-6
+    )

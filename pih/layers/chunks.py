@@ -13,8 +13,9 @@ CHUNK_ELEMENTS = 2048 * 64
 
 
 def rows_per_chunk(row_elements: int) -> int:
-    """Rows per chunk when one row of the widest activation holds ``row_elements`` numbers."""
-    return max(1, CHUNK_ELEMENTS // max(row_elements, 1))
+    """Rows per chunk when one row of the widest activation holds ``row_elements`` numbers
+    (CHUNK_ELEMENTS per torch thread: each core splits an op's chunk and has its own L2)."""
+    return max(1, CHUNK_ELEMENTS * torch.get_num_threads() // max(row_elements, 1))
 
 
 def chunked(fn: Callable[..., torch.Tensor], per: int, *xs: torch.Tensor) -> torch.Tensor:

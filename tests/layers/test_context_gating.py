@@ -57,7 +57,7 @@ def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch
     """Autograd off, the stack runs in place and in chunks of sets; the result is the same."""
     import pih.layers.chunks as chunks
 
-    monkeypatch.setattr(chunks, "CHUNK_ELEMENTS", 16 * 8)  # several chunks of 2 sets
+    monkeypatch.setattr(chunks, "CHUNK_ELEMENTS", 1)  # one set per chunk
     torch.manual_seed(0)
     mcg = MCG(8, 4)
     ctx, state = torch.randn(2, 5, 8), torch.randn(2, 5, 6, 8)

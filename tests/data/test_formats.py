@@ -32,7 +32,7 @@ def mixed_tree(tmp_path):
 
 
 def test_registry_lists_formats():
-    assert [f.name for f in FORMATS] == ["av2", "scenarionet", "av1"]
+    assert [f.name for f in FORMATS] == ["av2", "scenarionet", "av1", "packed"]
 
 
 def test_find_scenes_in_a_mixed_tree(mixed_tree):

@@ -335,7 +335,9 @@ def train_cmd(
 
 @app.command("eval")
 def eval_cmd(
-    data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
+    data: Annotated[
+        Path, typer.Option(help="Folder of scenes to score, in any format PiH reads (AV2, ScenarioNet, AV1, packed).")
+    ],
     checkpoint: CheckpointOpt = None,
     variant: VariantOpt = None,
     baseline: Annotated[str | None, typer.Option(help="Score a baseline instead: cv (K=1) or cv-k6.")] = None,
@@ -420,7 +422,9 @@ def eval_cmd(
 
 @app.command("robustness")
 def robustness_cmd(
-    data: Annotated[Path, typer.Option(help="Folder of AV2 scenario folders to score.")],
+    data: Annotated[
+        Path, typer.Option(help="Folder of scenes to score, in any format PiH reads (AV2, ScenarioNet, AV1, packed).")
+    ],
     out: Annotated[Path, typer.Option(help="Folder for robustness.json / .md / .png.")] = Path("reports/robustness"),
     model: Annotated[
         list[str] | None,

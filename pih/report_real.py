@@ -487,7 +487,14 @@ def render_real_markdown(cfg: RealReportConfig, raw: dict) -> str:
         "",
         "Relative increase of K6 minFDE at each drop rate. `near-future` is the evaluation protocol (lanes "
         "near the ground-truth future); `off-route` drops lanes along a road-following route the agent does not "
-        "take. Training holes were placed blind to the future (`random` mode).",
+        "take. Training holes were placed blind to the future (pretraining: `random` mode"
+        + (f", then `{'+'.join(cfg.refine_drop_modes)}` in its second phase" if cfg.refine_steps > 0 else "")
+        + (
+            f"; fine-tuning: `{'+'.join(cfg.recipe(cfg.bundle_recipe).drop_modes)}`"
+            if cfg.recipe(cfg.bundle_recipe).map_drop_augment > 0
+            else ""
+        )
+        + ").",
         "",
         "| model | mode | "
         + " | ".join(f"{float(r):.0%}" for r in next(iter(raw["robustness_relative"]["near-future"].values())))

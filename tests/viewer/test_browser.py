@@ -107,8 +107,15 @@ def _clickable_lane(s, page) -> tuple[int, tuple[float, float]]:
         for n, h in s.nodes.items()
         if "/labels/" in n or n.startswith("/map/lane_ids/")
     ]
+
+    def in_view(x: float, y: float) -> bool:
+        return box["x"] + 30 < x < box["x"] + 0.65 * box["width"] and box["y"] + 30 < y < box["y"] + box["height"] - 30
+
     for lid in on_path + others:
         k = int(np.flatnonzero(d.lane_id == lid)[0])
+        # Most of the lane on screen, so that its dashed "dropped" outline is visible to count.
+        if np.mean([in_view(*world_to_screen(q, s.client.camera, box)) for q in d.centerline[k]]) < 0.8:
+            continue
         for j in (5, 8, 12, 15):
             p = d.centerline[k, j]
             if d.nearest_lane(p, max_dist_m=4.0) != lid:
@@ -118,10 +125,7 @@ def _clickable_lane(s, page) -> tuple[int, tuple[float, float]]:
             if others_d and min(others_d) < 1.5:
                 continue
             x, y = world_to_screen(p, s.client.camera, box)
-            inside = (
-                box["x"] + 30 < x < box["x"] + 0.65 * box["width"] and box["y"] + 30 < y < box["y"] + box["height"] - 30
-            )
-            if inside and all(np.hypot(x - lx, y - ly) > 45 for lx, ly in label_px):
+            if in_view(x, y) and all(np.hypot(x - lx, y - ly) > 45 for lx, ly in label_px):
                 return lid, (x, y)
     pytest.fail("no lane of the scene could be clicked on screen")
 

@@ -21,3 +21,10 @@ for tree in old main; do
   $PY -m pih.cli bench --repeats 60 --json /tmp/bench_$tree.json > /dev/null 2>&1
   echo "$tree bench: $(cat /tmp/bench_$tree.json | tr -d '\n ' | head -c 600)"
 done
+# 5,000 scenes, the size issue 11 quotes (run separately, after the lines above; machine idle):
+$PY -m pih.cli synth --n 5000 --seed 5 --out /tmp/synth5k
+/usr/bin/time -f "pack 5000 wall %e user %U" $PY -m pih.cli pack --data /tmp/synth5k --out /tmp/packed5k 2>&1 | tail -1
+for i in 1 2 3; do
+  /usr/bin/time -f "packed 5000 wall %e s user %U s maxrss %M KB" $PY -m pih.cli eval --data /tmp/packed5k 2>&1 | grep -E "wall|on 5000"
+done
+/usr/bin/time -f "AV2 5000 wall %e s user %U s maxrss %M KB" $PY -m pih.cli eval --data /tmp/synth5k 2>&1 | grep -E "wall|on 5000"

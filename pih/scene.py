@@ -624,9 +624,14 @@ def _drawn_route_points(scene: Scene, future_len: int, seed: int) -> np.ndarray:
         return here
     rng = np.random.default_rng([seed, zlib.crc32(scene.scenario_id.encode()), 1])
     k = int(ok[rng.integers(len(ok))])
-    ts = scene.timestamps_ns
-    step_s = float(np.median(np.diff(ts[: scene.current_step + 1]))) * 1e-9 if scene.current_step > 0 else 0.1
-    speed_mps = float(np.linalg.norm(scene.agents.velocity_mps[scene.focal_index, scene.current_step]))
+    from pih.kinematics import backward_velocity
+
+    f, t, ts = scene.focal_index, scene.current_step, scene.timestamps_ns
+    step_s = float(np.median(np.diff(ts[: t + 1]))) * 1e-9 if t > 0 else 0.1
+    # Speed from observed positions, not the stored velocity (a source may difference over a later sample).
+    ag = scene.agents
+    v = backward_velocity(ag.position_m[f : f + 1, : t + 1], ag.valid[f : f + 1, : t + 1], ts[: t + 1])[0, t]
+    speed_mps = float(np.linalg.norm(v))
     reach_m = max(ROUTE_DROP_MIN_REACH_M, speed_mps * step_s * future_len)
     on_path = rf.real[k] & (AnchorConfig().arc_lengths_m <= reach_m)
     return np.concatenate([here, frame.world_from_agent(rf.path_m[k][on_path])])

@@ -149,7 +149,10 @@ def test_route_drop_mode_is_blind_to_the_future_and_follows_a_candidate():
     for i in range(6):
         scene = synth.generate_scene(i, 0, behaviour="left_turn")
         a = map_drop_lane_ids(scene, 0.1, 3, mode="route")
-        b = map_drop_lane_ids(_future_moved(scene, 40.0), 0.1, 3, mode="route")
+        # The future moved, and every stored velocity scaled (a source may difference over a later sample).
+        moved = _future_moved(scene, 40.0)
+        moved = moved.replace(agents=dataclasses.replace(moved.agents, velocity_mps=moved.agents.velocity_mps * 3.0))
+        b = map_drop_lane_ids(moved, 0.1, 3, mode="route")
         np.testing.assert_array_equal(a, b)
         assert len(a) > 0
         # The pool surrounds one candidate: it holds all the lanes of at least one candidate route.

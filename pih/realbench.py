@@ -203,6 +203,10 @@ class FineTuneRecipe:
     seed: int = 0
     threads: int = 2
 
+    def drop_rate(self, default: float) -> float:
+        """Top drop rate of this recipe's map-drop caches: its own, else ``default`` (the study's)."""
+        return default if self.max_drop_rate is None else self.max_drop_rate
+
 
 @dataclass
 class FoldResult:
@@ -373,7 +377,7 @@ def run_lolo(
             work / "caches",
             base_cfg.model.features,
             progress,
-            max_drop_rate if recipe.max_drop_rate is None else recipe.max_drop_rate,
+            recipe.drop_rate(max_drop_rate),
             drop_seed,
             recipe.drop_modes,
         )

@@ -148,11 +148,6 @@ class RealReportConfig:
         )
 
 
-def _recipe_rate(cfg: RealReportConfig, recipe) -> float:
-    """Top drop rate of a recipe's map-drop caches (its own, or the study's)."""
-    return cfg.augment_max_drop_rate if recipe.max_drop_rate is None else recipe.max_drop_rate
-
-
 def load_real_config(raw: dict, path: Path) -> RealReportConfig:
     try:
         return from_dict(RealReportConfig, raw)
@@ -261,7 +256,7 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
             lolo_work / "caches",
             feature_cfg,
             progress=progress,
-            max_drop_rate=_recipe_rate(cfg, bundle_recipe),
+            max_drop_rate=bundle_recipe.drop_rate(cfg.augment_max_drop_rate),
             drop_seed=cfg.augment_drop_seed,
             drop_modes=bundle_recipe.drop_modes,
         )
@@ -275,7 +270,13 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
         if recipe.map_drop_augment <= 0:
             return [train_cache]
         dropped = ensure_cache(
-            train_dir, work, cfg.workers, log, _recipe_rate(cfg, recipe), cfg.augment_drop_seed, recipe.drop_modes
+            train_dir,
+            work,
+            cfg.workers,
+            log,
+            recipe.drop_rate(cfg.augment_max_drop_rate),
+            cfg.augment_drop_seed,
+            recipe.drop_modes,
         )
         return [train_cache, dropped]
 

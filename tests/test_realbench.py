@@ -149,8 +149,10 @@ def test_fine_tune_with_map_drop_reads_dropped_real_windows_and_reruns_on_a_new_
     )
     assert read_checkpoint(ck)["train_config"]["map_drop_augment"] == 0.5
     first = ck.stat().st_mtime_ns
-    assert (
-        fine_tune(
+
+    def plain_tune():
+        """The same fine-tune (log-a only, no map drop) each time: reused or trained again."""
+        return fine_tune(
             base,
             [plain["log-a"]],
             [syn],
@@ -158,29 +160,14 @@ def test_fine_tune_with_map_drop_reads_dropped_real_windows_and_reruns_on_a_new_
             dataclasses.replace(recipe, map_drop_augment=0.0),
             progress=False,
         )
-        == ck
-        and ck.stat().st_mtime_ns != first
-    )  # another recipe: trained again
+
+    assert plain_tune() == ck and ck.stat().st_mtime_ns != first  # another recipe: trained again
     second = ck.stat().st_mtime_ns
-    fine_tune(
-        base,
-        [plain["log-a"]],
-        [syn],
-        tmp_path / "ft",
-        dataclasses.replace(recipe, map_drop_augment=0.0),
-        progress=False,
-    )
+    plain_tune()
     assert ck.stat().st_mtime_ns == second  # same base and recipe: reused
     # The same base path retrained in place (other weights): the fine-tune is stale and runs again.
     train(dataclasses.replace(cfg, seed=5), syn, tmp_path / "base", progress=False, threads=1)
-    fine_tune(
-        base,
-        [plain["log-a"]],
-        [syn],
-        tmp_path / "ft",
-        dataclasses.replace(recipe, map_drop_augment=0.0),
-        progress=False,
-    )
+    plain_tune()
     assert ck.stat().st_mtime_ns != second
     # Route-mode holes get caches of their own, beside the random-mode ones.
     routed = log_caches(

@@ -31,29 +31,33 @@ def _m(fde: float) -> dict:
     return {"num_scenes": 10, "K6": block, "K1": dict(block, minFDE=2 * fde)}
 
 
-def test_markdown_quotes_ratios_against_constant_velocity():
-    cfg = RealReportConfig(data="x", recipes=("ft",))
-    models = {"synthetic-only": _m(2.0), "ft": _m(1.0), "cv": _m(4.0), "cv-k6": _m(2.0)}
-    raw = {
+def _raw(recipe: str, models: dict) -> dict:
+    """A study's raw results with one fold and one recipe, as render_real_markdown reads them."""
+    return {
         "machine": "test",
         "wall_s": 60.0,
         "real_set": {"logs": [{"name": "a", "source": "s", "city": "c", "windows": 10, "median_speed_mps": 3.0}]},
         "lolo": {
             "pooled": models,
             "folds": [{"log": "a", "num_windows": 10, "metrics": models}],
-            "wall_s": {"ft": 6.0},
+            "wall_s": {recipe: 6.0},
         },
-        "speed_bins": {"edges": [0.0, 2.0, float("inf")], "count": [4, 6], "K1_minFDE": {"ft": [1.0, None]}},
-        "synthetic": {"ft": _m(1.2)},
+        "speed_bins": {"edges": [0.0, 2.0, float("inf")], "count": [4, 6], "K1_minFDE": {recipe: [1.0, None]}},
+        "synthetic": {recipe: _m(1.2)},
         "num_test_scenes": 3,
-        "robustness_relative": {"near-future": {"ft": {f"{r:.2f}": 0.1 for r in (0, 0.02, 0.04, 0.06, 0.08, 0.1)}}},
+        "robustness_relative": {"near-future": {recipe: {f"{r:.2f}": 0.1 for r in (0, 0.02, 0.04, 0.06, 0.08, 0.1)}}},
         "route_pull": {
-            "ft": {"num_scenes": 2, "mass_near_route_intact": 0.2, "mass_near_route_dropped": 0.1, "mean_pull": -0.1}
+            recipe: {"num_scenes": 2, "mass_near_route_intact": 0.2, "mass_near_route_dropped": 0.1, "mean_pull": -0.1}
         },
         "pretraining": {"full": {"steps": 3, "batch_size": 2, "wall_s": 60.0}},
         "bundle": {"full": {"wall_s": 6.0}},
     }
-    md = render_real_markdown(cfg, raw)
+
+
+def test_markdown_quotes_ratios_against_constant_velocity():
+    cfg = RealReportConfig(data="x", recipes=("ft",))
+    models = {"synthetic-only": _m(2.0), "ft": _m(1.0), "cv": _m(4.0), "cv-k6": _m(2.0)}
+    md = render_real_markdown(cfg, _raw("ft", models))
     assert "| ft | 0.25 | 0.50 | 0.10 |" in md  # K1 2.0 / cv 8.0; K6 1.0 / cv-k6 2.0
     assert "| synthetic-only | 0.50 | 1.00 | 0.10 |" in md
     assert "**pooled**" in md and "+0.10x" in md and "-0.100" in md
@@ -73,32 +77,9 @@ def test_second_pretraining_phase_is_checked_and_shown():
     r = cfg.refine_recipe()
     assert (r.steps, r.synthetic_share, r.drop_modes, r.max_drop_rate) == (5, 0.0, ("route",), 0.2)
     assert cfg.recipe("ft_route").drop_modes == ("route",) and cfg.recipe("ft_drop").drop_modes == ("random",)
+    assert cfg.recipe("ft_route").drop_rate(0.1) == 0.2 and cfg.recipe("ft_drop").drop_rate(0.1) == 0.1
     models = {"synthetic-only": _m(2.0), "ft_route": _m(1.0), "cv": _m(4.0), "cv-k6": _m(2.0)}
-    raw = {
-        "machine": "test",
-        "wall_s": 60.0,
-        "real_set": {"logs": [{"name": "a", "source": "s", "city": "c", "windows": 10, "median_speed_mps": 3.0}]},
-        "lolo": {
-            "pooled": models,
-            "folds": [{"log": "a", "num_windows": 10, "metrics": models}],
-            "wall_s": {"ft_route": 6.0},
-        },
-        "speed_bins": {"edges": [0.0, float("inf")], "count": [1], "K1_minFDE": {}},
-        "synthetic": {"ft_route": _m(1.2)},
-        "num_test_scenes": 3,
-        "robustness_relative": {"near-future": {"ft_route": {f"{r:.2f}": 0.1 for r in (0, 0.1)}}},
-        "route_pull": {
-            "ft_route": {
-                "num_scenes": 2,
-                "mass_near_route_intact": 0.2,
-                "mass_near_route_dropped": 0.1,
-                "mean_pull": 0.0,
-            }
-        },
-        "pretraining": {
-            "full": {"steps": 3, "batch_size": 2, "wall_s": 60.0, "refine_steps": 5, "refine_wall_s": 30.0}
-        },
-        "bundle": {"full": {"wall_s": 6.0}},
-    }
+    raw = _raw("ft_route", models)
+    raw["pretraining"]["full"].update(refine_steps=5, refine_wall_s=30.0)
     md = render_real_markdown(cfg, raw)
     assert "ended with 5 steps on synthetic scenes" in md and "second pretraining phase `full`: 5 steps" in md

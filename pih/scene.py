@@ -14,6 +14,7 @@ import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,8 @@ AGENT_TYPES: tuple[str, ...] = (
     "unknown",
 )
 LANE_TYPES: tuple[str, ...] = ("VEHICLE", "BIKE", "BUS")
+_AGENT_TYPE_SET = frozenset(AGENT_TYPES)
+_LANE_TYPE_SET = frozenset(LANE_TYPES)
 #: Object categories of AV2: 0 fragment, 1 unscored, 2 scored, 3 focal.
 CATEGORY_FOCAL = 3
 CATEGORY_SCORED = 2
@@ -47,8 +50,15 @@ def _check(cond: bool, msg: str) -> None:
 
 
 def _check_shape(name: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> None:
-    ok = arr.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, arr.shape))
-    _check(ok, f"{name} has shape {arr.shape}, expected {tuple('*' if s is None else s for s in shape)}")
+    # A plain loop, not a genexpr: every Scene read runs this ~30 times.
+    got = arr.shape
+    if len(got) == len(shape):
+        for s, d in zip(shape, got):
+            if s is not None and s != d:
+                break
+        else:
+            return
+    raise SceneError(f"{name} has shape {got}, expected {tuple('*' if s is None else s for s in shape)}")
 
 
 def _freeze(*arrays: np.ndarray) -> None:
@@ -176,10 +186,12 @@ class AgentTracks:
         _check_shape("object_category", self.object_category, (a,))
         _check(self.valid.dtype == bool, "valid must be a boolean mask")
         _check(len(set(self.track_id.tolist())) == a, "track ids are not unique")
-        bad_types = set(self.object_type.tolist()) - set(AGENT_TYPES)
+        bad_types = set(self.object_type.tolist()) - _AGENT_TYPE_SET
         _check(not bad_types, f"unknown object types {sorted(bad_types)}")
         for name in ("position_m", "heading_rad", "velocity_mps"):
             arr = getattr(self, name)
+            if np.isfinite(arr).all():  # the common case, without the masked copy
+                continue
             vals = arr[self.valid]
             if not np.all(np.isfinite(vals)):
                 bad = np.argwhere(~np.isfinite(arr.reshape(a, t, -1)).all(-1) & self.valid)[0]
@@ -250,23 +262,29 @@ class LaneGraph:
         _check_shape("predecessors_valid", self.predecessors_valid, self.predecessors.shape)
         _check(self.successors.ndim == 2 and len(self.successors) == n, "successors must be [N, S]")
         _check(self.predecessors.ndim == 2 and len(self.predecessors) == n, "predecessors must be [N, S]")
-        _check(len(np.unique(self.lane_id)) == n, "lane ids are not unique")
-        _check(bool(np.all(np.isfinite(self.centerline_m))), "a lane centreline is not finite")
+        ids = set(self.lane_id.tolist())
+        # Integer ids: the set's size is np.unique's (a float id could be NaN, which np.unique merges).
+        unique = len(ids) if self.lane_id.dtype.kind in "iub" else len(np.unique(self.lane_id))
+        _check(unique == n, "lane ids are not unique")
+        _check(bool(np.isfinite(self.centerline_m).all()), "a lane centreline is not finite")
         for side in ("left", "right"):
             b, v = getattr(self, f"{side}_boundary_m"), getattr(self, f"{side}_boundary_valid")
-            _check(bool(np.all(np.isfinite(b[v]))), f"a {side} lane boundary is not finite")
-            _check(bool(np.all(v.sum(-1) >= 2)) if n else True, f"a {side} lane boundary has < 2 points")
-        bad = set(self.lane_type.tolist()) - set(LANE_TYPES)
+            finite = bool(np.isfinite(b).all()) or bool(np.isfinite(b[v]).all())  # padding may be anything
+            _check(finite, f"a {side} lane boundary is not finite")
+            _check(bool((v.sum(-1) >= 2).all()) if n else True, f"a {side} lane boundary has < 2 points")
+        bad = set(self.lane_type.tolist()) - _LANE_TYPE_SET
         _check(not bad, f"unknown lane types {sorted(bad)}")
-        ids = set(self.lane_id.tolist())
-        for name, arr, mask in (
+        refs = (
             ("successor", self.successors, self.successors_valid),
             ("predecessor", self.predecessors, self.predecessors_valid),
             ("left neighbour", self.left_neighbor_id, self.left_neighbor_id != NO_LANE),
             ("right neighbour", self.right_neighbor_id, self.right_neighbor_id != NO_LANE),
-        ):
-            missing = set(arr[mask].tolist()) - ids
-            _check(not missing, f"{name} ids {sorted(missing)[:5]} point at lanes absent from the graph")
+        )
+        # One set test for every reference; only a miss looks for which kind of reference it is.
+        if not ids.issuperset(chain.from_iterable(arr[mask].tolist() for _, arr, mask in refs)):
+            for name, arr, mask in refs:
+                missing = set(arr[mask].tolist()) - ids
+                _check(not missing, f"{name} ids {sorted(missing)[:5]} point at lanes absent from the graph")
         _freeze(
             self.centerline_m,
             self.left_boundary_m,

@@ -107,19 +107,26 @@ def find_scenes(root: Path | str) -> list[Path]:
     return sorted_paths(found)
 
 
+def _with_format(scene: Scene, name: str) -> Scene:
+    """``scene`` with ``extras["format"] = name``."""
+    return scene.replace(extras={**scene.extras, "format": name})
+
+
 def read_scene(path: Path | str) -> Scene:
     """Read the scene at ``path`` in whatever format it is; ``extras["format"]`` names it.
 
     A folder that no format recognises goes to the AV2 reader, which says what it lacks.
     """
     path = Path(path)
+    if packed._is_packed_file(str(path)) and path.is_file():
+        # No format before packed claims a .pihscene file (av2 wants a folder, scenarionet a .pkl,
+        # av1 a .csv): skip their detect calls, a few stat()s each, on the hot path of ``pih eval``.
+        return _with_format(packed.read(path), packed.name)
     for f in FORMATS:
         if path.exists() and f.detect(path):
-            scene = f.read(path)
-            return scene.replace(extras={**scene.extras, "format": f.name})
+            return _with_format(f.read(path), f.name)
     if path.is_dir() or not path.exists():
-        scene = av2.read_scenario(path)  # raises: says which file the folder lacks
-        return scene.replace(extras={**scene.extras, "format": "av2"})
+        return _with_format(av2.read_scenario(path), "av2")  # raises: says which file the folder lacks
     raise DataFormatError(path, f"not a scene of any known format ({', '.join(format_names())})")
 
 

@@ -212,8 +212,11 @@ def _check_plain(x: Any) -> None:
 
 
 def _shape(s: Any) -> tuple[int, ...]:
-    if type(s) is not list or len(s) > MAX_NDIM or not all(type(d) is int and d >= 0 for d in s):
+    if type(s) is not list or len(s) > MAX_NDIM:
         raise ValueError(f"bad shape {s!r}")
+    for d in s:  # a loop, not all(genexpr): ~33 calls per scene read
+        if type(d) is not int or d < 0:
+            raise ValueError(f"bad shape {s!r}")
     return tuple(s)
 
 
@@ -354,7 +357,7 @@ def _arrays(header: Any, buf: bytearray | bytes, data_start: int, size: int) -> 
         nbytes = count * dt.itemsize
         if type(offset) is not int or offset < data_start or offset % ALIGN or offset + nbytes > size:
             raise ValueError(f"{key} ({nbytes} bytes at {offset}) lies outside the file's {size} bytes")
-        arr = np.frombuffer(buf, dtype=dt, count=count, offset=offset).reshape(shape)
+        arr = np.ndarray(shape, dtype=dt, buffer=buf, offset=offset)  # np.frombuffer + reshape in one call
         if count and dt.kind == "b" and arr.view(np.uint8).max() > 1:
             raise ValueError(f"{key} holds bytes that are not booleans")
         if count and dt.kind == "U" and arr.view(np.uint32).max() > 0x10FFFF:
@@ -373,12 +376,18 @@ def _arrays(header: Any, buf: bytearray | bytes, data_start: int, size: int) -> 
 def read(path: Path | str) -> Scene:
     """Read one ``.pihscene`` file (the registry's reader)."""
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb", buffering=0) as f:  # unbuffered: one read() straight into buf
             size = os.fstat(f.fileno()).st_size
             if size > MAX_FILE_BYTES:
                 raise DataFormatError(path, f"packed scene of {size} bytes is larger than {MAX_FILE_BYTES}")
             buf = bytearray(size)
-            got = f.readinto(buf)
+            view, got = memoryview(buf), 0
+            while got < size:  # a raw read may return less than asked
+                n = f.readinto(view[got:])
+                if not n:
+                    break
+                got += n
+            view.release()
     except IsADirectoryError:
         raise DataFormatError(path, "a folder of packed scenes: read one file (see pih.data.find_scenes)") from None
     except OSError as e:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pih.geometry import Frame2D, point_to_polylines, sample_at_arc_lengths
+from pih.geometry import Frame2D, norm_xy, point_to_polylines, sample_at_arc_lengths
 from pih.scene import LaneGraph
 
 
@@ -114,7 +114,7 @@ def road_following_candidates(
     for st, seq in sequences:
         # Polyline: the start lane from the agent's foot point on, then whole successors.
         first = cl[st]
-        s_first = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(first, axis=0), axis=-1))])
+        s_first = np.concatenate([[0.0], np.cumsum(norm_xy(np.diff(first, axis=0)))])
         foot_xy = np.array([np.interp(s_foot[st], s_first, first[:, 0]), np.interp(s_foot[st], s_first, first[:, 1])])
         pieces = [foot_xy[None], first[s_first > s_foot[st] + 1e-6]]
         pieces += [cl[x][1:] for x in seq[1:]]
@@ -136,7 +136,7 @@ def road_following_candidates(
         if len(kept) >= l_max:
             break
         if kept:
-            d = np.linalg.norm(arr[kept] - arr[i][None], axis=-1).mean(-1)
+            d = norm_xy(arr[kept] - arr[i][None]).mean(-1)
             if d.min() < cfg.dedup_m:
                 continue
         kept.append(i)

@@ -21,7 +21,7 @@ if TYPE_CHECKING:  # torch is imported inside the functions that build tensors: 
 
 from pih.anchors import AnchorConfig, RoadFollowingCandidates, road_following_candidates
 from pih.errors import SceneError
-from pih.geometry import Frame2D, batched_interp_polylines, sample_at_arc_lengths, wrap_angle
+from pih.geometry import Frame2D, batched_interp_polylines, norm_xy, sample_at_arc_lengths, wrap_angle
 from pih.kinematics import smoothed_kinematics
 from pih.scene import LANE_TYPES, LaneGraph, Scene
 
@@ -311,6 +311,17 @@ def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
     return out
 
 
+def _gradient_axis1(p: np.ndarray) -> np.ndarray:
+    """np.gradient(p, axis=1) (unit spacing, first-order edges) bit for bit, in fewer numpy calls."""
+    out = np.empty_like(p)
+    if p.shape[1] < 2:
+        return np.gradient(p, axis=1)  # raises as numpy does
+    out[:, 1:-1] = (p[:, 2:] - p[:, :-2]) / 2.0
+    out[:, 0] = p[:, 1] - p[:, 0]
+    out[:, -1] = p[:, -1] - p[:, -2]
+    return out
+
+
 def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """([R, D, I_R] features, [R, D] valid, [R] lane id) of the R nearest pieces within range."""
     r, d = cfg.num_road_segments, cfg.road_points
@@ -321,15 +332,15 @@ def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple
         return x, valid, lane_id
     pieces = lane_pieces(lanes, cfg.road_piece_m, d)
     pts = frame.agent_from_world(pieces.points_m)  # [Q, D, 2]
-    dist = np.linalg.norm(pts, axis=-1).min(-1)  # [Q]
+    dist = norm_xy(pts).min(-1)  # [Q]
     near = np.flatnonzero(dist <= cfg.road_radius_m)
     if len(near) > r:
         near = near[np.argpartition(dist[near], r - 1)[:r]]
     near = near[np.argsort(dist[near], kind="stable")]
     k = len(near)
     p = pts[near]  # [k, D, 2]
-    direc = np.gradient(p, axis=1)
-    direc /= np.maximum(np.linalg.norm(direc, axis=-1, keepdims=True), 1e-9)
+    direc = _gradient_axis1(p)
+    direc /= np.maximum(norm_xy(direc)[..., None], 1e-9)
     attrs = np.broadcast_to(pieces.attributes[near][:, None], (k, d, pieces.attributes.shape[-1]))
     x[:k] = np.concatenate([p, direc, attrs], axis=-1)
     valid[:k] = True
@@ -345,16 +356,23 @@ def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
     a slow or standing agent does not add arc length to its path."""
     step = np.hypot(*np.diff(points, axis=0).T)  # [P-1] distance of each point to the one before
     # Up to the first short step every point is kept (each is measured from its kept predecessor);
-    # only the rest needs the point-by-point walk.
+    # only the rest needs the point-by-point walk, on Python floats (the same differences, and
+    # np.hypot on them, as on the array rows, without an array per step).
     short = np.flatnonzero(step < min_step_m)
     first = int(short[0]) + 1 if len(short) else len(points)
-    kept = list(points[:first])
-    for p in points[first:]:
-        if np.hypot(*(p - kept[-1])) >= min_step_m:
-            kept.append(p)
-    if len(kept) == 1 or np.hypot(*(points[-1] - kept[-1])) > 1e-9:
-        kept.append(points[-1])
-    return np.stack(kept)
+    kept = list(range(first))
+    xy = points.tolist()
+    hypot = np.hypot
+    kx, ky = xy[first - 1]
+    for j in range(first, len(xy)):
+        px, py = xy[j]
+        if hypot(px - kx, py - ky) >= min_step_m:
+            kept.append(j)
+            kx, ky = px, py
+    lx, ly = xy[-1]
+    if len(kept) == 1 or hypot(lx - kx, ly - ky) > 1e-9:
+        kept.append(len(xy) - 1)
+    return points[kept]
 
 
 def gt_path(future_xy: np.ndarray, future_valid: np.ndarray, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -368,7 +386,7 @@ def gt_path(future_xy: np.ndarray, future_valid: np.ndarray, cfg: FeatureConfig)
     s = a.arc_lengths_m
     pts = np.concatenate([np.zeros((1, 2)), future_xy[future_valid]], axis=0)
     poly = distance_gated(pts)
-    total = float(np.linalg.norm(np.diff(poly, axis=0), axis=-1).sum()) if len(poly) > 1 else 0.0
+    total = float(norm_xy(np.diff(poly, axis=0)).sum()) if len(poly) > 1 else 0.0
     if total < cfg.standing_path_m:
         return np.stack([s, np.zeros_like(s)], -1), np.zeros(len(s), dtype=bool), True
     path, real = sample_at_arc_lengths(poly, s)
@@ -389,7 +407,7 @@ def scene_features(scene: Scene, cfg: FeatureConfig = FeatureConfig(), with_futu
 
     # Neighbours: the P nearest other agents valid at the current step.
     others = np.flatnonzero(ag.valid[:, cur] & (np.arange(ag.num_agents) != f))
-    dist = np.linalg.norm(ag.position_m[others, cur] - ag.position_m[f, cur], axis=-1)
+    dist = norm_xy(ag.position_m[others, cur] - ag.position_m[f, cur])
     others = others[np.argsort(dist, kind="stable")][: cfg.num_neighbours]
     # The target and its neighbours in one pass (rows are independent: the same values as one
     # pass each, in half the numpy calls).

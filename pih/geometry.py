@@ -38,9 +38,18 @@ class Frame2D:
         return np.asarray(vectors) @ self._rot.T
 
 
+def norm_xy(v: np.ndarray) -> np.ndarray:
+    """[...] length of [..., 2] vectors: np.linalg.norm(v, axis=-1) bit for bit (the same products,
+    one add, one sqrt) without its per-call overhead, which dominates on the small arrays here."""
+    if v.shape[-1] != 2 or v.dtype.kind != "f":
+        return np.linalg.norm(v, axis=-1)
+    x, y = v[..., 0], v[..., 1]
+    return np.sqrt(x * x + y * y)
+
+
 def cumulative_arc_length(points: np.ndarray) -> np.ndarray:
     """[..., P] arc length from the first point of [..., P, 2] polylines."""
-    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
+    seg = norm_xy(np.diff(points, axis=-2))
     return np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
 
 
@@ -65,7 +74,7 @@ def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.n
     if over.any():
         # Direction of the last non-degenerate segment.
         seg = np.diff(pts, axis=0)
-        seg_len = np.linalg.norm(seg, axis=-1)
+        seg_len = norm_xy(seg)
         k = np.flatnonzero(seg_len > 1e-6)[-1]
         d = seg[k] / seg_len[k]
         out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
@@ -99,10 +108,13 @@ def point_to_polylines(points: np.ndarray, query: np.ndarray) -> tuple[np.ndarra
     """
     a = points[:, :-1]
     ab = points[:, 1:] - a  # [N, C-1, 2]
-    ab2 = np.maximum((ab * ab).sum(-1), 1e-12)
-    t = np.clip(((query - a) * ab).sum(-1) / ab2, 0.0, 1.0)  # [N, C-1]
+    # x / y written out: the same operations as the [..., 2] sums and norms, in a third of the calls.
+    abx, aby = ab[..., 0], ab[..., 1]
+    qa = query - a
+    ab2 = np.maximum(abx * abx + aby * aby, 1e-12)
+    t = np.clip((qa[..., 0] * abx + qa[..., 1] * aby) / ab2, 0.0, 1.0)  # [N, C-1]
     foot = a + t[..., None] * ab
-    d = np.linalg.norm(foot - query, axis=-1)
+    d = norm_xy(foot - query)
     k = d.argmin(-1)
     rows = np.arange(len(points))
     seg_len = np.sqrt(ab2)

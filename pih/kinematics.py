@@ -32,19 +32,23 @@ SMOOTH_STEPS = 3
 
 def _run_lengths(valid: np.ndarray) -> np.ndarray:
     """[A, T] how many valid steps directly precede each step in an unbroken run (0 at a run's start)."""
-    run = np.zeros(valid.shape, dtype=np.int64)
-    for t in range(1, valid.shape[1]):
-        run[:, t] = np.where(valid[:, t] & valid[:, t - 1], run[:, t - 1] + 1, 0)
-    return run
+    n, t = valid.shape
+    steps = np.arange(t)
+    joined = np.zeros(valid.shape, dtype=bool)  # step t continues the run of step t-1
+    joined[:, 1:] = valid[:, 1:] & valid[:, :-1]
+    # Each step minus the last step at or before it that does not continue a run.
+    last_break = np.maximum.accumulate(np.where(joined, 0, steps[None]), axis=1)
+    return (steps[None] - last_break).astype(np.int64)
 
 
 def _difference_over(x: np.ndarray, k: np.ndarray, dt_s: float) -> np.ndarray:
     """(x_t - x_{t-k_t}) / (k_t dt) for [N, T, 2] ``x`` and [N, T] step counts ``k`` (0 -> 0)."""
-    out = np.zeros_like(x)
-    for kk in np.unique(k[k > 0]):
-        sel = (k == kk)[..., None]
-        out = np.where(sel, (x - np.roll(x, int(kk), axis=1)) / (kk * dt_s), out)
-    return out
+    t = x.shape[1]
+    back = np.arange(t)[None] - k  # [N, T] >= 0: k never exceeds the run before t
+    prev = np.take_along_axis(x, back[..., None], axis=1)
+    ok = k > 0
+    diff = (x - prev) / np.where(ok, k * dt_s, 1.0)[..., None]
+    return np.where(ok[..., None], diff, 0.0)
 
 
 def smoothed_kinematics(

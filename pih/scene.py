@@ -317,7 +317,9 @@ class LaneGraph:
     @cached_property
     def lane_length_m(self) -> np.ndarray:
         """[N] centreline arc length."""
-        return np.linalg.norm(np.diff(self.centerline_m, axis=1), axis=-1).sum(-1)
+        from pih.geometry import norm_xy
+
+        return norm_xy(np.diff(self.centerline_m, axis=1)).sum(-1)
 
     @staticmethod
     def build(

@@ -86,12 +86,22 @@ def road_following_candidates(
     if lanes.num_lanes == 0:
         return fallback()
     cl = frame.agent_from_world(lanes.centerline_m) if centerlines_agent is None else centerlines_agent
-    dist, s_foot, tangent = point_to_polylines(cl, np.zeros(2))
-    agree = tangent[:, 0] >= np.cos(np.deg2rad(cfg.max_heading_diff_deg))
-    starts = np.flatnonzero((dist <= cfg.start_radius_m) & agree)
-    if len(starts) == 0:
+    # Only lanes whose bounding box reaches within the start radius (plus a metre of slack) can
+    # start a path: the foot-point search runs on those rows alone (it is row by row, so their
+    # values are the same as on the whole map).
+    reach = cfg.start_radius_m + 1.0
+    cx, cy = cl[..., 0], cl[..., 1]
+    near = np.flatnonzero((cx.min(1) <= reach) & (cx.max(1) >= -reach) & (cy.min(1) <= reach) & (cy.max(1) >= -reach))
+    dist, s_near, t_near = point_to_polylines(cl[near], np.zeros(2))
+    agree = t_near[:, 0] >= np.cos(np.deg2rad(cfg.max_heading_diff_deg))
+    ok = np.flatnonzero((dist <= cfg.start_radius_m) & agree)
+    if len(ok) == 0:
         return fallback()
-    starts = starts[np.argsort(dist[starts])]
+    starts = near[ok[np.argsort(dist[ok])]]
+    s_foot = np.zeros(len(cl))
+    s_foot[near] = s_near
+    tangent = np.zeros((len(cl), 2))
+    tangent[near] = t_near
     lengths = lanes.lane_length_m
     succ = lanes.successor_index
     need = cfg.length_m
@@ -111,19 +121,23 @@ def road_following_candidates(
 
     s_query = cfg.arc_lengths_m
     paths, reals, seqs = [], [], []
+    w = np.clip(1.0 - s_query / cfg.blend_m, 0.0, 1.0)[:, None]
+    heads: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # start lane -> (foot point, rest of the lane)
     for st, seq in sequences:
         # Polyline: the start lane from the agent's foot point on, then whole successors.
-        first = cl[st]
-        s_first = np.concatenate([[0.0], np.cumsum(norm_xy(np.diff(first, axis=0)))])
-        foot_xy = np.array([np.interp(s_foot[st], s_first, first[:, 0]), np.interp(s_foot[st], s_first, first[:, 1])])
-        pieces = [foot_xy[None], first[s_first > s_foot[st] + 1e-6]]
+        if st not in heads:
+            first = cl[st]
+            s_first = np.concatenate([[0.0], np.cumsum(norm_xy(np.diff(first, axis=0)))])
+            foot = np.array([np.interp(s_foot[st], s_first, first[:, 0]), np.interp(s_foot[st], s_first, first[:, 1])])
+            heads[st] = (foot, first[s_first > s_foot[st] + 1e-6])
+        foot_xy, rest = heads[st]
+        pieces = [foot_xy[None], rest]
         pieces += [cl[x][1:] for x in seq[1:]]
         poly = np.concatenate(pieces, axis=0)
         if len(poly) < 2:
             poly = np.stack([foot_xy, foot_xy + tangent[st]])
         pts, real = sample_at_arc_lengths(poly, s_query)
-        # Start at the agent: the foot point's offset from the agent fades out over blend_m.
-        w = np.clip(1.0 - s_query / cfg.blend_m, 0.0, 1.0)[:, None]
+        # Start at the agent: the foot point's offset from the agent fades out over blend_m (w).
         pts = pts - w * foot_xy[None]
         paths.append(pts)
         reals.append(real)

@@ -10,6 +10,7 @@ it by name through ``AGENT_INDEX`` / ``ROAD_INDEX``, never by a bare slice.
 
 from __future__ import annotations
 
+import functools
 import weakref
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
@@ -230,7 +231,7 @@ def agent_features(
     # which a source may have computed with later samples), smoothed over 0.3 s of the past.
     vel, acc = smoothed_kinematics(pos, valid, DT_S)  # [A, T, 2] each
     yaw = ag.heading_rad[agent_rows][:, st] - frame.yaw_rad
-    types = np.array([AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows]], dtype=np.int64)
+    types = np.array([AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows].tolist()], dtype=np.int64)
     one_hot = np.eye(NUM_TYPE_GROUPS)[types]  # [A, 5]
     feats = np.concatenate(
         [
@@ -276,6 +277,17 @@ def lane_turn_direction(centerlines_m: np.ndarray) -> np.ndarray:
     return np.where(change > TURN_THRESHOLD_RAD, 0, np.where(change < -TURN_THRESHOLD_RAD, 2, 1))
 
 
+_LANE_TYPE_INDEX = {t: i for i, t in enumerate(LANE_TYPES)}
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_steps(points: int) -> np.ndarray:
+    """np.linspace(0, 1, points), made once per size (read-only)."""
+    out = np.linspace(0.0, 1.0, points)
+    out.flags.writeable = False
+    return out
+
+
 def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
     """World-frame lane pieces of a graph; cached per graph object (the viewer re-predicts often)."""
     key = (piece_m, points)
@@ -288,12 +300,12 @@ def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
     lane_row = np.repeat(np.arange(n), n_pieces)  # [Q]
     piece_k = np.arange(len(lane_row)) - np.repeat(np.cumsum(n_pieces) - n_pieces, n_pieces)
     piece_len = (length / n_pieces)[lane_row]  # [Q]
-    frac = np.linspace(0.0, 1.0, points)  # [D]
+    frac = _unit_steps(points)  # [D]
     s = (piece_k[:, None] + frac[None]) * piece_len[:, None]  # [Q, D]
     owner = np.repeat(lane_row, points)
     pts = batched_interp_polylines(lanes.centerline_m, s.reshape(-1), owner).reshape(len(lane_row), points, 2)
     turn = lane_turn_direction(lanes.centerline_m) if n else np.zeros(0, dtype=np.int64)
-    ltype = np.array([LANE_TYPES.index(t) for t in lanes.lane_type], dtype=np.int64)
+    ltype = np.array([_LANE_TYPE_INDEX[t] for t in lanes.lane_type.tolist()], dtype=np.int64)
     attrs = (
         np.concatenate(
             [

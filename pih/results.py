@@ -18,7 +18,6 @@ import hashlib
 import json
 import os
 import threading
-import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -29,6 +28,18 @@ import numpy as np
 from pih.errors import DataFormatError, PiHError
 from pih.metrics import LATERAL_ARC_LENGTHS_M, MetricAccumulator
 from pih.predictor import Predictor, SelectorSettings
+from pih.rows import (  # noqa: F401 - the row layout and helpers are part of this module's API
+    COLUMNS,
+    LATERAL_COLUMNS,
+    METRIC_COLUMNS,
+    NUMERIC,
+    SPEED_WINDOW_S,
+    _one_line,
+    empty_row,
+    prepare,
+    read_and_prepare,
+    target_speed,
+)
 from pih.scene import Scene
 
 if TYPE_CHECKING:
@@ -36,88 +47,10 @@ if TYPE_CHECKING:
 
 #: Bump when the row layout or a metric's definition changes: old cache files are then ignored.
 RESULTS_VERSION = 1
-SPEED_WINDOW_S = 0.5
 DEFAULT_CACHE_DIR = Path("~/.cache/pih/results")
-
-METRIC_COLUMNS = (
-    "minADE_K6",
-    "minFDE_K6",
-    "MR_K6",
-    "brier_minFDE_K6",
-    "minADE_K1",
-    "minFDE_K1",
-    "MR_K1",
-    "brier_minFDE_K1",
-)
-LATERAL_COLUMNS = tuple(f"lateral_DE_{s}" for s in LATERAL_ARC_LENGTHS_M)
-#: Every column of a row, in file order, with its Arrow type name.
-COLUMNS: tuple[tuple[str, str], ...] = (
-    ("scenario_id", "string"),
-    ("path", "string"),
-    ("format", "string"),
-    ("city", "string"),
-    ("behaviour", "string"),
-    ("target_id", "string"),
-    ("target_type", "string"),
-    ("target_speed_mps", "float64"),
-    *((c, "float64") for c in METRIC_COLUMNS),
-    ("lateral_DE", "float64"),
-    *((c, "float64") for c in LATERAL_COLUMNS),
-    ("top_score", "float64"),
-    ("lanes_dropped", "int64"),
-    ("model", "string"),
-    ("drop_rate", "float64"),
-    ("error", "string"),
-)
-NUMERIC = {c for c, t in COLUMNS if t in ("float64", "int64")}
 
 
 # ------------------------------------------------------------------------------ one row per scene
-
-
-def target_speed(scene: Scene, window_s: float = SPEED_WINDOW_S) -> float:
-    """The target's speed (m/s) over the last ``window_s`` of observed positions: distance from
-    the earliest valid observed position in the window to the current one over the time between
-    them. NaN with fewer than two valid positions in the window."""
-    ag, i, t = scene.agents, scene.focal_index, scene.current_step
-    ts = scene.timestamps_ns.astype(np.int64)
-    lo = ts[t] - int(round(window_s * 1e9)) - 1_000_000  # 1 ms slack for jittered clocks
-    steps = [j for j in range(t) if ts[j] >= lo and ag.valid[i, j]]
-    if not steps or not ag.valid[i, t]:
-        return float("nan")
-    j = steps[0]
-    dt = (ts[t] - ts[j]) * 1e-9
-    if dt <= 0:
-        return float("nan")
-    return float(np.linalg.norm(ag.position_m[i, t] - ag.position_m[i, j]) / dt)
-
-
-def _scene_info(scene: Scene, path: str) -> dict:
-    ag, i = scene.agents, scene.focal_index
-    return {
-        "scenario_id": scene.scenario_id,
-        "path": path,
-        "format": str(scene.extras.get("format", "") or ""),
-        "city": str(scene.city or ""),
-        "behaviour": str(scene.extras.get("behaviour", "") or ""),
-        "target_id": str(ag.track_id[i]),
-        "target_type": str(ag.object_type[i]),
-        "target_speed_mps": target_speed(scene),
-    }
-
-
-def empty_row(path: str, error: str, model: str = "", drop_rate: float = 0.0, scenario_id: str = "") -> dict:
-    """The row of a scene that could not be read or scored."""
-    row: dict = {c: (float("nan") if t == "float64" else "") for c, t in COLUMNS}
-    row.update(
-        scenario_id=scenario_id or Path(path).name,
-        path=path,
-        lanes_dropped=0,
-        model=model,
-        drop_rate=float(drop_rate),
-        error=error,
-    )
-    return row
 
 
 def _predict(model: Predictor | str, feats: list, sel: SelectorSettings, lock) -> tuple[np.ndarray, ...]:
@@ -139,11 +72,6 @@ class _NoLock:
         return False
 
 
-def _one_line(e: BaseException) -> str:
-    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-    return msg if isinstance(e, PiHError) and msg else (f"{type(e).__name__}: {msg}" if msg else type(e).__name__)
-
-
 def _fill_rows(rows: list[dict], acc: MetricAccumulator, top: np.ndarray) -> None:
     """Copy the samples of ``acc`` into ``rows`` (one row per sample, in order; each column of the
     accumulator is gathered once, not once per row)."""
@@ -163,39 +91,6 @@ def _fill_rows(rows: list[dict], acc: MetricAccumulator, top: np.ndarray) -> Non
     for i, row in enumerate(rows):
         for c, v in values.items():
             row[c] = v[i]
-
-
-def _prepare(
-    path: str, scene: Scene | str, cfg, name: str, drop_rate: float, seed: int
-) -> tuple[dict, SceneFeatures | None]:
-    """(row, features or None) of one scene: its identity, the map-drop protocol at ``drop_rate``
-    and the model's features; a scene that cannot be featurised or has no future is an error row."""
-    from pih.features import scene_features
-    from pih.scene import drop_map
-
-    if isinstance(scene, str):
-        return empty_row(path, scene, name, drop_rate), None
-    try:
-        seen = drop_map(scene, drop_rate, seed, future_len=cfg.future_steps) if drop_rate > 0 else scene
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            f = scene_features(seen, cfg)
-    except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
-        return empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id), None
-    row = {
-        **empty_row(path, "", name, drop_rate),
-        **_scene_info(scene, path),
-        "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes),
-    }
-    if not f.has_future:
-        row["error"] = f"no {cfg.future_steps}-step future to score"
-        return row, None
-    return row, f
-
-
-def _read_and_prepare(path: str, cfg, name: str, drop_rate: float, seed: int) -> tuple[dict, SceneFeatures | None]:
-    """Worker side of :func:`per_scene_results`: read, drop, featurise (no network)."""
-    return _prepare(path, _read(path), cfg, name, drop_rate, seed)
 
 
 def _score_todo(rows: list[dict], todo: list[tuple[int, SceneFeatures]], model, sel, lock) -> None:
@@ -251,7 +146,7 @@ def score_scenes_by_model(
     for tag, model in models.items():
         cfg = _feature_config(model)
         if cfg not in prepared:
-            prepared[cfg] = [_prepare(path, scene, cfg, "", drop_rate, seed) for path, scene in items]
+            prepared[cfg] = [prepare(path, scene, cfg, "", drop_rate, seed) for path, scene in items]
         name = model_name(model)
         rows = [{**row, "model": name} for row, _ in prepared[cfg]]
         todo = [(i, f) for i, (_, f) in enumerate(prepared[cfg]) if f is not None]
@@ -424,12 +319,6 @@ class ResultsCache:
 # ------------------------------------------------------------------------------ a whole dataset
 
 
-def _read(path: str) -> Scene | str:
-    from pih.data.formats import read_or_reason
-
-    return read_or_reason(path)
-
-
 def per_scene_results(
     data: Path | str,
     model: Predictor | str,
@@ -444,8 +333,9 @@ def per_scene_results(
 ) -> tuple[list[dict], bool]:
     """(rows, from cache) of every scene source under ``data`` (sorted, the first ``limit``).
     ``cache``: a folder, None for the default folder, False for no cache. ``workers`` > 1 reads and
-    featurises in that many forked processes while this one runs the network (command-line use
-    only: never fork a process that runs threads, such as the viewer)."""
+    scores in that many forked processes, each of which reads, featurises and runs the network on
+    its batches (command-line use only: never fork a process that runs threads, such as the
+    viewer)."""
     from pih.data import find_scenes
 
     if not 0.0 <= drop_rate <= 1.0:
@@ -469,6 +359,21 @@ def per_scene_results(
     return rows, False
 
 
+#: What a forked scoring worker runs with (set just before the fork, inherited by the children).
+_WORKER_JOB: dict = {}
+
+
+def _score_batch_of_paths(paths: list[str]) -> list[dict]:
+    """One job of a forked worker: read, featurise and score ``paths`` as one batch."""
+    job = _WORKER_JOB
+    prepared = [read_and_prepare(p, job["cfg"], job["name"], job["drop_rate"], job["seed"]) for p in paths]
+    rows = [row for row, _ in prepared]
+    todo = [(i, f) for i, (_, f) in enumerate(prepared) if f is not None]
+    if todo:
+        _score_todo(rows, todo, job["model"], job["sel"], None)
+    return rows
+
+
 def _score_paths(
     paths: list[str],
     model: Predictor | str,
@@ -480,9 +385,10 @@ def _score_paths(
     on_progress: Callable[[int, int], None] | None,
     batch_size: int = 64,
 ) -> list[dict]:
-    """Rows of ``paths`` in order: reading and features stream from ``workers`` processes (or run
-    here), the network scores each full batch as it arrives."""
-    import functools
+    """Rows of ``paths`` in order, scored in batches of ``batch_size``. With ``workers`` > 1 each
+    batch is one job of a forked worker that reads, featurises and runs the network on it with one
+    torch thread (the workers share the loaded model copy-on-write; the network and the metrics
+    are the same as here, so are the rows); this process only collects the rows."""
     import multiprocessing as mp
 
     import torch
@@ -490,35 +396,32 @@ def _score_paths(
     from pih.evaluate import model_name
 
     name, cfg = model_name(model), _feature_config(model)
+    batches = [paths[i : i + batch_size] for i in range(0, len(paths), batch_size)]
     rows: list[dict] = []
-    todo: list[tuple[int, SceneFeatures]] = []
 
-    def take(prepared) -> None:
-        for row, f in prepared:
-            rows.append(row)
-            if f is not None:
-                todo.append((len(rows) - 1, f))
-            if len(todo) >= batch_size:
-                _score_todo(rows, todo, model, sel, None)
-                todo.clear()
-            bar.update(1)
-            if on_progress is not None and len(rows) % batch_size == 0:
+    def collect(results) -> None:
+        for batch_rows in results:
+            rows.extend(batch_rows)
+            bar.update(len(batch_rows))
+            if on_progress is not None:
                 on_progress(len(rows), len(paths))
 
-    job = functools.partial(_read_and_prepare, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
-    if workers > 1 and len(paths) > 2 * batch_size and hasattr(os, "fork"):
+    if workers > 1 and len(batches) > 2 and hasattr(os, "fork"):
         threads = torch.get_num_threads()
-        # The workers keep every core busy: a multi-threaded network here would spin against them.
+        # One thread per worker: the workers are the parallelism (and a fork must not inherit a
+        # running thread pool).
         torch.set_num_threads(1)
+        _WORKER_JOB.update(model=model, sel=sel, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
         try:
             with mp.get_context("fork").Pool(workers) as pool:
-                take(pool.imap(job, paths, chunksize=8))
+                collect(pool.imap(_score_batch_of_paths, batches))
         finally:
+            _WORKER_JOB.clear()
             torch.set_num_threads(threads)
     else:
-        take(job(p) for p in paths)
-    if todo:
-        _score_todo(rows, todo, model, sel, None)
-    if on_progress is not None:
-        on_progress(len(rows), len(paths))
+        _WORKER_JOB.update(model=model, sel=sel, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
+        try:
+            collect(_score_batch_of_paths(b) for b in batches)
+        finally:
+            _WORKER_JOB.clear()
     return rows

@@ -221,3 +221,47 @@ def test_rows_filled_per_batch_equal_rows_filled_one_by_one():
             same = row[c] == ref[c] or (isinstance(ref[c], float) and math.isnan(ref[c]) and math.isnan(row[c]))
             assert same and type(row[c]) is type(ref[c]), (i, c, row[c], ref[c])
     assert any(math.isnan(r["lateral_DE"]) for r in batch) and not all(math.isnan(r["lateral_DE"]) for r in batch)
+
+
+def test_forked_workers_score_the_same_rows_in_order(model, tmp_path):
+    """Workers that read, featurise and run the network on their own batches give the rows of
+    the in-process path, in the same order, with an unreadable scene in the middle as its row."""
+    import torch
+
+    root = tmp_path / "scenes"
+    names = sorted(p.name for p in SAMPLE_SCENES.iterdir() if p.is_dir())
+    for name in names:
+        shutil.copytree(SAMPLE_SCENES / name, root / name)
+    bad = root / f"{names[5]}_bad"  # sorts right after names[5]
+    bad.mkdir()
+    (bad / "scenario_bad.parquet").write_text("not parquet")
+    (bad / "log_map_archive_bad.json").write_text("{}")
+    from pih.data import find_scenes
+
+    paths = [str(p) for p in find_scenes(root)]
+    assert len(paths) == len(names) + 1
+
+    class Bar:
+        n = 0
+
+        def update(self, k):
+            self.n += k
+
+    def run(workers):
+        bar, seen = Bar(), []
+        rows = results._score_paths(
+            paths, model, 0.0, 0, results.SelectorSettings(), workers, bar, lambda d, n: seen.append((d, n)), 4
+        )
+        return rows, bar.n, seen
+
+    threads = torch.get_num_threads()
+    forked, n_bar, progress = run(2)
+    assert torch.get_num_threads() == threads  # restored after the workers
+    here, _, _ = run(0)
+    assert [r["path"] for r in forked] == paths and n_bar == len(paths)
+    assert progress[-1] == (len(paths), len(paths)) and len(progress) == 5  # one report per batch of 4
+    assert forked[6]["error"] and not any(r["error"] for i, r in enumerate(forked) if i != 6)
+    for a, b in zip(forked, here):
+        assert a.keys() == b.keys() and a["model"] == model.name
+        for c in results.METRIC_COLUMNS + ("top_score", "lateral_DE"):
+            assert a[c] == pytest.approx(b[c], rel=1e-5, abs=1e-6, nan_ok=True), c

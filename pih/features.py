@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 import weakref
 from dataclasses import dataclass, field, fields
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -128,88 +128,6 @@ class SceneFeatures:
     @property
     def frame(self) -> Frame2D:
         return Frame2D(self.origin_m, self.yaw_rad)
-
-    def compact(self) -> CompactFeatures:
-        """These features with the padded rows of x_obs / x_road / road_paths (and their masks and
-        ids) cut off: what to send between processes (a third of the bytes or less);
-        :meth:`CompactFeatures.restore` gives back equal arrays, and :func:`collate` takes either."""
-        kept: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
-        padded: dict[str, int] = {}
-        for group, members in PADDED_GROUPS.items():
-            n = len(kept[members[0][0]])
-            k = _padded_extent(kept, members)
-            padded[group] = n
-            if k < n:
-                for name, _pad in members:
-                    kept[name] = kept[name][:k]
-        return CompactFeatures(fields=kept, padded=padded)
-
-
-#: The fields that scene_features pads to a fixed count of rows, by group (all of a group share
-#: their row count): name -> pad value (every byte of a padded row is that value's).
-PADDED_GROUPS: dict[str, tuple[tuple[str, Any], ...]] = {
-    "obs": (("obs_agent_index", -1), ("x_obs", 0), ("x_obs_valid", False)),
-    "road": (("road_lane_id", -1), ("x_road", 0), ("x_road_valid", False)),
-    "paths": (("road_path_lane_ids", -1), ("road_paths", 0), ("road_paths_valid", False), ("road_paths_real", False)),
-}
-_PAD_OF = {name: (group, pad) for group, members in PADDED_GROUPS.items() for name, pad in members}
-
-
-def _is_pad(rows: np.ndarray, pad: Any) -> np.ndarray:
-    """[n] bool: which leading-axis rows of ``rows`` are byte for byte the pad value (-0.0 is not 0)."""
-    flat = np.ascontiguousarray(rows).reshape(len(rows), -1)
-    if pad == -1:
-        return np.asarray((flat == -1).all(1))
-    return np.asarray(~flat.view(np.uint8).any(1))
-
-
-def _padded_extent(arrays: dict[str, Any], members: tuple[tuple[str, Any], ...]) -> int:
-    """The number of leading rows of a group that hold anything but padding (a lower bound from
-    its id array, then every member's tail checked byte for byte, so the cut never loses data)."""
-    k = 0
-    for name, pad in members:
-        arr = arrays[name]
-        tail = arr[k:]
-        if len(tail) == 0:
-            continue
-        real = np.flatnonzero(~_is_pad(tail, pad))
-        if len(real):
-            k += int(real[-1]) + 1
-    return k
-
-
-@dataclass(frozen=True, eq=False)
-class CompactFeatures:
-    """A SceneFeatures with its padded rows cut off (:meth:`SceneFeatures.compact`), for pickling
-    between processes. ``fields`` holds every SceneFeatures field (the padded ones sliced),
-    ``padded`` each group's full row count. Attribute access reads ``fields`` (f.future_xy ...)."""
-
-    fields: dict[str, Any]
-    padded: dict[str, int]
-
-    def __getattr__(self, name: str) -> Any:
-        if name in ("fields", "padded") or name.startswith("__"):
-            raise AttributeError(name)
-        try:
-            return self.fields[name]
-        except KeyError:
-            raise AttributeError(name) from None
-
-    def restore(self) -> SceneFeatures:
-        """The SceneFeatures this was cut from: every array equal, dtype and shape included."""
-        out = dict(self.fields)
-        for name, (group, pad) in _PAD_OF.items():
-            out[name] = _pad_rows(out[name], self.padded[group], pad)
-        return SceneFeatures(**out)
-
-
-def _pad_rows(arr: np.ndarray, n: int, pad: Any) -> np.ndarray:
-    """``arr`` grown to ``n`` leading rows of ``pad``."""
-    if len(arr) == n:
-        return arr
-    out = np.full((n,) + arr.shape[1:], pad, dtype=arr.dtype)
-    out[: len(arr)] = arr
-    return out
 
 
 # ----------------------------------------------------------------------------- agents
@@ -515,28 +433,14 @@ class PiHBatch:
 BATCH_FIELDS = tuple(f.name for f in fields(PiHBatch))
 
 
-def collate(items: list[SceneFeatures] | list[CompactFeatures]) -> PiHBatch:
-    """Stack per-scene features into a PiHBatch (all per-scene arrays share their shapes once
-    padded). Items may be SceneFeatures or CompactFeatures (padded here, straight into the batch)."""
+def collate(items: list[SceneFeatures]) -> PiHBatch:
+    """Stack per-scene features into a PiHBatch (all per-scene arrays share their shapes)."""
     import torch
 
     out = {}
     for name in BATCH_FIELDS:
-        parts = [np.asarray(getattr(x, name)) for x in items]
-        group_pad = _PAD_OF.get(name)
-        compact = [x for x in items if isinstance(x, CompactFeatures)]
-        if group_pad is None or not compact:
-            arr = np.stack(parts)
-            arr = arr.astype(np.float32) if arr.dtype.kind == "f" else arr
-        else:
-            group, pad = group_pad
-            n = compact[0].padded[group]
-            dtype = np.result_type(*parts)  # what np.stack would give, then float32 as above
-            dtype = np.dtype(np.float32) if dtype.kind == "f" else dtype
-            arr = np.full((len(items), n) + parts[0].shape[1:], pad, dtype=dtype)
-            for i, a in enumerate(parts):
-                arr[i, : len(a)] = a
-        out[name] = torch.from_numpy(arr)
+        arr = np.stack([np.asarray(getattr(x, name)) for x in items])
+        out[name] = torch.from_numpy(arr.astype(np.float32) if arr.dtype.kind == "f" else arr)
     return PiHBatch(**out)
 
 

@@ -176,56 +176,7 @@ def test_distance_gated_equals_the_point_by_point_rule():
         assert got.shape == want.shape and np.array_equal(got, want)
 
 
-# ---------------------------------------------------------------- compact form for sending between processes
-
-
-def _assert_same_features(a, b) -> None:
-    from dataclasses import fields
-
-    for f in fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray):
-            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), f.name
-        else:
-            assert type(x) is type(y) and x == y, f.name
-
-
-def _compact_round_trip(scenes) -> None:
-    import pickle
-
-    feats = [scene_features(s) for s in scenes]
-    compact = [pickle.loads(pickle.dumps(f.compact(), protocol=pickle.HIGHEST_PROTOCOL)) for f in feats]
-    for f, c in zip(feats, compact):
-        _assert_same_features(f, c.restore())
-        assert c.future_xy is c.fields["future_xy"]  # attribute access reads the fields
-        assert len(pickle.dumps(c)) < len(pickle.dumps(f))
-    a, b = collate(feats), collate(compact)
-    mixed = collate(compact[:1] + feats[1:])
-    for name in a.__dataclass_fields__:
-        for other in (b, mixed):
-            x, y = getattr(a, name), getattr(other, name)
-            assert x.dtype == y.dtype and x.shape == y.shape and bool((x == y).all()), name
-
-
-def test_compact_round_trip_on_sample_scenes(sample_scenes):
-    _compact_round_trip(sample_scenes)
-
-
-def test_compact_round_trip_on_a_real_scene(real_scene):
-    _compact_round_trip([real_scene, without_lanes(real_scene, real_scene.lanes.lane_id)])
-
-
-def test_compact_keeps_data_in_rows_that_look_padded():
-    from dataclasses import replace
-
-    f = scene_features(straight_scene(neighbours=3))
-    x_obs = f.x_obs.copy()
-    x_obs[10, 0, 0] = -0.0  # not padding: the bytes of -0.0 are not those of 0.0
-    g = replace(f, x_obs=x_obs)
-    c = g.compact()
-    assert len(c.fields["x_obs"]) == 11 and len(c.fields["obs_agent_index"]) == 11
-    _assert_same_features(g, c.restore())
-    assert len(f.compact().fields["x_obs"]) == 3
+# ---------------------------------------------------------------- the worker side needs no torch
 
 
 def test_worker_side_modules_do_not_import_torch():
@@ -233,7 +184,7 @@ def test_worker_side_modules_do_not_import_torch():
     import sys
 
     code = (
-        "import sys, pih.features, pih.scene, pih.anchors, pih.data.formats\n"
+        "import sys, pih.features, pih.scene, pih.anchors, pih.data.formats, pih.rows\n"
         "from pih.data.formats import read_or_reason\n"
         "from pih.data import packed\n"
         "import tempfile, os\n"
@@ -242,7 +193,9 @@ def test_worker_side_modules_do_not_import_torch():
         "p = os.path.join(tempfile.mkdtemp(), 'a.pihscene')\n"
         "packed.write(s, p)\n"
         "for scene in (s, read_or_reason(p)):\n"
-        "    pih.features.scene_features(scene).compact()\n"
+        "    pih.features.scene_features(scene)\n"
+        "row, f = pih.rows.read_and_prepare(p, pih.features.FeatureConfig(), 'm', 0.1, 0)\n"
+        "assert f is not None and not row['error'] and row['lanes_dropped'] > 0, row\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )
     from tests.conftest import SAMPLE_SCENES

@@ -4,7 +4,8 @@ matmul rate, and training throughput, measured in one run on the same scenes.
 FLOPs are those torch's FlopCounterMode counts (matmuls) in one batch-64 inference, less the
 selector's; the network time they are divided by is predictor.run on the featurised batch
 (collate, network and selector), so achieved_gflops / matmul_gflops (matmul_share) is a lower
-bound of the network's share of the machine's dense matmul rate."""
+bound of the network's share of the machine's dense matmul rate. The two rates are medians of
+rounds that time one batch and then the matmul, so a drift of the machine's speed hits both."""
 
 from __future__ import annotations
 
@@ -76,7 +77,18 @@ def run_bench(
         predictor.run(feats, sel, t)
         sel_ms.append(t["selector_ms"])
 
-    net_ms = _median_ms(network, max(3, repeats // 10))
+    # The network and the machine's matmul rate are timed in alternation, round by round: this
+    # machine's speed drifts by up to 2x with its neighbours' load, and two figures taken a
+    # minute apart would put that drift into their ratio.
+    network()
+    net_times, mm_rates = [], []
+    for _ in range(max(5, repeats // 6)):
+        t0 = time.perf_counter()
+        network()
+        net_times.append(time.perf_counter() - t0)
+        mm_rates.append(matmul_gflops(repeats=3))
+    net_ms = float(np.median(net_times) * 1e3)
+    mm_gflops = float(np.median(mm_rates))
     batch_t = collate(feats)
     with FlopCounterMode(display=False) as counter, torch.inference_mode():
         out = predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
@@ -100,7 +112,6 @@ def run_bench(
         opt.step()
 
     train_ms = _median_ms(train_step, train_steps)
-    mm_gflops = matmul_gflops()
     return {
         "latency_ms": latency,
         "throughput_scenes_per_s": batch / (pipe_ms * 1e-3),

@@ -364,10 +364,19 @@ def eval_cmd(
     no_cache: Annotated[
         bool, typer.Option("--no-cache", help="With --per-scene: neither read nor write the cache.")
     ] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Worker processes, each reading, featurising and scoring whole batches with one torch thread "
+            "(default: one per CPU core this process may use; 1 = everything in this process).",
+            min=1,
+        ),
+    ] = None,
 ) -> None:
     """minADE/minFDE/MR at K=6 and K=1, brier-minFDE and lateral DE of a model or baseline."""
     from pih.evaluate import evaluate, model_name, resolve_model, write_json
 
+    n_workers = workers if workers is not None else _usable_cpus()
     model = resolve_model(checkpoint, variant, baseline)
     if per_scene is not None:
         from pih.results import per_scene_results, scored, summary_from_rows, write_rows
@@ -382,7 +391,7 @@ def eval_cmd(
             limit=limit,
             cache=False if no_cache else cache_dir,
             progress=sys.stderr.isatty(),
-            workers=2,
+            workers=n_workers,
         )
         try:
             write_rows(rows, per_scene)
@@ -403,7 +412,7 @@ def eval_cmd(
             file=sys.stderr,
         )
     else:
-        res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit)
+        res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit, workers=n_workers)
     if json_out:
         write_json(res, json_out)
     k6, k1 = res["K6"], res["K1"]
@@ -418,6 +427,16 @@ def eval_cmd(
     print(f"lateral DE: {lat}")
     if res["skipped"]:
         print(f"skipped {len(res['skipped'])} unreadable scenes", file=sys.stderr)
+
+
+def _usable_cpus() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
 
 
 @app.command("robustness")

@@ -447,10 +447,45 @@ def _is_text(col) -> bool:
     return pa.types.is_string(col.type) or pa.types.is_large_string(col.type)
 
 
+#: The text columns of a scenario file; the fast read takes them as the dictionaries parquet stores.
+_TEXT_COLUMNS = ("track_id", "object_type", "scenario_id", "focal_track_id", "city", "slice_id")
+
+
+@dataclass(frozen=True)
+class _Dict:
+    """A text column as its dictionary: each present value once (no null, nothing unused), and the
+    row codes into it. What :func:`_num_distinct`, :func:`_first` and :func:`_str_codes` need,
+    without a per-row string or a dictionary_encode."""
+
+    values: list
+    codes: np.ndarray
+
+
+def _clean_dict(col) -> _Dict | None:
+    """A one-chunk dictionary text column as a :class:`_Dict`; None for anything else (nulls,
+    unused or repeated dictionary values, several chunks), which the plain read then handles."""
+    import pyarrow as pa
+
+    if col.num_chunks != 1:
+        return None
+    arr = col.chunk(0)
+    if not pa.types.is_dictionary(arr.type) or arr.null_count or not _is_text(arr.dictionary):
+        return None
+    values = arr.dictionary.to_pylist()
+    codes = arr.indices.to_numpy(zero_copy_only=False)
+    if arr.dictionary.null_count or len(set(values)) != len(values) or len(codes) == 0:
+        return None
+    if not np.bincount(codes, minlength=len(values)).all():
+        return None
+    return _Dict(values, codes)
+
+
 def _num_distinct(col) -> int:
     """How many distinct values a column holds (a null counts as one value), as ``set(values)``."""
     import pyarrow.compute as pc
 
+    if isinstance(col, _Dict):
+        return len(col.values)
     if _is_text(col):
         return int(pc.count_distinct(col, mode="all").as_py())
     return len(set(col.to_numpy(zero_copy_only=False).tolist()))
@@ -458,6 +493,8 @@ def _num_distinct(col) -> int:
 
 def _first(col):
     """Row 0 of a column as the numpy conversion of the whole column gives it (str or None for text)."""
+    if isinstance(col, _Dict):
+        return col.values[col.codes[0]]
     return col[0].as_py() if _is_text(col) else col.to_numpy(zero_copy_only=False)[0]
 
 
@@ -467,6 +504,9 @@ def _str_codes(col) -> tuple[np.ndarray, np.ndarray]:
     converted once per distinct value instead of once per row."""
     import pyarrow.compute as pc
 
+    if isinstance(col, _Dict):
+        uniq, inverse = np.unique(np.asarray(col.values, dtype=object).astype(str), return_inverse=True)
+        return uniq, inverse[col.codes]
     if not _is_text(col):
         return np.unique(col.to_numpy(zero_copy_only=False).astype(str), return_inverse=True)
     enc = pc.dictionary_encode(col.combine_chunks(), null_encoding="encode")
@@ -475,16 +515,36 @@ def _str_codes(col) -> tuple[np.ndarray, np.ndarray]:
     return uniq, inverse[enc.indices.to_numpy(zero_copy_only=False)]
 
 
+def _read_scenario_table(path: Path) -> tuple:
+    """(table, columns by name) of a scenario file. The fast read (the file's bytes in one call,
+    text columns as the dictionaries parquet stores) serves a well-formed file; anything else
+    (a missing file or column, nulls, several row groups) takes the plain read and its errors."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        source = pa.BufferReader(path.read_bytes())
+        table = pq.ParquetFile(source, pre_buffer=False, read_dictionary=_TEXT_COLUMNS).read(use_threads=False)
+        col: dict = {c: table.column(c) for c in table.column_names}
+        for c in _TEXT_COLUMNS:
+            col[c] = _clean_dict(col[c])
+            if col[c] is None:
+                raise ValueError(c)
+        return table, col
+    except Exception:  # noqa: BLE001 - anything unusual: the plain read says what is wrong
+        table = _read_table(path, "parquet")
+        return table, {c: table.column(c) for c in table.column_names}
+
+
 def read_scenario(folder: Path | str) -> Scene:
     """Read one AV2 motion-forecasting scenario folder into a Scene."""
     parquet, map_path = scenario_files(folder)
-    table = _read_table(parquet, "parquet")
+    table, col = _read_scenario_table(parquet)
     _require_columns(table, parquet, SCENARIO_COLUMNS)
     if table.num_rows == 0:
         raise DataFormatError(parquet, "scenario has no rows")
-    # Text columns stay Arrow columns: a numpy copy of them is one Python str per row.
-    text = {"track_id", "object_type", "scenario_id", "focal_track_id", "city", "slice_id"}
-    col = {c: table.column(c) for c in table.column_names}
+    # Text columns stay Arrow columns (or their dictionaries): a numpy copy of them is one Python str per row.
+    text = set(_TEXT_COLUMNS)
     df = {
         c: col[c].to_numpy(zero_copy_only=False)
         for c in (*SCENARIO_COLUMNS, *SIZE_COLUMNS)

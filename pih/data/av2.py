@@ -9,6 +9,7 @@ reads one format.
 
 from __future__ import annotations
 
+import gc
 import json
 import operator
 import os
@@ -69,10 +70,18 @@ def _read_json(path: Path) -> dict:
 
     if not path.is_file():
         raise DataFormatError(path, "file is missing")
+    raw = path.read_bytes()
+    # The decode makes thousands of dicts: without the cyclic collector's passes over them (none
+    # can form a cycle) it takes ~25 % less time, more in a process holding many objects.
+    gc_was_on = gc.isenabled()
+    gc.disable()
     try:
-        data = orjson.loads(path.read_bytes())
+        data = orjson.loads(raw)
     except orjson.JSONDecodeError as e:
         raise DataFormatError(path, f"not valid JSON ({e})") from None
+    finally:
+        if gc_was_on:
+            gc.enable()
     if not isinstance(data, dict):
         raise DataFormatError(path, "map JSON must be an object")
     return data
@@ -170,7 +179,7 @@ def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
     lane_type = [str(v.get("lane_type", "VEHICLE")) for v in segs]
     if not set(lane_type) <= set(LANE_TYPES):
         return None
-    known_ids = np.asarray(ids, dtype=np.int64)
+    np.asarray(ids, dtype=np.int64)  # an id beyond int64 takes the checked path, as before
     known = set(ids)
     dangling = 0
 
@@ -178,15 +187,21 @@ def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
         nonlocal dangling
         rows = [v.get(key) or [] for v in segs]
         per_lane = np.fromiter(map(len, rows), np.int64, count=n)  # [N]
-        flat = np.fromiter(map(int, chain.from_iterable(rows)), np.int64, count=int(per_lane.sum()))
-        keep = np.isin(flat, known_ids)
+        flat = list(map(int, chain.from_iterable(rows)))
+        flat_ids = np.asarray(flat, dtype=np.int64)  # raises on an id beyond int64, as the checked path does
+        if known.issuperset(flat):  # the common case: a prefix mask, as pad_ids pads
+            valid = np.arange(max(int(per_lane.max()), 1))[None] < per_lane[:, None]  # [N, S]
+            out = np.full(valid.shape, NO_LANE, dtype=np.int64)
+            out[valid] = flat_ids  # row-major order of valid matches the lanes' order
+            return out, valid
+        keep = np.fromiter(map(known.__contains__, flat), bool, count=len(flat))
         dangling += int(len(flat) - np.count_nonzero(keep))
         owner = np.repeat(np.arange(n), per_lane)[keep]  # [K] lane of each kept reference
         kept = np.bincount(owner, minlength=n)  # [N]
         slot = np.arange(len(owner)) - (np.cumsum(kept) - kept)[owner]
         out = np.full((n, max(int(kept.max()), 1)), NO_LANE, dtype=np.int64)  # [N, S]
         valid = np.zeros(out.shape, dtype=bool)
-        out[owner, slot] = flat[keep]
+        out[owner, slot] = flat_ids[keep]
         valid[owner, slot] = True
         return out, valid
 
@@ -304,26 +319,28 @@ def read_map(path: Path | str) -> MapData:
     if cols is None:
         cols = _lane_columns_checked(segs, ids, path)
     pts, n_pts = cols.points, cols.counts
-    start = np.concatenate([[0], np.cumsum(n_pts)])
-    finite = np.isfinite(pts).all(1)
-    for k in np.flatnonzero(
-        (n_pts < 2) | ~np.logical_and.reduceat(np.append(finite, True), start[:-1]) if len(pts) else n_pts < 2
-    ):
+    bad_boundaries: np.ndarray | list = []  # the common case (every boundary long enough and finite) skips the search
+    if not (n_pts.min() >= 2 and np.isfinite(pts).all()):
+        start = np.concatenate([[0], np.cumsum(n_pts)])
+        finite = np.isfinite(pts).all(1)
+        bad_boundaries = np.flatnonzero(
+            (n_pts < 2) | ~np.logical_and.reduceat(np.append(finite, True), start[:-1]) if len(pts) else n_pts < 2
+        )
+    for k in bad_boundaries:
         what = f"lane {ids[k // 2]} {('left', 'right')[k % 2]}_lane_boundary"
         raise DataFormatError(
             path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else f"{what} has non-finite coordinates"
         )
-    # Scatter into padded [N, P, 3] boundaries: boundary b of lane b // 2, left when b is even.
-    owner = np.repeat(np.arange(len(n_pts)), n_pts)  # [sum P] boundary of each point
-    slot = np.arange(len(pts)) - start[owner]  # [sum P] index within its boundary
+    # Padded [N, P, 3] boundaries: boundary b of lane b // 2, left when b is even; each row's valid
+    # entries are a prefix, and their row-major order is that of the points.
     width = max(int(n_pts.max()), 1)
+    side_of = np.repeat(np.arange(len(n_pts)) % 2 == 0, n_pts)  # [sum P] True: a left boundary's point
     padded = {}
-    for side, parity in (("left", 0), ("right", 1)):
-        mine = owner % 2 == parity
+    for side, mine in (("left", side_of), ("right", ~side_of)):
+        per_lane = n_pts[0 if side == "left" else 1 :: 2]  # [N]
+        v = np.arange(width)[None] < per_lane[:, None]  # [N, P]
         b = np.zeros((len(ids), width, 3))
-        v = np.zeros((len(ids), width), dtype=bool)
-        b[owner[mine] // 2, slot[mine]] = pts[mine]
-        v[owner[mine] // 2, slot[mine]] = True
+        b[v] = pts[mine]
         padded[side] = (b, v)
     if cols.dangling:
         warnings.warn(
@@ -475,7 +492,7 @@ def _clean_dict(col) -> _Dict | None:
     codes = arr.indices.to_numpy(zero_copy_only=False)
     if arr.dictionary.null_count or len(set(values)) != len(values) or len(codes) == 0:
         return None
-    if not np.bincount(codes, minlength=len(values)).all():
+    if len(values) > 1 and not np.bincount(codes, minlength=len(values)).all():  # one value: every row has it
         return None
     return _Dict(values, codes)
 

@@ -194,3 +194,126 @@ def test_agent_type_is_the_last_rows_and_ids_read_as_before(tmp_path):
     assert scene.agents.track_id.dtype == ids.dtype and np.array_equal(scene.agents.track_id, ids)
     assert scene.agents.object_type.dtype == obj_types.dtype and np.array_equal(scene.agents.object_type, obj_types)
     assert "None" in scene.agents.track_id.tolist()
+
+
+def _scene_arrays(scene) -> dict:
+    """Every array of a Scene (dtype and bytes) and its scalar fields, for byte-for-byte comparison."""
+    out = {k: getattr(scene, k) for k in ("scenario_id", "city", "num_observed", "focal_index", "description")}
+    out["extras"] = dict(scene.extras)
+    for part in ("agents", "lanes", "areas"):
+        obj = getattr(scene, part)
+        for k, v in vars(obj).items():
+            if isinstance(v, np.ndarray):
+                out[f"{part}.{k}"] = (v.dtype.str, v.shape, v.tobytes())
+    out["timestamps_ns"] = (scene.timestamps_ns.dtype.str, scene.timestamps_ns.tobytes())
+    return out
+
+
+def _read_both(folder: Path, monkeypatch) -> tuple:
+    """(fast read, plain read) of a scenario folder: the plain one with the dictionary read refused."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fast = av2.read_scenario(folder)
+        with monkeypatch.context() as m:
+            m.setattr(av2, "_clean_dict", lambda col: None)
+            plain = av2.read_scenario(folder)
+    return fast, plain
+
+
+def _scenario_folders() -> list[Path]:
+    folders = sorted(p for p in SAMPLE_SCENES.iterdir() if p.is_dir())[:6]
+    return folders + ([FORECASTING] if FORECASTING.is_dir() else [])
+
+
+@pytest.mark.parametrize("folder", _scenario_folders(), ids=lambda p: p.name[:16])
+def test_dictionary_read_equals_the_plain_read(folder, monkeypatch):
+    parquet, _ = av2.scenario_files(folder)
+    _, col = av2._read_scenario_table(parquet)
+    assert all(isinstance(col[c], av2._Dict) for c in av2._TEXT_COLUMNS)  # the fast path serves these files
+    fast, plain = _read_both(folder, monkeypatch)
+    assert _scene_arrays(fast) == _scene_arrays(plain)
+
+
+def _edited_scene(tmp_path: Path, name: str, edit, **write) -> Path:
+    src = sorted(p for p in SAMPLE_SCENES.iterdir() if p.is_dir())[0]
+    d = tmp_path / name
+    shutil.copytree(src, d)
+    parquet = next(d.glob("scenario_*.parquet"))
+    pq.write_table(edit(pq.read_table(parquet)), parquet, **write)
+    return d
+
+
+def _set(name: str, values):
+    return lambda t: t.set_column(t.schema.get_field_index(name), name, values(t.column(name)))
+
+
+@pytest.mark.parametrize(
+    ("edit", "write"),
+    [
+        (lambda t: t, {"row_group_size": 100}),
+        (_set("track_id", lambda c: pa.array(c.to_pylist()).dictionary_encode()), {}),
+        (_set("track_id", lambda c: pa.array(c.to_pylist(), pa.large_string())), {}),
+        (_set("object_type", lambda c: pa.array([None, *c.to_pylist()[1:]])), {}),
+        (_set("track_id", lambda c: pa.array([c[0].as_py() + "\x00", *c.to_pylist()[1:]])), {}),
+    ],
+    ids=["row-groups", "stored-dictionary", "large-string", "null-type", "nul-char"],
+)
+def test_unusual_scenario_files_read_as_the_plain_read(tmp_path, monkeypatch, edit, write):
+    fast, plain = _read_both(_edited_scene(tmp_path, "s", edit, **write), monkeypatch)
+    assert _scene_arrays(fast) == _scene_arrays(plain)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda t: t.drop_columns(["track_id"]),
+        lambda t: t.slice(0, 0),
+        _set("city", lambda c: pa.array(["a"] * (len(c) - 1) + ["b"])),
+        _set("focal_track_id", lambda c: pa.array(["nobody"] * len(c))),
+        lambda t: pa.concat_tables([t, t.slice(0, 1)]),
+    ],
+    ids=["no-track-id", "no-rows", "city-varies", "focal-absent", "duplicate-row"],
+)
+def test_bad_scenario_files_give_the_plain_reads_one_line_error(tmp_path, monkeypatch, edit):
+    folder = _edited_scene(tmp_path, "s", edit)
+    with pytest.raises(DataFormatError) as fast:
+        av2.read_scenario(folder)
+    with monkeypatch.context() as m, pytest.raises(DataFormatError) as plain:
+        m.setattr(av2, "_clean_dict", lambda col: None)
+        av2.read_scenario(folder)
+    assert str(fast.value) == str(plain.value) and "\n" not in str(fast.value)
+
+
+def test_garbage_parquet_gives_its_one_line_error(tmp_path):
+    folder = _edited_scene(tmp_path, "s", lambda t: t)
+    next(folder.glob("scenario_*.parquet")).write_bytes(b"PAR1 not parquet at all")
+    with pytest.raises(DataFormatError, match="not a readable parquet file") as got:
+        av2.read_scenario(folder)
+    assert "\n" not in str(got.value)
+
+
+@pytest.mark.parametrize("path", _map_files(), ids=lambda p: p.parent.name[:16])
+def test_padded_boundaries_equal_pad_polylines(path):
+    """read_map's mask-assigned boundaries and reference padding equal the per-lane padding."""
+    from pih.scene import pad_ids, pad_polylines
+
+    segs, ids = _segments(path)
+    cols = av2._lane_columns_checked(segs, ids, path)
+    lanes = _read(path).lanes
+    bounds = np.split(cols.points, np.cumsum(cols.counts)[:-1])
+    for side, got, valid in (
+        (0, lanes.left_boundary_m, lanes.left_boundary_valid),
+        (1, lanes.right_boundary_m, lanes.right_boundary_valid),
+    ):
+        ref, ref_valid = pad_polylines(bounds[side::2], 3)
+        width = int(cols.counts.max())  # both sides share the widest boundary's width
+        assert got.shape == (len(ids), width, 3) and got.dtype == ref.dtype
+        assert np.array_equal(got[:, : ref.shape[1]], ref) and not got[:, ref.shape[1] :].any()
+        assert np.array_equal(valid[:, : ref.shape[1]], ref_valid) and not valid[:, ref.shape[1] :].any()
+    known = set(ids)
+    for key, got, valid in (
+        ("successors", lanes.successors, lanes.successors_valid),
+        ("predecessors", lanes.predecessors, lanes.predecessors_valid),
+    ):
+        ref, ref_valid = pad_ids([[int(x) for x in v.get(key) or [] if int(x) in known] for v in segs])
+        assert got.dtype == ref.dtype and np.array_equal(got, ref) and np.array_equal(valid, ref_valid)

@@ -440,7 +440,8 @@ def collate(items: list[SceneFeatures]) -> PiHBatch:
     out = {}
     for name in BATCH_FIELDS:
         arr = np.stack([np.asarray(getattr(x, name)) for x in items])
-        out[name] = torch.from_numpy(arr.astype(np.float32) if arr.dtype.kind == "f" else arr)
+        # np.stack made a fresh array: no second copy when it is float32 already
+        out[name] = torch.from_numpy(arr.astype(np.float32, copy=False) if arr.dtype.kind == "f" else arr)
     return PiHBatch(**out)
 
 

@@ -407,15 +407,26 @@ def _score_paths(
                 on_progress(len(rows), len(paths))
 
     if workers > 1 and len(batches) > 2 and hasattr(os, "fork"):
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
         threads = torch.get_num_threads()
         # One thread per worker: the workers are the parallelism (and a fork must not inherit a
         # running thread pool).
         torch.set_num_threads(1)
         _WORKER_JOB.update(model=model, sel=sel, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
+        # An executor, not a Pool: a worker that dies (a crash in a native reader, the OOM
+        # killer) breaks it with an error instead of leaving the run waiting for its batch.
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
         try:
-            with mp.get_context("fork").Pool(workers) as pool:
-                collect(pool.imap(_score_batch_of_paths, batches))
+            collect(pool.map(_score_batch_of_paths, batches))
+        except BrokenProcessPool:
+            raise PiHError(
+                f"a scoring worker process died after {len(rows)} of {len(paths)} scenes; "
+                "rerun with --workers 1 to see which scene ends it"
+            ) from None
         finally:
+            pool.shutdown(wait=True, cancel_futures=True)
             _WORKER_JOB.clear()
             torch.set_num_threads(threads)
     else:

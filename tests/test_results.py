@@ -265,3 +265,28 @@ def test_forked_workers_score_the_same_rows_in_order(model, tmp_path):
         assert a.keys() == b.keys() and a["model"] == model.name
         for c in results.METRIC_COLUMNS + ("top_score", "lateral_DE"):
             assert a[c] == pytest.approx(b[c], rel=1e-5, abs=1e-6, nan_ok=True), c
+
+
+def test_a_worker_that_dies_is_a_one_line_error_not_a_hang(model, monkeypatch, tmp_path):
+    """A worker killed mid-run (a native crash, the OOM killer) ends the run with an error."""
+    real = results.read_and_prepare
+
+    def dies_on_one_scene(path, *a, **k):
+        if path.endswith(FEW[0]):
+            os._exit(3)  # in the forked worker only: the parent never reads this path itself
+        return real(path, *a, **k)
+
+    root = tmp_path / "scenes"
+    names = sorted(p.name for p in SAMPLE_SCENES.iterdir() if p.is_dir())
+    for name in names:
+        shutil.copytree(SAMPLE_SCENES / name, root / name)
+    monkeypatch.setattr(results, "read_and_prepare", dies_on_one_scene)
+    with pytest.raises(results.PiHError, match="worker process died"):
+        results._score_paths(
+            [str(root / n) for n in names], model, 0.0, 0, results.SelectorSettings(), 2, _NullBar(), None, 4
+        )
+
+
+class _NullBar:
+    def update(self, k):
+        pass

@@ -61,3 +61,17 @@ def test_help_explains_every_command():
     r = run("--help")
     for cmd in ("view", "record", "train", "eval", "robustness", "bench", "synth", "scenes", "report", "cache"):
         assert cmd in r.stdout
+
+
+def test_eval_workers_option(tmp_path):
+    """--workers N is passed through (same metrics with 1 and 2); 0 is refused by the parser. The
+    forked path itself is tested in tests/test_results.py."""
+    outs = []
+    for w in ("1", "2"):
+        out = tmp_path / f"w{w}.json"
+        r = run("eval", "--data", str(SAMPLE_SCENES), "--baseline", "cv-k6", "--workers", w, "--json", str(out))
+        assert r.returncode == 0, r.stderr
+        outs.append(json.loads(out.read_text()))
+    assert outs[0]["K6"] == outs[1]["K6"] and outs[0]["num_scenes"] == 16
+    r = run("eval", "--data", str(SAMPLE_SCENES), "--baseline", "cv", "--workers", "0")
+    assert r.returncode == 2 and "--workers" in r.stderr and "Traceback" not in r.stderr

@@ -5,7 +5,8 @@ FLOPs are those torch's FlopCounterMode counts (matmuls) in one batch-64 inferen
 selector's; the network time they are divided by is predictor.run on the featurised batch
 (collate, network and selector), so achieved_gflops / matmul_gflops (matmul_share) is a lower
 bound of the network's share of the machine's dense matmul rate. The two rates are medians of
-rounds that time one batch and then the matmul, so a drift of the machine's speed hits both."""
+rounds that time one batch and then the matmul, so a drift of the machine's speed hits both.
+``one_thread`` repeats that at one torch thread, the setting of each `pih eval` worker."""
 
 from __future__ import annotations
 
@@ -38,6 +39,18 @@ def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     ms = _median_ms(lambda: a @ b, repeats)
     return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def _alternating(network, rounds: int) -> tuple[float, float]:
+    """(median ms of ``network()``, median matmul GFLOP/s), timed in alternating rounds."""
+    network()
+    net_times, mm_rates = [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        network()
+        net_times.append(time.perf_counter() - t0)
+        mm_rates.append(matmul_gflops(repeats=3))
+    return float(np.median(net_times) * 1e3), float(np.median(mm_rates))
 
 
 def run_bench(
@@ -80,15 +93,15 @@ def run_bench(
     # The network and the machine's matmul rate are timed in alternation, round by round: this
     # machine's speed drifts by up to 2x with its neighbours' load, and two figures taken a
     # minute apart would put that drift into their ratio.
-    network()
-    net_times, mm_rates = [], []
-    for _ in range(max(5, repeats // 6)):
-        t0 = time.perf_counter()
-        network()
-        net_times.append(time.perf_counter() - t0)
-        mm_rates.append(matmul_gflops(repeats=3))
-    net_ms = float(np.median(net_times) * 1e3)
-    mm_gflops = float(np.median(mm_rates))
+    rounds = max(5, repeats // 6)
+    net_ms, mm_gflops = _alternating(network, rounds)
+    # The same at one torch thread: what each `pih eval` worker runs (one thread per worker).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        net1_ms, mm1_gflops = _alternating(network, max(3, rounds // 2))
+    finally:
+        torch.set_num_threads(threads)
     batch_t = collate(feats)
     with FlopCounterMode(display=False) as counter, torch.inference_mode():
         out = predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
@@ -120,6 +133,11 @@ def run_bench(
         "matmul_gflops": mm_gflops,
         "matmul_share": flops / (net_ms * 1e-3) / 1e9 / mm_gflops,
         "batch_ms": {"run": net_ms, "selector": float(np.median(sel_ms))},
+        "one_thread": {
+            "batch_ms": net1_ms,
+            "matmul_gflops": mm1_gflops,
+            "matmul_share": flops / (net1_ms * 1e-3) / 1e9 / mm1_gflops,
+        },
         "train_samples_per_s": batch / (train_ms * 1e-3),
         "batch": batch,
         "num_scenes": len(scenes),

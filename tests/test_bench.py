@@ -18,7 +18,9 @@ from tests.test_model import make_model, one_thread  # noqa: F401 (fixture)
 def test_bench_counts_network_flops_and_reports_the_share():
     pred = Predictor(make_model(), TrainConfig(model=make_model().cfg))
     scenes = [straight_scene(speed_mps=v) for v in (3.0, 9.0)]
+    torch.set_num_threads(2)  # the fixture puts its own setting back afterwards
     res = run_bench(pred, scenes, repeats=3, batch=4, train_steps=1)
+    assert torch.get_num_threads() == 2  # restored after the one-thread rounds
     feats = [pred.features(scenes[i % 2]) for i in range(4)]
     with FlopCounterMode(display=False) as counter, torch.inference_mode():
         pred.model(collate(feats))
@@ -28,4 +30,8 @@ def test_bench_counts_network_flops_and_reports_the_share():
     assert 0 < res["batch_ms"]["selector"] < res["batch_ms"]["run"]
     assert res["achieved_gflops"] == pytest.approx(
         res["network_gflop_per_scene"] * 4 / (res["batch_ms"]["run"] * 1e-3), rel=1e-6
+    )
+    one = res["one_thread"]
+    assert one["matmul_share"] == pytest.approx(
+        res["network_gflop_per_scene"] * 4 / (one["batch_ms"] * 1e-3) / one["matmul_gflops"], rel=1e-6
     )

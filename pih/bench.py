@@ -95,6 +95,7 @@ def run_bench(
     # minute apart would put that drift into their ratio.
     rounds = max(5, repeats // 6)
     net_ms, mm_gflops = _alternating(network, rounds)
+    selector_ms = float(np.median(sel_ms))  # of these rounds only, not the one-thread ones below
     # The same at one torch thread: what each `pih eval` worker runs (one thread per worker).
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -132,7 +133,7 @@ def run_bench(
         "achieved_gflops": flops / (net_ms * 1e-3) / 1e9,
         "matmul_gflops": mm_gflops,
         "matmul_share": flops / (net_ms * 1e-3) / 1e9 / mm_gflops,
-        "batch_ms": {"run": net_ms, "selector": float(np.median(sel_ms))},
+        "batch_ms": {"run": net_ms, "selector": selector_ms},
         "one_thread": {
             "batch_ms": net1_ms,
             "matmul_gflops": mm1_gflops,

@@ -226,7 +226,7 @@ def pack_cmd(
 ) -> None:
     """Pack scenes into .pihscene files: a fast re-readable copy of a dataset read again and again.
 
-    A packed scene reads in well under a millisecond (an AV2 scenario takes several), so convert a
+    A packed scene reads several times faster than an AV2 scenario, so convert a
     dataset you view or evaluate repeatedly once, then pass --out to pih eval, pih view or pih cache.
     The originals stay the source of truth: re-pack after they change. Unreadable scenes are skipped
     and counted.

@@ -243,9 +243,9 @@ def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
 
 def _gradient_axis1(p: np.ndarray) -> np.ndarray:
     """np.gradient(p, axis=1) (unit spacing, first-order edges) bit for bit, in fewer numpy calls."""
-    out = np.empty_like(p)
     if p.shape[1] < 2:
         return np.gradient(p, axis=1)  # raises as numpy does
+    out = np.empty_like(p)
     out[:, 1:-1] = (p[:, 2:] - p[:, :-2]) / 2.0
     out[:, 0] = p[:, 1] - p[:, 0]
     out[:, -1] = p[:, -1] - p[:, -2]

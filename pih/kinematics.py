@@ -32,8 +32,7 @@ SMOOTH_STEPS = 3
 
 def _run_lengths(valid: np.ndarray) -> np.ndarray:
     """[A, T] how many valid steps directly precede each step in an unbroken run (0 at a run's start)."""
-    n, t = valid.shape
-    steps = np.arange(t)
+    steps = np.arange(valid.shape[1])
     joined = np.zeros(valid.shape, dtype=bool)  # step t continues the run of step t-1
     joined[:, 1:] = valid[:, 1:] & valid[:, :-1]
     # Each step minus the last step at or before it that does not continue a run.

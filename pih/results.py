@@ -33,7 +33,6 @@ from pih.rows import (  # noqa: F401 - the row layout and helpers are part of th
     LATERAL_COLUMNS,
     METRIC_COLUMNS,
     NUMERIC,
-    SPEED_WINDOW_S,
     _one_line,
     empty_row,
     prepare,
@@ -359,19 +358,24 @@ def per_scene_results(
     return rows, False
 
 
-#: What a forked scoring worker runs with (set just before the fork, inherited by the children).
-_WORKER_JOB: dict = {}
+#: The job of forked scoring workers: set just before the fork and inherited by the children, so
+#: that the model is not pickled once per batch.
+_FORKED_JOB: dict = {}
 
 
-def _score_batch_of_paths(paths: list[str]) -> list[dict]:
-    """One job of a forked worker: read, featurise and score ``paths`` as one batch."""
-    job = _WORKER_JOB
+def _score_batch_of_paths(paths: list[str], job: dict) -> list[dict]:
+    """Read, featurise and score ``paths`` as one batch (``job``: model, sel, cfg, name, drop_rate, seed)."""
     prepared = [read_and_prepare(p, job["cfg"], job["name"], job["drop_rate"], job["seed"]) for p in paths]
     rows = [row for row, _ in prepared]
     todo = [(i, f) for i, (_, f) in enumerate(prepared) if f is not None]
     if todo:
         _score_todo(rows, todo, job["model"], job["sel"], None)
     return rows
+
+
+def _score_forked_batch(paths: list[str]) -> list[dict]:
+    """One job of a forked worker (:data:`_FORKED_JOB`)."""
+    return _score_batch_of_paths(paths, _FORKED_JOB)
 
 
 def _score_paths(
@@ -395,7 +399,7 @@ def _score_paths(
 
     from pih.evaluate import model_name
 
-    name, cfg = model_name(model), _feature_config(model)
+    job = dict(model=model, sel=sel, cfg=_feature_config(model), name=model_name(model), drop_rate=drop_rate, seed=seed)
     batches = [paths[i : i + batch_size] for i in range(0, len(paths), batch_size)]
     rows: list[dict] = []
 
@@ -414,12 +418,12 @@ def _score_paths(
         # One thread per worker: the workers are the parallelism (and a fork must not inherit a
         # running thread pool).
         torch.set_num_threads(1)
-        _WORKER_JOB.update(model=model, sel=sel, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
+        _FORKED_JOB.update(job)
         # An executor, not a Pool: a worker that dies (a crash in a native reader, the OOM
         # killer) breaks it with an error instead of leaving the run waiting for its batch.
         pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
         try:
-            collect(pool.map(_score_batch_of_paths, batches))
+            collect(pool.map(_score_forked_batch, batches))
         except BrokenProcessPool:
             raise PiHError(
                 f"a scoring worker process died after {len(rows)} of {len(paths)} scenes; "
@@ -427,12 +431,8 @@ def _score_paths(
             ) from None
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
-            _WORKER_JOB.clear()
+            _FORKED_JOB.clear()
             torch.set_num_threads(threads)
     else:
-        _WORKER_JOB.update(model=model, sel=sel, cfg=cfg, name=name, drop_rate=drop_rate, seed=seed)
-        try:
-            collect(_score_batch_of_paths(b) for b in batches)
-        finally:
-            _WORKER_JOB.clear()
+        collect(_score_batch_of_paths(b, job) for b in batches)
     return rows

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from pih.scene import AgentTracks, LaneGraph, MapAreas, Scene
 
@@ -87,3 +88,26 @@ def straight_scene(
         lanes=lanes or straight_lanes(),
         areas=MapAreas.build(),
     )
+
+
+def masked_max(x: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """The plain masked max the network's fast paths must match: max of ``x`` over ``dim`` where
+    ``valid`` (x without its last axis) is True; 0 if none is."""
+    filled = x.masked_fill(~valid.unsqueeze(-1), torch.finfo(x.dtype).min)
+    out = filled.amax(dim=dim)
+    vdim = dim + 1 if dim < 0 else dim  # valid has no feature axis
+    return torch.where(valid.any(dim=vdim).unsqueeze(-1), out, torch.zeros_like(out))
+
+
+def plain_mcg(mcg, context: torch.Tensor, state: torch.Tensor, valid: torch.Tensor):
+    """MCG_N spelled out, the reference of the fast inference: block k sees the running means of
+    the input and k outputs; the pool is the masked max over the valid states."""
+    s_outs: list[torch.Tensor] = []
+    c_outs: list[torch.Tensor] = []
+    for k, block in enumerate(mcg.blocks):
+        s_in, c_in = (state + sum(s_outs)) / (k + 1), (context + sum(c_outs)) / (k + 1)
+        gated = block.state_mlp.net(s_in) * block.context_mlp.net(c_in).unsqueeze(-2)
+        s_outs.append(gated)
+        c_outs.append(masked_max(gated, valid, dim=-2))
+    n = len(mcg.blocks) + 1
+    return (context + sum(c_outs)) / n, (state + sum(s_outs)) / n

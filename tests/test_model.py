@@ -13,7 +13,7 @@ from pih.features import collate, scene_features
 from pih.model import VARIANTS, PiH
 from pih.predictor import Predictor, SelectorSettings
 from pih.scene import transform_scene, without_lanes
-from tests.helpers import straight_scene
+from tests.helpers import plain_mcg, straight_scene
 
 
 @pytest.fixture
@@ -119,20 +119,6 @@ def test_a_few_steps_fit_a_tiny_set():
 # ---------------------------------------------------------------- fast inference vs plain formulas
 
 
-def _plain_mcg(mcg, context, state, valid):
-    """MCG_N spelled out: block k sees the running means; masked max over the valid states."""
-    from pih.layers import masked_max
-
-    s_outs, c_outs = [], []
-    for k, block in enumerate(mcg.blocks):
-        s_in, c_in = (state + sum(s_outs)) / (k + 1), (context + sum(c_outs)) / (k + 1)
-        gated = block.state_mlp.net(s_in) * block.context_mlp.net(c_in).unsqueeze(-2)
-        s_outs.append(gated)
-        c_outs.append(masked_max(gated, valid, dim=-2))
-    n = len(mcg.blocks) + 1
-    return (context + sum(c_outs)) / n, (state + sum(s_outs)) / n
-
-
 def _plain_polyline(enc, x, valid, scale=None):
     from pih.layers.polyline import neighbourhood
 
@@ -143,7 +129,7 @@ def _plain_polyline(enc, x, valid, scale=None):
 
 
 def _plain_agent_max(enc, x, valid):
-    from pih.layers import masked_max
+    from tests.helpers import masked_max
 
     return masked_max(enc.project(enc.cross(x * enc.agent_scale)), valid, dim=1)
 
@@ -169,8 +155,8 @@ def test_fast_inference_equals_the_plain_formulas_on_the_sample_scenes(monkeypat
     fast = infer()
     monkeypatch.setattr(chunks, "CHUNK_ELEMENTS", 10**12)
     monkeypatch.setattr(MLP, "forward", lambda self, x, scale=1.0: self.net(x * scale))
-    monkeypatch.setattr(MCG, "forward", _plain_mcg)
-    monkeypatch.setattr(MCG, "fuse_context", lambda self, c, s, v: _plain_mcg(self, c, s, v)[0])
+    monkeypatch.setattr(MCG, "forward", plain_mcg)
+    monkeypatch.setattr(MCG, "fuse_context", lambda self, c, s, v: plain_mcg(self, c, s, v)[0])
     monkeypatch.setattr(PolylineEncoder, "forward", _plain_polyline)
     monkeypatch.setattr(PointSetEncoder, "forward", lambda self, x: self.out.net(torch.relu(self.point(x)).amax(-2)))
     monkeypatch.setattr(TemporalEncoder, "agent_max", _plain_agent_max)

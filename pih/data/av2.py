@@ -9,7 +9,6 @@ reads one format.
 
 from __future__ import annotations
 
-import gc
 import json
 import operator
 import os
@@ -70,18 +69,10 @@ def _read_json(path: Path) -> dict:
 
     if not path.is_file():
         raise DataFormatError(path, "file is missing")
-    raw = path.read_bytes()
-    # The decode makes thousands of dicts: without the cyclic collector's passes over them (none
-    # can form a cycle) it takes ~25 % less time, more in a process holding many objects.
-    gc_was_on = gc.isenabled()
-    gc.disable()
     try:
-        data = orjson.loads(raw)
+        data = orjson.loads(path.read_bytes())
     except orjson.JSONDecodeError as e:
         raise DataFormatError(path, f"not valid JSON ({e})") from None
-    finally:
-        if gc_was_on:
-            gc.enable()
     if not isinstance(data, dict):
         raise DataFormatError(path, "map JSON must be an object")
     return data
@@ -168,6 +159,9 @@ class _LaneColumns:
     dangling: int
 
 
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+
+
 def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
     """:func:`_lane_columns_checked` for a well-formed archive, with whole-map list and numpy
     passes instead of one Python pass per lane and point. None (or an exception) when anything
@@ -179,16 +173,18 @@ def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
     lane_type = [str(v.get("lane_type", "VEHICLE")) for v in segs]
     if not set(lane_type) <= set(LANE_TYPES):
         return None
-    np.asarray(ids, dtype=np.int64)  # an id beyond int64 takes the checked path, as before
     known = set(ids)
     dangling = 0
 
     def refs(key: str) -> tuple[np.ndarray, np.ndarray]:
         nonlocal dangling
         rows = [v.get(key) or [] for v in segs]
+        raw = list(chain.from_iterable(rows))
+        if not all(type(r) is list for r in rows) or not all(type(x) in (int, str) for x in raw):
+            raise TypeError(key)  # a malformed reference: the checked path names it
         per_lane = np.fromiter(map(len, rows), np.int64, count=n)  # [N]
-        flat = list(map(int, chain.from_iterable(rows)))
-        flat_ids = np.asarray(flat, dtype=np.int64)  # raises on an id beyond int64, as the checked path does
+        flat = list(map(int, raw))  # a digit string converts, as lane ids do
+        flat_ids = np.asarray(flat, dtype=np.int64)  # an id beyond int64 raises: the checked path drops it
         if known.issuperset(flat):  # the common case: a prefix mask, as pad_ids pads
             valid = np.arange(max(int(per_lane.max()), 1))[None] < per_lane[:, None]  # [N, S]
             out = np.full(valid.shape, NO_LANE, dtype=np.int64)
@@ -207,7 +203,10 @@ def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
 
     def neighbours(key: str) -> list[int | None]:
         nonlocal dangling
-        conv = [None if x is None else int(x) for x in (v.get(key) for v in segs)]
+        raw = [v.get(key) for v in segs]
+        if not all(x is None or type(x) in (int, str) for x in raw):
+            raise TypeError(key)  # a malformed neighbour: the checked path names it
+        conv = [None if x is None else int(x) for x in raw]
         dangling += sum(1 for x in conv if x is not None and x not in known)
         return [x if x is None or x in known else None for x in conv]
 
@@ -231,12 +230,26 @@ def _lane_columns_checked(segs: list, ids: list[int], path: Path) -> _LaneColumn
     known = set(ids)
     dangling = 0
 
+    def lane_ref(v: dict, key: str, x: object) -> int:
+        """One referenced lane id (an integer or a digit string, as lane ids are read), or the
+        one-line error of a malformed reference (bools, floats, other text, containers)."""
+        try:
+            if type(x) in (int, str):
+                return int(x)  # type: ignore[call-overload]
+        except ValueError:
+            pass
+        raise DataFormatError(path, f"lane {v.get('id')} {key} holds {x!r}, not a lane id")
+
     def refs(v: dict, key: str) -> list[int]:
         nonlocal dangling
+        xs = v.get(key) or []
+        if not isinstance(xs, list):
+            raise DataFormatError(path, f"lane {v.get('id')} {key} must be a list of lane ids, not {type(xs).__name__}")
         out = []
-        for x in v.get(key) or []:
-            if int(x) in known:
-                out.append(int(x))
+        for x in xs:
+            ref = lane_ref(v, key, x)
+            if ref in known:
+                out.append(ref)
             else:
                 dangling += 1
         return out
@@ -246,10 +259,11 @@ def _lane_columns_checked(segs: list, ids: list[int], path: Path) -> _LaneColumn
         x = v.get(key)
         if x is None:
             return None
-        if int(x) not in known:
+        ref = lane_ref(v, key, x)
+        if ref not in known:
             dangling += 1
             return None
-        return int(x)
+        return ref
 
     cols: dict[str, list] = {k: [] for k in ("inter", "type", "succ", "pred", "ln", "rn", "lm", "rm")}
     # Every boundary point of the map in one array (one numpy call, not one per boundary).
@@ -311,6 +325,8 @@ def read_map(path: Path | str) -> MapData:
         ids = [int(v["id"]) for v in raw.values()]
     except (KeyError, TypeError, ValueError) as e:
         raise DataFormatError(path, f"a lane segment has no valid id ({e})") from None
+    if not all(_INT64_MIN <= i <= _INT64_MAX for i in ids):
+        raise DataFormatError(path, "a lane segment id is outside the 64-bit integer range")
     segs = list(raw.values())
     try:
         cols = _lane_columns_fast(segs, ids)

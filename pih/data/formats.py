@@ -118,7 +118,7 @@ def read_scene(path: Path | str) -> Scene:
     A folder that no format recognises goes to the AV2 reader, which says what it lacks.
     """
     path = Path(path)
-    if packed._is_packed_file(str(path)) and path.is_file():
+    if packed.is_packed_file(str(path)) and path.is_file():
         # No format before packed claims a .pihscene file (av2 wants a folder, scenarionet a .pkl,
         # av1 a .csv): skip their detect calls, a few stat()s each, on the hot path of ``pih eval``.
         return _with_format(packed.read(path), packed.name)

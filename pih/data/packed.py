@@ -124,7 +124,6 @@ def _schema() -> tuple[_Part, ...]:
 
 
 _PARTS = _schema()
-_ARRAY_NAMES = tuple(p.prefix + a for p in _PARTS for a in p.arrays)
 
 
 def _align(n: int) -> int:
@@ -400,7 +399,8 @@ def read(path: Path | str) -> Scene:
 # ------------------------------------------------------------------------ the format's registry API
 
 
-def _is_packed_file(p: str) -> bool:
+def is_packed_file(p: str) -> bool:
+    """Whether the file name ``p`` is a packed scene's (the suffix, not a hidden temp file)."""
     return p.endswith(SUFFIX) and not os.path.basename(p).startswith(".")
 
 
@@ -408,26 +408,26 @@ def detect(path: Path | str) -> bool:
     """A ``.pihscene`` file, or a folder holding some directly."""
     path = Path(path)
     if path.is_file():
-        return _is_packed_file(str(path))
+        return is_packed_file(str(path))
     if not path.is_dir():
         return False
     with os.scandir(path) as it:
-        return any(e.is_file() and _is_packed_file(e.name) for e in it)
+        return any(e.is_file() and is_packed_file(e.name) for e in it)
 
 
 def find(root: Path | str) -> list[Path]:
     """Every packed scene at or below ``root`` (sorted)."""
     root = Path(root)
     if root.is_file():
-        return [root] if _is_packed_file(str(root)) else []
+        return [root] if is_packed_file(str(root)) else []
     if not root.is_dir():
         return []
-    return sorted(p for p in root.rglob(f"*{SUFFIX}") if p.is_file() and _is_packed_file(p.name))
+    return sorted(p for p in root.rglob(f"*{SUFFIX}") if p.is_file() and is_packed_file(p.name))
 
 
 def select(files: list[str]) -> list[str]:
     """The packed scenes among ``files`` (one walk of a tree, see pih.data.formats)."""
-    return [p for p in files if _is_packed_file(p)]
+    return [p for p in files if is_packed_file(p)]
 
 
 # ------------------------------------------------------------------------------- pih pack
@@ -485,6 +485,8 @@ def pack_scenes(
         raise DataFormatError(out, "exists and is not a folder")
     if _inside(out.resolve(), data.resolve()):
         raise DataFormatError(out, f"lies inside --data {data}: pack into a folder of its own")
+    if _inside(data.resolve(), out.resolve()):  # --overwrite would sweep the sources away as stale
+        raise DataFormatError(data, f"lies inside --out {out}: pack into a folder of its own")
     old = sorted(p for p in out.iterdir()) if out.is_dir() else []
     if old and not overwrite:
         raise DataFormatError(out, "is not empty (pass --overwrite to replace the packed scenes in it)")
@@ -521,7 +523,7 @@ def pack_scenes(
         for _src, tmp in jobs:
             Path(tmp).unlink(missing_ok=True)
     kept = set(written)
-    stale = [p for p in old if p.is_file() and _is_packed_file(p.name) and p not in kept]
+    stale = [p for p in old if p.is_file() and is_packed_file(p.name) and p not in kept]
     for p in stale:
         p.unlink()
     return PackResult(written, skipped, len(stale))

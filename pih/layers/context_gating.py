@@ -20,16 +20,6 @@ from pih.layers.chunks import chunked_tuple, rows_per_chunk
 from pih.layers.mlp import MLP
 
 
-def masked_max(x: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
-    """Max of ``x`` over ``dim`` where ``valid`` (x without its last axis) is True; 0 if none is."""
-    neg = torch.finfo(x.dtype).min
-    filled = x.masked_fill(~valid.unsqueeze(-1), neg)
-    out = filled.amax(dim=dim)
-    vdim = dim + 1 if dim < 0 else dim  # valid has no feature axis
-    any_valid = valid.any(dim=vdim).unsqueeze(-1)
-    return torch.where(any_valid, out, torch.zeros_like(out))
-
-
 def masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Softmax over the last axis where valid; rows with no valid entry give zeros."""
     probs = torch.softmax(logits.masked_fill(~valid, float("-inf")), dim=-1)

@@ -125,10 +125,30 @@ def _first_lane(raw) -> dict:
         (lambda v: v["left_lane_boundary"][0].__setitem__("y", None), DataFormatError),
         (lambda v: v.__setitem__("right_lane_boundary", v["right_lane_boundary"][:1]), DataFormatError),
         (lambda v: v.__setitem__("lane_type", "TRAM"), DataFormatError),
-        (lambda v: v.__setitem__("successors", ["abc"]), ValueError),
-        (lambda v: v.__setitem__("successors", 7), TypeError),
+        (lambda v: v.__setitem__("successors", ["abc"]), DataFormatError),
+        (lambda v: v.__setitem__("successors", 7), DataFormatError),
+        (lambda v: v.__setitem__("successors", "123"), DataFormatError),
+        (lambda v: v.__setitem__("predecessors", [1.5]), DataFormatError),
+        (lambda v: v.__setitem__("left_neighbor_id", "abc"), DataFormatError),
+        (lambda v: v.__setitem__("right_neighbor_id", [1]), DataFormatError),
+        (lambda v: v.__setitem__("id", 2**70), DataFormatError),
     ],
-    ids=["no-boundary", "no-x", "list-point", "text-y", "null-y", "one-point", "lane-type", "bad-id", "not-a-list"],
+    ids=[
+        "no-boundary",
+        "no-x",
+        "list-point",
+        "text-y",
+        "null-y",
+        "one-point",
+        "lane-type",
+        "bad-id",
+        "not-a-list",
+        "text-list",
+        "float-id",
+        "text-neighbour",
+        "list-neighbour",
+        "huge-lane-id",
+    ],
 )
 def test_bad_lanes_raise_the_checked_paths_errors(tmp_path, edit, error):
     src = _map_files()[0]
@@ -136,7 +156,8 @@ def test_bad_lanes_raise_the_checked_paths_errors(tmp_path, edit, error):
     with pytest.raises(error) as got:
         _read(path)
     segs, ids = _segments(path)
-    if error is DataFormatError and "fewer than 2" not in str(got.value) and "non-finite" not in str(got.value):
+    map_level = ("fewer than 2", "non-finite", "64-bit")  # read_map's own checks, not the lane columns'
+    if error is DataFormatError and not any(m in str(got.value) for m in map_level):
         with pytest.raises(error) as expected:
             av2._lane_columns_checked(segs, ids, path)
         assert str(got.value) == str(expected.value)

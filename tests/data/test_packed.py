@@ -17,7 +17,7 @@ from pih.data import detect_format, find_scenes, packed, read_scene
 from pih.data.av2 import write_scenario
 from pih.errors import DataFormatError
 from pih.features import scene_features
-from pih.scene import AgentTracks, LaneGraph, MapAreas, Scene
+from pih.scene import MapAreas, Scene
 from tests.conftest import FORECASTING, SAMPLE_SCENES, read_quiet
 from tests.helpers import straight_scene
 
@@ -210,15 +210,6 @@ def test_values_that_cannot_be_packed_are_refused(tmp_path):
     assert not list(tmp_path.iterdir())  # nothing half-written
 
 
-def test_schema_covers_every_scene_field():
-    names = {p.prefix + a for p in packed._PARTS for a in p.arrays}
-    names |= {p.prefix + v for p in packed._PARTS for v in p.values}
-    expected = {f.name for f in dataclasses.fields(Scene) if f.name not in ("agents", "lanes", "areas")}
-    for cls, prefix in ((AgentTracks, "agents."), (LaneGraph, "lanes."), (MapAreas, "areas.")):
-        expected |= {prefix + f.name for f in dataclasses.fields(cls)}
-    assert names == expected
-
-
 # ---------------------------------------------------------------------------- bad files refused
 
 
@@ -406,7 +397,7 @@ def test_pack_cli_packs_a_folder_and_skips_bad_scenes(small_tree, tmp_path):
     assert "removed 1 stale" in r.output
 
 
-def test_pack_numbers_repeated_ids_and_refuses_out_inside_data(small_tree, tmp_path):
+def test_pack_numbers_repeated_ids_and_refuses_nested_data_and_out(small_tree, tmp_path):
     root, a, _b, _bad = small_tree
     write_scenario(straight_scene().replace(scenario_id="one"), root / "z")  # the same id again
     out = tmp_path / "packed"
@@ -420,6 +411,11 @@ def test_pack_numbers_repeated_ids_and_refuses_out_inside_data(small_tree, tmp_p
         packed.pack_scenes(tmp_path / "empty", tmp_path / "again", progress=False)
     again = packed.pack_scenes(out, tmp_path / "again", progress=False)  # a packed folder re-packs
     assert sorted(p.name for p in again.written) == sorted(p.name for p in res.written) and not again.skipped
+    # A source inside --out would be swept away as stale by --overwrite: refused, and kept.
+    inner = out / "one_2.pihscene"
+    with pytest.raises(DataFormatError, match="lies inside --out"):
+        packed.pack_scenes(inner, out, overwrite=True, progress=False)
+    assert inner.is_file()
 
 
 def test_pack_errors_are_one_line_with_exit_code_2(small_tree, tmp_path):

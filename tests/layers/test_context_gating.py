@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from pih.layers import MCG, ContextGating, masked_max
+from pih.layers import MCG, ContextGating
 from pih.layers.polyline import PolylineEncoder, neighbourhood
+from tests.helpers import masked_max, plain_mcg
 
 
 def test_masked_max_ignores_invalid_and_zeroes_empty_sets():
@@ -29,25 +30,12 @@ def test_mcg_output_does_not_depend_on_invalid_states():
     torch.testing.assert_close(s1[0, valid[0]], s2[0, valid[0]])
 
 
-def _reference_mcg(mcg: MCG, ctx: torch.Tensor, state: torch.Tensor, valid: torch.Tensor):
-    """The MCG formulas spelled out: block k sees the running means of the input and k outputs."""
-    s_outs, c_outs = [], []
-    for k, block in enumerate(mcg.blocks):
-        s_in = (state + sum(s_outs)) / (k + 1)
-        c_in = (ctx + sum(c_outs)) / (k + 1)
-        gated = block.state_mlp.net(s_in) * block.context_mlp.net(c_in).unsqueeze(-2)
-        s_outs.append(gated)
-        c_outs.append(masked_max(gated, valid, dim=-2))
-    n = len(mcg.blocks) + 1
-    return (ctx + sum(c_outs)) / n, (state + sum(s_outs)) / n
-
-
 def test_mcg_input_of_each_block_is_the_running_mean():
     torch.manual_seed(0)
     mcg = MCG(4, 3)
     ctx, state = torch.randn(1, 4), torch.randn(1, 3, 4)
     valid = torch.ones(1, 3, dtype=torch.bool)
-    c_ref, s_ref = _reference_mcg(mcg, ctx, state, valid)
+    c_ref, s_ref = plain_mcg(mcg, ctx, state, valid)
     c_out, s_out = mcg(ctx, state, valid)
     torch.testing.assert_close(s_out, s_ref)
     torch.testing.assert_close(c_out, c_ref)
@@ -67,7 +55,7 @@ def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch
         "uniform": torch.tensor([True, False, True, True, False]).view(1, 5, 1).expand(2, 5, 6),
     }
     for name, valid in cases.items():
-        c_ref, s_ref = _reference_mcg(mcg, ctx, state, valid)
+        c_ref, s_ref = plain_mcg(mcg, ctx, state, valid)
         with torch.no_grad():
             c_out, s_out = mcg(ctx, state, valid)
             c_only = mcg.fuse_context(ctx, state, valid)

@@ -160,6 +160,8 @@ class _LaneColumns:
 
 
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+#: Most timesteps a scenario file may declare (AV2 has 110; this only bounds a hostile file).
+MAX_TIMESTEPS = 100_000
 
 
 def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
@@ -597,7 +599,12 @@ def read_scenario(folder: Path | str) -> Scene:
     for c in ("scenario_id", "focal_track_id", "city", "num_timestamps"):
         if _num_distinct(col[c]) != 1:
             raise DataFormatError(parquet, f"column {c} is not constant over the rows")
-    num_t = int(df["num_timestamps"][0])
+    try:
+        num_t = int(df["num_timestamps"][0])
+    except (TypeError, ValueError):
+        raise DataFormatError(parquet, f"num_timestamps {df['num_timestamps'][0]!r} is not a whole number") from None
+    if not 1 <= num_t <= MAX_TIMESTEPS:  # bounds the [agents, timesteps] arrays allocated below
+        raise DataFormatError(parquet, f"num_timestamps {num_t} is outside 1..{MAX_TIMESTEPS}")
     ts = df["timestep"].astype(np.int64)
     if ts.min() < 0 or ts.max() >= num_t:
         raise DataFormatError(parquet, f"timestep outside 0..{num_t - 1}")

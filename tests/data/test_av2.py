@@ -184,6 +184,23 @@ def test_non_finite_positions(tmp_path, value):
         read_scenario(d)
 
 
+@pytest.mark.parametrize(
+    ("value", "message"), [(10**12, "outside 1..100000"), (0, "outside 1..100000"), ("many", "not a whole number")]
+)
+def test_bad_num_timestamps_is_a_one_line_error(tmp_path, value, message):
+    """A declared length beyond any scenario's is refused before the [agents, timesteps] arrays are made."""
+    d, parquet, _ = _copy_scenario(tmp_path)
+
+    def declare(t):
+        i = t.schema.get_field_index("num_timestamps")
+        col = pa.array([value] * len(t), pa.string() if isinstance(value, str) else pa.int64())
+        return t.set_column(i, pa.field("num_timestamps", col.type), col)
+
+    _rewrite(parquet, declare)
+    with pytest.raises(DataFormatError, match=message):
+        read_scenario(d)
+
+
 def test_absent_focal_track(tmp_path):
     d, parquet, _ = _copy_scenario(tmp_path)
     _rewrite(parquet, lambda t: t.filter(pc.not_equal(t.column("track_id"), "138951")))

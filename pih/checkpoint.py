@@ -3,13 +3,8 @@ training checkpoints, the optimiser and scheduler state. Writes are atomic."""
 
 from __future__ import annotations
 
-import contextlib
-import glob
-import os
 import pickle
 import re
-import tempfile
-import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -21,6 +16,7 @@ import torch
 from pih.config import from_dict, to_dict
 from pih.errors import CheckpointError, PiHError
 from pih.model import VARIANTS, ModelConfig, PiH
+from pih.paths import atomic_write
 
 FORMAT = "pih-checkpoint"
 VERSION = 1
@@ -81,7 +77,7 @@ def save_checkpoint(
     scheduler: Any = None,
     extra: dict | None = None,
 ) -> None:
-    """Write atomically: a temporary ``.<name>.*.tmp`` file in the same folder, then os.replace.
+    """Write atomically (:func:`pih.paths.atomic_write`): a temporary file beside it, then os.replace.
 
     Everything is stored as tensors and plain containers (see :func:`_plain`), so the file loads
     with ``weights_only=True``. A failed or interrupted write removes its temporary file; stale
@@ -104,26 +100,7 @@ def save_checkpoint(
     if scheduler is not None:
         payload["scheduler"] = scheduler.state_dict()
     payload = _plain(payload)
-    _remove_stale_tmp(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:  # KeyboardInterrupt / SIGTERM-as-exception too: never leave the temp file
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise
-
-
-def _remove_stale_tmp(path: Path, older_than_s: float = 3600.0) -> None:
-    """Temporary files of ``path`` left by a process killed mid-write (SIGKILL skips cleanup)."""
-    now = time.time()
-    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-        with contextlib.suppress(OSError):
-            if now - old.stat().st_mtime > older_than_s:
-                old.unlink()
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 def read_checkpoint(path: Path | str) -> dict:

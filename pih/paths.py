@@ -7,8 +7,14 @@ a scene, an index file or the UI before it becomes part of a path.
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import hashlib
+import os
 import re
+import tempfile
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pih.errors import PiHError
@@ -62,10 +68,52 @@ def inside(root: Path | str, path: Path | str) -> Path:
     return resolved
 
 
+#: Mode of files written by :func:`atomic_write` (mkstemp's 0600 would hide a shared checkpoint).
+FILE_MODE = 0o644
+#: A temporary file of :func:`atomic_write` older than this was left by a killed process.
+STALE_TMP_S = 3600.0
+
+
+def atomic_write(path: Path | str, write: Callable[[Path], object]) -> Path:
+    """Write ``path`` as a whole or not at all: ``write(tmp)`` fills a ``.<name>.*.tmp`` file in
+    the same folder, which is then renamed over ``path`` (a reader never sees half a file).
+
+    A failed or interrupted write (any exception, Ctrl-C included) removes its temporary file and
+    leaves an existing ``path`` as it was; temporary files of ``path`` that a killed process left
+    behind (SIGKILL skips cleanup) are removed once older than :data:`STALE_TMP_S`.
+    """
+    path = Path(path)
+    remove_stale_tmp(path)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    return path
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
+    """:func:`atomic_write` of ``data``."""
+    return atomic_write(path, lambda tmp: tmp.write_bytes(data))
+
+
+def remove_stale_tmp(path: Path, older_than_s: float = STALE_TMP_S) -> None:
+    """Remove the temporary files of ``path`` (:func:`atomic_write`'s names) older than ``older_than_s``."""
+    now = time.time()
+    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        with contextlib.suppress(OSError):
+            if now - old.stat().st_mtime > older_than_s:
+                old.unlink()
+
+
 def sample_scenes_dir() -> Path:
     """The bundled sample scenes: ./sample_scenes of a checkout (or $PIH_SAMPLE_SCENES)."""
-    import os
-
     env = os.environ.get("PIH_SAMPLE_SCENES")
     if env:
         return Path(env)

@@ -27,6 +27,7 @@ import numpy as np
 
 from pih.errors import DataFormatError, PiHError
 from pih.metrics import LATERAL_ARC_LENGTHS_M, MetricAccumulator
+from pih.paths import atomic_write
 from pih.predictor import Predictor, SelectorSettings
 from pih.rows import (  # noqa: F401 - the row layout and helpers are part of this module's API
     COLUMNS,
@@ -205,13 +206,7 @@ def write_rows(rows: Sequence[dict], path: Path | str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     types = {"string": pa.string(), "float64": pa.float64(), "int64": pa.int64()}
     table = pa.table({c: pa.array([r.get(c) for r in rows], type=types[t]) for c, t in COLUMNS})
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    try:
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return atomic_write(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def read_rows(path: Path | str) -> list[dict]:

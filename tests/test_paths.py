@@ -55,3 +55,49 @@ def test_write_scenario_refuses_unsafe_ids(sid, tmp_path):
         write_scenario(straight_scene(speed_mps=5.0).replace(scenario_id=sid), out)
     assert not (tmp_path / "x").exists() and not (tmp_path / "deep" / "x").exists()
     assert [p for p in tmp_path.rglob("*") if p.is_file()] == []
+
+
+# ------------------------------------------------------------------------------ atomic writes
+
+
+def test_atomic_write_replaces_whole_files_and_sets_a_readable_mode(tmp_path):
+    from pih.paths import FILE_MODE, atomic_write, atomic_write_bytes
+
+    target = tmp_path / "out.bin"
+    atomic_write_bytes(target, b"first")
+    atomic_write(target, lambda tmp: tmp.write_bytes(b"second"))
+    assert target.read_bytes() == b"second"
+    assert (target.stat().st_mode & 0o777) == FILE_MODE
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+@pytest.mark.parametrize("error", [OSError("disk full"), KeyboardInterrupt()])
+def test_a_failed_atomic_write_keeps_the_old_file_and_no_temp(tmp_path, error):
+    from pih.paths import atomic_write, atomic_write_bytes
+
+    target = tmp_path / "out.bin"
+    atomic_write_bytes(target, b"old")
+
+    def half_then_fail(tmp):
+        tmp.write_bytes(b"half")
+        raise error
+
+    with pytest.raises(type(error)):
+        atomic_write(target, half_then_fail)
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+def test_atomic_write_sweeps_only_stale_temps_of_its_own_file(tmp_path):
+    from pih.paths import STALE_TMP_S, atomic_write_bytes
+
+    old = os.path.getmtime(tmp_path) - STALE_TMP_S - 60
+    stale = tmp_path / ".out.bin.killed.tmp"  # a writer killed an hour ago
+    fresh = tmp_path / ".out.bin.running.tmp"  # a writer still at work
+    other = tmp_path / ".other.bin.killed.tmp"  # another file's
+    for p in (stale, fresh, other):
+        p.write_bytes(b"half")
+    os.utime(stale, (old, old))
+    os.utime(other, (old, old))
+    atomic_write_bytes(tmp_path / "out.bin", b"x")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([fresh.name, other.name, "out.bin"])

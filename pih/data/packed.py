@@ -33,6 +33,7 @@ from typing import Any, get_origin, get_type_hints
 import numpy as np
 
 from pih.errors import DataFormatError, SceneError
+from pih.paths import atomic_write_bytes
 from pih.scene import AgentTracks, LaneGraph, MapAreas, Scene
 
 name = "packed"
@@ -261,18 +262,9 @@ def to_bytes(scene: Scene, where: object = "<scene>") -> bytes:
 
 
 def write(scene: Scene, path: Path | str) -> Path:
-    """Write ``scene`` to ``path`` atomically (a temporary file beside it, then ``os.replace``)."""
+    """Write ``scene`` to ``path`` atomically (:func:`pih.paths.atomic_write`)."""
     path = Path(path)
-    payload = to_bytes(scene, path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, to_bytes(scene, path))
 
 
 # ------------------------------------------------------------------------------------- reading

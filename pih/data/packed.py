@@ -131,6 +131,12 @@ def _align(n: int) -> int:
     return -(-n // ALIGN) * ALIGN
 
 
+def _field_dtype_ok(key: str, dt: np.dtype) -> bool:
+    """True if array field ``key`` may hold ``dt``: a kind of :data:`KINDS`, and floats of at least
+    32 bits (no reader makes half floats, which would quietly round positions to metres far out)."""
+    return dt.kind in KINDS[key] and (dt.kind != "f" or dt.itemsize >= 4)
+
+
 def _dtype_ok(dtype: object) -> bool:
     """True for a dtype string of :data:`DTYPES` or '<U<n>' (n <= MAX_UNICODE_WIDTH)."""
     if type(dtype) is not str:
@@ -234,7 +240,7 @@ def to_bytes(scene: Scene, where: object = "<scene>") -> bytes:
             key = part.prefix + a
             if not isinstance(arr, np.ndarray):
                 raise DataFormatError(where, f"cannot pack {key}: not a numpy array")
-            if not _dtype_ok(arr.dtype.str) or arr.dtype.kind not in KINDS[key] or arr.ndim > MAX_NDIM:
+            if not _dtype_ok(arr.dtype.str) or not _field_dtype_ok(key, arr.dtype) or arr.ndim > MAX_NDIM:
                 raise DataFormatError(where, f"cannot pack {key}: dtype {arr.dtype.str} with {arr.ndim} dims")
             arrays.append((key, np.ascontiguousarray(arr)))
         for v in part.values:
@@ -341,7 +347,7 @@ def _arrays(header: Any, buf: bytearray | bytes, data_start: int, size: int) -> 
         if key not in KINDS or key in out:
             raise ValueError(f"unexpected or repeated array {key!r}")
         dt = _dtype(dtype)
-        if dt is None or dt.kind not in KINDS[key]:
+        if dt is None or not _field_dtype_ok(key, dt):
             raise ValueError(f"{key} has dtype {dtype!r}, not one a packed scene may hold")
         shape = _shape(shape)
         count = math.prod(shape)

@@ -207,6 +207,9 @@ def test_values_that_cannot_be_packed_are_refused(tmp_path):
     agents = dataclasses.replace(sc.agents, track_id=sc.agents.track_id.astype(object))
     with pytest.raises(DataFormatError, match="cannot pack agents.track_id: dtype \\|O"):
         packed.write(sc.replace(agents=agents), tmp_path / "b.pihscene")
+    half = dataclasses.replace(sc.agents, position_m=sc.agents.position_m.astype(np.float16))
+    with pytest.raises(DataFormatError, match="cannot pack agents.position_m: dtype <f2"):
+        packed.write(sc.replace(agents=half), tmp_path / "c.pihscene")
     assert not list(tmp_path.iterdir())  # nothing half-written
 
 
@@ -249,6 +252,8 @@ def _set(key: str, pos: int, value):
         (_set("agents.position_m", 1, "float64"), "dtype 'float64'"),
         (_set("agents.position_m", 1, ">f8"), "dtype '>f8'"),
         (_set("agents.track_id", 1, "<f8"), "dtype '<f8'"),  # whitelisted, wrong kind for the field
+        (_set("agents.position_m", 1, "<f2"), "dtype '<f2'"),  # half floats: metres lost far out
+        (_set("lanes.centerline_m", 1, "<f2"), "dtype '<f2'"),
         (_set("agents.position_m", 2, [3, 50, 2, 1000]), "lies outside"),
         (_set("agents.position_m", 2, [3, 49, 2]), "position_m has shape|heading_rad has shape"),
         (_set("agents.position_m", 2, [3, -50, 2]), "bad shape"),

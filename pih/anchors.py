@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pih.geometry import Frame2D, norm_xy, point_to_polylines, sample_at_arc_lengths
+from pih.geometry import Frame2D, _interp, cumulative_arc_length, norm_xy, point_to_polylines, sample_at_arc_lengths
 from pih.scene import LaneGraph
 
 
@@ -63,6 +63,20 @@ def straight_path(cfg: AnchorConfig) -> np.ndarray:
     return np.stack([s, np.zeros_like(s)], axis=-1)
 
 
+#: Up to this many candidate paths, deduplication measures every pair in one array pass.
+_PAIRWISE_MAX = 16
+
+
+def _successor_rows(lanes: LaneGraph) -> list[list[int]]:
+    """Per lane, its successors' rows in the successor columns' order, -1 where a column is
+    empty: LaneGraph.successor_index with the padding kept (one vectorised lookup, no per-lane
+    loop; every valid id is a lane of the graph, as LaneGraph checks)."""
+    n = lanes.num_lanes
+    order = np.argsort(lanes.lane_id, kind="stable")
+    at = np.minimum(np.searchsorted(lanes.lane_id[order], lanes.successors), n - 1)
+    return np.where(lanes.successors_valid, order[at], -1).tolist()
+
+
 def road_following_candidates(
     lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfig, centerlines_agent: np.ndarray | None = None
 ) -> RoadFollowingCandidates:
@@ -103,54 +117,56 @@ def road_following_candidates(
     tangent = np.zeros((len(cl), 2))
     tangent[near] = t_near
     lengths = lanes.lane_length_m
-    succ = lanes.successor_index
+    succ = _successor_rows(lanes)
     need = cfg.length_m
 
     # Depth-first search: each sequence is a list of lane rows starting at a start lane.
     sequences: list[tuple[int, list[int]]] = []
-    for start in starts:
-        stack = [(int(start), [int(start)], lengths[start] - s_foot[start])]
+    for start in starts.tolist():
+        stack = [(start, [start], lengths[start] - s_foot[start])]
         while stack and len(sequences) < cfg.max_sequences:
             lane, seq, covered = stack.pop()
-            nxt = [x for x in succ[lane] if x not in seq]
+            nxt = [x for x in succ[lane] if x >= 0 and x not in seq]
             if covered >= need or not nxt or len(seq) >= seq_len_max:
-                sequences.append((int(start), seq))
+                sequences.append((start, seq))
                 continue
             for x in reversed(nxt):
                 stack.append((x, seq + [x], covered + lengths[x]))
 
     s_query = cfg.arc_lengths_m
-    paths, reals, seqs = [], [], []
+    reals, seqs = [], []
     w = np.clip(1.0 - s_query / cfg.blend_m, 0.0, 1.0)[:, None]
-    heads: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # start lane -> (foot point, rest of the lane)
-    for st, seq in sequences:
+    # start lane -> (foot point, rest of the lane, the foot point's fading offset w * foot)
+    heads: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    arr = np.empty((len(sequences), m, 2))  # [S, M, 2] every sequence's path
+    for k, (st, seq) in enumerate(sequences):
         # Polyline: the start lane from the agent's foot point on, then whole successors.
         if st not in heads:
             first = cl[st]
-            s_first = np.concatenate([[0.0], np.cumsum(norm_xy(np.diff(first, axis=0)))])
-            foot = np.array([np.interp(s_foot[st], s_first, first[:, 0]), np.interp(s_foot[st], s_first, first[:, 1])])
-            heads[st] = (foot, first[s_first > s_foot[st] + 1e-6])
-        foot_xy, rest = heads[st]
-        pieces = [foot_xy[None], rest]
-        pieces += [cl[x][1:] for x in seq[1:]]
-        poly = np.concatenate(pieces, axis=0)
+            s_first = cumulative_arc_length(first)
+            foot = np.array([_interp(s_foot[st], s_first, first[:, 0]), _interp(s_foot[st], s_first, first[:, 1])])
+            heads[st] = (foot, first[s_first > s_foot[st] + 1e-6], w * foot[None])
+        foot_xy, rest, offset = heads[st]
+        poly = np.concatenate([foot_xy[None], rest, *(cl[x][1:] for x in seq[1:])], axis=0)
         if len(poly) < 2:
             poly = np.stack([foot_xy, foot_xy + tangent[st]])
         pts, real = sample_at_arc_lengths(poly, s_query)
         # Start at the agent: the foot point's offset from the agent fades out over blend_m (w).
-        pts = pts - w * foot_xy[None]
-        paths.append(pts)
+        np.subtract(pts, offset, out=arr[k])
         reals.append(real)
         seqs.append(seq)
 
-    # Deduplicate near-identical paths, keep the first (nearest start lane, DFS order).
+    # Deduplicate near-identical paths, keep the first (nearest start lane, DFS order): the mean
+    # waypoint distance of every pair at once (each row the same sums as one row at a time) while
+    # the pairs are few, else one path at a time.
     kept: list[int] = []
-    arr = np.stack(paths)  # [S, M, 2]
-    for i in range(len(arr)):
+    n_seq = len(arr)
+    pair_d = norm_xy(arr[:, None] - arr[None]).mean(-1) if 1 < n_seq <= _PAIRWISE_MAX else None  # [S, S]
+    for i in range(n_seq):
         if len(kept) >= l_max:
             break
         if kept:
-            d = norm_xy(arr[kept] - arr[i][None]).mean(-1)
+            d = pair_d[kept, i] if pair_d is not None else norm_xy(arr[kept] - arr[i][None]).mean(-1)
             if d.min() < cfg.dedup_m:
                 continue
         kept.append(i)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -47,10 +49,24 @@ def norm_xy(v: np.ndarray) -> np.ndarray:
     return np.sqrt(x * x + y * y)
 
 
+try:  # the C function np.interp wraps: for real float inputs np.interp only adds asarray calls
+    from numpy._core.multiarray import interp as _interp
+except ImportError:  # pragma: no cover - another numpy layout
+    _interp = np.interp
+
+
 def cumulative_arc_length(points: np.ndarray) -> np.ndarray:
     """[..., P] arc length from the first point of [..., P, 2] polylines."""
-    seg = norm_xy(np.diff(points, axis=-2))
-    return np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+    if points.dtype != np.float64 or points.shape[-2] < 1:
+        seg = norm_xy(np.diff(points, axis=-2))
+        return np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+    # The same differences, lengths and running sum as np.diff + cumsum + concatenate, written
+    # into one array (fewer numpy calls: these polylines are small).
+    seg = norm_xy(points[..., 1:, :] - points[..., :-1, :])
+    out = np.empty(points.shape[:-1])
+    out[..., 0] = 0.0
+    np.cumsum(seg, axis=-1, out=out[..., 1:])
+    return out
 
 
 def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -68,8 +84,8 @@ def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.n
         out[:] = pts[0]
         return out, real & (total > 0)
     sq = np.minimum(s_query, total)
-    out[:, 0] = np.interp(sq, s, pts[:, 0])
-    out[:, 1] = np.interp(sq, s, pts[:, 1])
+    out[:, 0] = _interp(sq, s, pts[:, 0])
+    out[:, 1] = _interp(sq, s, pts[:, 1])
     over = s_query > total
     if over.any():
         # Direction of the last non-degenerate segment.
@@ -79,6 +95,14 @@ def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.n
         d = seg[k] / seg_len[k]
         out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
     return out, real
+
+
+@functools.lru_cache(maxsize=8)
+def _point_guard(count: int) -> np.ndarray:
+    """np.arange(count) * 1e-9 (read-only), the tie-breaker batched_interp_polylines adds."""
+    out = np.arange(count) * 1e-9
+    out.flags.writeable = False
+    return out
 
 
 def batched_interp_polylines(points: np.ndarray, s_query: np.ndarray, owner: np.ndarray) -> np.ndarray:
@@ -92,13 +116,18 @@ def batched_interp_polylines(points: np.ndarray, s_query: np.ndarray, owner: np.
     total = s[:, -1]
     # Make arc lengths strictly increasing across the concatenation of all lines.
     big = float(total.max() + 10.0) if n else 1.0
-    s_flat = (s + np.arange(n)[:, None] * big).reshape(-1)
-    # Guard zero-length segments (repeated points) so np.interp sees increasing xs.
-    s_flat = s_flat + np.tile(np.arange(c) * 1e-9, n)
-    q = np.clip(s_query, 0.0, total[owner]) + owner * big
-    x = np.interp(q, s_flat, points[..., 0].reshape(-1))
-    y = np.interp(q, s_flat, points[..., 1].reshape(-1))
-    return np.stack([x, y], axis=-1)
+    s_flat = s + np.arange(n)[:, None] * big
+    # Guard zero-length segments (repeated points) so np.interp sees increasing xs (the same sums
+    # as adding np.tile(np.arange(c) * 1e-9, n) to the flattened lines).
+    s_flat += _point_guard(c)
+    s_flat = s_flat.reshape(-1)
+    # np.clip(s_query, 0, total[owner]) as maximum, then minimum (np.clip's order); owner * big
+    # is added after, so a -0.0 either way sums to the same +0.0.
+    q = np.minimum(np.maximum(s_query, 0.0), total[owner]) + owner * big
+    out = np.empty((len(q), 2))
+    out[:, 0] = _interp(q, s_flat, points[..., 0].reshape(-1))
+    out[:, 1] = _interp(q, s_flat, points[..., 1].reshape(-1))
+    return out
 
 
 def point_to_polylines(points: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

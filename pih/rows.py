@@ -62,14 +62,18 @@ def target_speed(scene: Scene, window_s: float = SPEED_WINDOW_S) -> float:
     ag, i, t = scene.agents, scene.focal_index, scene.current_step
     ts = scene.timestamps_ns.astype(np.int64)
     lo = ts[t] - int(round(window_s * 1e9)) - 1_000_000  # 1 ms slack for jittered clocks
-    steps = [j for j in range(t) if ts[j] >= lo and ag.valid[i, j]]
-    if not steps or not ag.valid[i, t]:
+    if not ag.valid[i, t]:
+        return float("nan")
+    # The earliest step before t inside the window with a valid position (one array pass).
+    steps = np.flatnonzero((ts[:t] >= lo) & ag.valid[i, :t])
+    if not len(steps):
         return float("nan")
     j = steps[0]
     dt = (ts[t] - ts[j]) * 1e-9
     if dt <= 0:
         return float("nan")
-    return float(np.linalg.norm(ag.position_m[i, t] - ag.position_m[i, j]) / dt)
+    d = ag.position_m[i, t] - ag.position_m[i, j]
+    return float(np.sqrt(d.dot(d)) / dt)  # np.linalg.norm of a 2-vector, without its wrapper
 
 
 def _scene_info(scene: Scene, path: str) -> dict:
@@ -86,9 +90,13 @@ def _scene_info(scene: Scene, path: str) -> dict:
     }
 
 
+#: The row of every column's empty value (NaN or ""), copied for each new row.
+_EMPTY_ROW: dict = {c: (float("nan") if t == "float64" else "") for c, t in COLUMNS}
+
+
 def empty_row(path: str, error: str, model: str = "", drop_rate: float = 0.0, scenario_id: str = "") -> dict:
     """The row of a scene that could not be read or scored."""
-    row: dict = {c: (float("nan") if t == "float64" else "") for c, t in COLUMNS}
+    row = _EMPTY_ROW.copy()
     row.update(
         scenario_id=scenario_id or Path(path).name,
         path=path,
@@ -123,11 +131,12 @@ def prepare(
             f = scene_features(seen, cfg)
     except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
         return empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id), None
-    row = {
-        **empty_row(path, "", name, drop_rate),
-        **_scene_info(scene, path),
-        "lanes_dropped": int(scene.lanes.num_lanes - seen.lanes.num_lanes),
-    }
+    # empty_row's columns in their order, the scene's identity over them (its scenario id, not
+    # the file name, so no Path is built for a name that is replaced at once)
+    row = _EMPTY_ROW.copy()
+    row.update(path=path, model=name, drop_rate=float(drop_rate), error="")
+    row.update(_scene_info(scene, path))
+    row["lanes_dropped"] = int(scene.lanes.num_lanes - seen.lanes.num_lanes)
     if not f.has_future:
         row["error"] = f"no {cfg.future_steps}-step future to score"
         return row, None

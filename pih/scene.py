@@ -95,6 +95,13 @@ def resample_polylines(points: np.ndarray, valid: np.ndarray, count: int) -> np.
     """:func:`resample_polyline` of N padded polylines at once: points [N, P, D] whose valid [N, P]
     entries form a prefix of each row -> [N, count, D]. One searchsorted for the whole map (a per-lane
     Python loop was most of the time spent reading a scene)."""
+    return _resample_groups(points, valid, count, (len(points),))
+
+
+def _resample_groups(points: np.ndarray, valid: np.ndarray, count: int, sizes: tuple[int, ...]) -> np.ndarray:
+    """:func:`resample_polylines` of consecutive groups of rows (``sizes`` rows each) in one pass:
+    each group gives exactly what its own call gives (its rows are offset for the sorted search by
+    its own longest line, as that call offsets them; every other step is row by row)."""
     pts = np.asarray(points, dtype=np.float64)
     n, p, d = pts.shape
     if n == 0:
@@ -107,21 +114,42 @@ def resample_polylines(points: np.ndarray, valid: np.ndarray, count: int) -> np.
     s = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)  # [N, P]
     total = s[:, -1]  # [N]
     t = np.linspace(0.0, 1.0, count)[None] * total[:, None]  # [N, count]
-    # Row-offset both so that one sorted search serves every row.
-    offset = (np.arange(n) * (total.max() + 1.0))[:, None]
-    idx = np.searchsorted((s + offset).ravel(), (t + offset).ravel(), side="right").reshape(n, count)
-    idx = idx - 1 - (np.arange(n) * p)[:, None]
+    # Row-offset both so that one sorted search serves every row of a group.
+    idx = np.empty((n, count), dtype=np.intp)
+    start = 0
+    for size in sizes:
+        if size == 0:
+            continue
+        rows = slice(start, start + size)
+        offset = (np.arange(size) * (total[rows].max() + 1.0))[:, None]
+        found = np.searchsorted((s[rows] + offset).ravel(), (t[rows] + offset).ravel(), side="right")
+        idx[rows] = found.reshape(size, count) - 1 - (np.arange(size) * p)[:, None]
+        start += size
     idx = np.clip(idx, 0, np.maximum(last - 1, 0)[:, None])  # [N, count] segment start
-    rows = np.arange(n)[:, None]
-    s0, s1 = s[rows, idx], s[rows, np.minimum(idx + 1, last[:, None])]
+    rows_ = np.arange(n)[:, None]
+    nxt = np.minimum(idx + 1, last[:, None])
+    s0, s1 = s[rows_, idx], s[rows_, nxt]
     span = s1 - s0
     frac = np.where(span > 0, (t - s0) / np.where(span > 0, span, 1.0), 0.0)[..., None]  # [N, count, 1]
-    a, b = pts[rows, idx], pts[rows, np.minimum(idx + 1, last[:, None])]
+    a, b = pts[rows_, idx], pts[rows_, nxt]
     out = a + frac * (b - a)
     degenerate = (total <= 1e-9) | (num == 1)
     if degenerate.any():
         out[degenerate] = pts[degenerate, :1]
     return out
+
+
+def pad_prefix(
+    flat: np.ndarray, counts: np.ndarray, width: int, fill: float | int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``counts`` [N] consecutive entries of ``flat`` [sum counts, ...] as one prefix-padded
+    [N, width, ...] array (padding ``fill``, dtype of ``flat``) and its valid [N, width] mask;
+    ``width`` >= every count. The one padding of :func:`pad_polylines`, :func:`pad_ids` and the readers."""
+    valid = np.arange(width)[None] < counts[:, None]  # [N, width]
+    shape = (len(counts), width, *flat.shape[1:])
+    out = np.zeros(shape, dtype=flat.dtype) if fill == 0 else np.full(shape, fill, dtype=flat.dtype)
+    out[valid] = flat  # row-major order of valid matches the order of flat
+    return out, valid
 
 
 def pad_polylines(lines: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -130,17 +158,20 @@ def pad_polylines(lines: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.nda
     parts = [np.asarray(x, dtype=np.float64).reshape(-1, dim) for x in lines]
     counts = np.fromiter((len(x) for x in parts), dtype=np.int64, count=n)
     p = max(int(counts.max()) if n else 0, 1)
-    valid = np.arange(p)[None] < counts[:, None]  # [N, P]
-    out = np.zeros((n, p, dim), dtype=np.float64)
-    if n and counts.sum():
-        out[valid] = np.concatenate(parts)  # row-major order of valid matches the concatenation
-    return out, valid
+    return pad_prefix(np.concatenate(parts) if n else np.zeros((0, dim)), counts, p)
 
 
 def pad_ids(rows: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
     """Per-row id lists -> (ids [N, S] padded with NO_LANE, valid [N, S]); S >= 1."""
     n = len(rows)
-    s = max([len(r) for r in rows] + [1])
+    counts = np.fromiter(map(len, rows), dtype=np.int64, count=n)
+    s = max(int(counts.max()) if n else 0, 1)
+    flat = list(chain.from_iterable(rows))
+    if set(map(type, flat)) <= {int}:  # Python ints (the readers'): one assignment, not one per row
+        try:
+            return pad_prefix(np.fromiter(flat, np.int64, count=len(flat)), counts, s, NO_LANE)
+        except OverflowError:
+            pass  # an id beyond int64: the loop below raises as it always did
     out = np.full((n, s), NO_LANE, dtype=np.int64)
     valid = np.zeros((n, s), dtype=bool)
     for i, r in enumerate(rows):
@@ -375,24 +406,42 @@ class LaneGraph:
         right_neighbor_id: list[int | None],
         left_mark_type: list[str] | None = None,
         right_mark_type: list[str] | None = None,
+        *,
+        checked: bool = False,
     ) -> LaneGraph:
         """:meth:`build` from boundaries already padded: [N, P, 3] with prefix masks [N, P] (a reader
         that holds every point in one array skips a per-lane Python pass). Successors and
-        predecessors are per-lane id lists, or already padded as :func:`pad_ids` pads them."""
+        predecessors are per-lane id lists, or already padded as :func:`pad_ids` pads them.
+
+        ``checked``: the caller has made both boundaries float64 arrays of one width whose padding
+        is zero and has raised its own error for any boundary with fewer than 2 points or a
+        non-finite coordinate (the AV2 reader); this skips redoing that. The graph's own checks
+        (``__post_init__``) run either way."""
         n = len(lane_id)
         lbv, rbv = left_boundary_valid, right_boundary_valid
-        lb = np.where(lbv[..., None], left_boundary_m, 0.0)  # [N, P, 3] padding zeroed
-        rb = np.where(rbv[..., None], right_boundary_m, 0.0)
-        short = (lbv.sum(1) < 2) | (rbv.sum(1) < 2)  # [N]
-        if short.any() or not (np.isfinite(lb).all() and np.isfinite(rb).all()):
-            finite = np.isfinite(lb).all((1, 2)) & np.isfinite(rb).all((1, 2))  # [N]
-            for k in np.flatnonzero(short | ~finite)[:1]:
-                _check(not short[k], f"lane {lane_id[k]} has a boundary of < 2 points")
-                _check(False, f"lane {lane_id[k]} boundary is not finite")
-        centre = 0.5 * (
-            resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
-            + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS)
-        )  # [N, CENTERLINE_POINTS, 2]
+        if checked:
+            lb, rb = left_boundary_m, right_boundary_m
+        else:
+            lb = np.where(lbv[..., None], left_boundary_m, 0.0)  # [N, P, 3] padding zeroed
+            rb = np.where(rbv[..., None], right_boundary_m, 0.0)
+            short = (lbv.sum(1) < 2) | (rbv.sum(1) < 2)  # [N]
+            if short.any() or not (np.isfinite(lb).all() and np.isfinite(rb).all()):
+                finite = np.isfinite(lb).all((1, 2)) & np.isfinite(rb).all((1, 2))  # [N]
+                for k in np.flatnonzero(short | ~finite)[:1]:
+                    _check(not short[k], f"lane {lane_id[k]} has a boundary of < 2 points")
+                    _check(False, f"lane {lane_id[k]} boundary is not finite")
+        same = lb.shape == rb.shape and lbv.shape == rbv.shape and lb.dtype == rb.dtype
+        if same and lbv.dtype == rbv.dtype == bool and n:
+            # Both sides in one pass; each side resampled exactly as its own call resamples it.
+            both = _resample_groups(
+                np.concatenate([lb[..., :2], rb[..., :2]]), np.concatenate([lbv, rbv]), CENTERLINE_POINTS, (n, n)
+            )
+            centre = 0.5 * (both[:n] + both[n:])  # [N, CENTERLINE_POINTS, 2]
+        else:
+            centre = 0.5 * (
+                resample_polylines(lb[..., :2], lbv, CENTERLINE_POINTS)
+                + resample_polylines(rb[..., :2], rbv, CENTERLINE_POINTS)
+            )  # [N, CENTERLINE_POINTS, 2]
         succ, succ_v = successors if isinstance(successors, tuple) else pad_ids(successors)
         pred, pred_v = predecessors if isinstance(predecessors, tuple) else pad_ids(predecessors)
         marks_l = left_mark_type if left_mark_type is not None else ["UNKNOWN"] * n

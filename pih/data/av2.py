@@ -30,6 +30,7 @@ from pih.scene import (
     MapAreas,
     Scene,
     pad_ids,
+    pad_prefix,
     unpad,
 )
 
@@ -131,23 +132,27 @@ class MapData:
 _XYZ = operator.itemgetter("x", "y", "z")
 
 
-def _xyz(items: list) -> np.ndarray:
-    """[P, 3] coordinates of AV2 points that all have x, y and z. Raises on anything else (the
-    caller then takes its checked path, which says what is wrong)."""
-    return np.fromiter(chain.from_iterable(map(_XYZ, items)), np.float64, count=3 * len(items)).reshape(-1, 3)
+def _xyz(items, count: int | None = None) -> np.ndarray:
+    """[P, 3] coordinates of AV2 points (a list, or an iterable of ``count`` points) that all have
+    x, y and z. Raises on anything else (the caller then takes its checked path, which says what
+    is wrong)."""
+    n = len(items) if count is None else count
+    return np.fromiter(chain.from_iterable(map(_XYZ, items)), np.float64, count=3 * n).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
 class _LaneColumns:
     """The lane segments of a map archive as columns, before validation of the geometry.
 
-    points [sum P, 3] every boundary point, boundary by boundary (left of lane 0, right of lane 0,
-    left of lane 1, ...); counts [2N] points per boundary; successors / predecessors (ids [N, S],
+    left_points / right_points [sum P, 3] every left (right) boundary point, lane by lane;
+    left_counts / right_counts [N] points per boundary; successors / predecessors (ids [N, S],
     valid [N, S]) with dangling references already dropped (``dangling`` counts every one dropped).
     """
 
-    points: np.ndarray
-    counts: np.ndarray
+    left_points: np.ndarray
+    right_points: np.ndarray
+    left_counts: np.ndarray
+    right_counts: np.ndarray
     is_intersection: list
     lane_type: list
     successors: tuple[np.ndarray, np.ndarray]
@@ -163,66 +168,90 @@ _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 #: Most timesteps a scenario file may declare (AV2 has 110; this only bounds a hostile file).
 MAX_TIMESTEPS = 100_000
 
+#: The fields of a lane segment the reader uses, and the value of each when the lane lacks it.
+_LANE_FIELDS: tuple[tuple[str, object], ...] = (
+    ("left_lane_boundary", None),
+    ("right_lane_boundary", None),
+    ("is_intersection", False),
+    ("lane_type", "VEHICLE"),
+    ("left_lane_mark_type", "UNKNOWN"),
+    ("right_lane_mark_type", "UNKNOWN"),
+    ("successors", None),
+    ("predecessors", None),
+    ("left_neighbor_id", None),
+    ("right_neighbor_id", None),
+)
+#: Every field of a lane in one C call (a lane lacking one takes the ``.get`` form).
+_LANE_GET = operator.itemgetter(*(k for k, _ in _LANE_FIELDS))
+_NONE_TYPE = type(None)
+_LANE_TYPE_SET = frozenset(LANE_TYPES)
+
+
+def _lane_field_rows(segs: list) -> list[tuple]:
+    try:
+        return list(map(_LANE_GET, segs))
+    except KeyError:  # an optional field left out: its default, as dict.get gives it
+        return [tuple(v.get(k, d) for k, d in _LANE_FIELDS) for v in segs]
+
 
 def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
     """:func:`_lane_columns_checked` for a well-formed archive, with whole-map list and numpy
     passes instead of one Python pass per lane and point. None (or an exception) when anything
     is unusual: the checked path then builds the columns or raises its one-line error."""
     n = len(segs)
-    bounds = [b for v in segs for b in (v["left_lane_boundary"], v["right_lane_boundary"])]  # [2N]
-    counts = np.fromiter(map(len, bounds), np.int64, count=2 * n)
-    points = _xyz(list(chain.from_iterable(bounds)))  # [sum P, 3]
-    lane_type = [str(v.get("lane_type", "VEHICLE")) for v in segs]
-    if not set(lane_type) <= set(LANE_TYPES):
-        return None
+    lb, rb, inter, lane_type, lm, rm, succ, pred, ln, rn = zip(*_lane_field_rows(segs))
+    left_counts = np.fromiter(map(len, lb), np.int64, count=n)
+    right_counts = np.fromiter(map(len, rb), np.int64, count=n)
+    left_points = _xyz(chain.from_iterable(lb), int(left_counts.sum()))  # [sum P, 3]
+    right_points = _xyz(chain.from_iterable(rb), int(right_counts.sum()))
+    if not set(map(type, inter)) <= {bool} or not set(lane_type) <= _LANE_TYPE_SET:
+        return None  # a non-boolean is_intersection, an unknown lane type: the checked path names the lane
     known = set(ids)
     dangling = 0
 
-    def refs(key: str) -> tuple[np.ndarray, np.ndarray]:
+    def refs(column: tuple) -> tuple[np.ndarray, np.ndarray]:
         nonlocal dangling
-        rows = [v.get(key) or [] for v in segs]
+        rows = column if set(map(type, column)) <= {list} else [x or [] for x in column]
         raw = list(chain.from_iterable(rows))
-        if not all(type(r) is list for r in rows) or not all(type(x) in (int, str) for x in raw):
-            raise TypeError(key)  # a malformed reference: the checked path names it
+        types = set(map(type, raw))
+        if not set(map(type, rows)) <= {list} or not types <= {int, str}:
+            raise TypeError("reference")  # a malformed reference: the checked path names it
         per_lane = np.fromiter(map(len, rows), np.int64, count=n)  # [N]
-        flat = list(map(int, raw))  # a digit string converts, as lane ids do
-        flat_ids = np.asarray(flat, dtype=np.int64)  # an id beyond int64 raises: the checked path drops it
-        if known.issuperset(flat):  # the common case: a prefix mask, as pad_ids pads
-            valid = np.arange(max(int(per_lane.max()), 1))[None] < per_lane[:, None]  # [N, S]
-            out = np.full(valid.shape, NO_LANE, dtype=np.int64)
-            out[valid] = flat_ids  # row-major order of valid matches the lanes' order
-            return out, valid
+        flat = list(map(int, raw)) if str in types else raw  # a digit string converts, as lane ids do
+        flat_ids = np.fromiter(flat, np.int64, count=len(flat))  # an id beyond int64 raises: the checked path drops it
+        if known.issuperset(flat):  # the common case: every reference kept
+            return pad_prefix(flat_ids, per_lane, max(int(per_lane.max()), 1), NO_LANE)
         keep = np.fromiter(map(known.__contains__, flat), bool, count=len(flat))
         dangling += int(len(flat) - np.count_nonzero(keep))
-        owner = np.repeat(np.arange(n), per_lane)[keep]  # [K] lane of each kept reference
-        kept = np.bincount(owner, minlength=n)  # [N]
-        slot = np.arange(len(owner)) - (np.cumsum(kept) - kept)[owner]
-        out = np.full((n, max(int(kept.max()), 1)), NO_LANE, dtype=np.int64)  # [N, S]
-        valid = np.zeros(out.shape, dtype=bool)
-        out[owner, slot] = flat_ids[keep]
-        valid[owner, slot] = True
-        return out, valid
+        kept = np.bincount(np.repeat(np.arange(n), per_lane)[keep], minlength=n)  # [N] references kept per lane
+        return pad_prefix(flat_ids[keep], kept, max(int(kept.max()), 1), NO_LANE)
 
-    def neighbours(key: str) -> list[int | None]:
+    def neighbours(column: tuple) -> list[int | None]:
         nonlocal dangling
-        raw = [v.get(key) for v in segs]
-        if not all(x is None or type(x) in (int, str) for x in raw):
-            raise TypeError(key)  # a malformed neighbour: the checked path names it
-        conv = [None if x is None else int(x) for x in raw]
-        dangling += sum(1 for x in conv if x is not None and x not in known)
-        return [x if x is None or x in known else None for x in conv]
+        types = set(map(type, column))
+        if not types <= {int, str, _NONE_TYPE}:
+            raise TypeError("neighbour")  # a malformed neighbour: the checked path names it
+        conv = [None if x is None else int(x) for x in column] if str in types else list(column)
+        absent = set(conv) - known
+        absent.discard(None)
+        if not absent:
+            return conv
+        dangling += sum(1 for x in conv if x in absent)
+        return [None if x in absent else x for x in conv]
 
     return _LaneColumns(
-        points=points,
-        counts=counts,
-        is_intersection=[bool(v.get("is_intersection", False)) for v in segs],
-        lane_type=lane_type,
-        successors=refs("successors"),
-        predecessors=refs("predecessors"),
-        left_neighbor_id=neighbours("left_neighbor_id"),
-        right_neighbor_id=neighbours("right_neighbor_id"),
-        left_mark_type=[str(v.get("left_lane_mark_type", "UNKNOWN")) for v in segs],
-        right_mark_type=[str(v.get("right_lane_mark_type", "UNKNOWN")) for v in segs],
+        left_points=left_points,
+        right_points=right_points,
+        left_counts=left_counts,
+        right_counts=right_counts,
+        is_intersection=list(inter),
+        lane_type=list(lane_type),
+        successors=refs(succ),
+        predecessors=refs(pred),
+        left_neighbor_id=neighbours(ln),
+        right_neighbor_id=neighbours(rn),
+        left_mark_type=list(lm) if set(map(type, lm)) <= {str} else [str(x) for x in lm],
+        right_mark_type=list(rm) if set(map(type, rm)) <= {str} else [str(x) for x in rm],
         dangling=dangling,
     )
 
@@ -285,7 +314,12 @@ def _lane_columns_checked(segs: list, ids: list[int], path: Path) -> _LaneColumn
         lane_type = str(v.get("lane_type", "VEHICLE"))
         if lane_type not in LANE_TYPES:
             raise DataFormatError(path, f"lane {lane_id} has unknown lane_type {lane_type!r}")
-        cols["inter"].append(bool(v.get("is_intersection", False)))
+        inter = v.get("is_intersection", False)
+        if type(inter) is not bool:  # "false" (text), 0, null: bool() would read "false" as True
+            raise DataFormatError(
+                path, f"lane {lane_id} is_intersection must be true or false, not {json.dumps(inter)}"
+            )
+        cols["inter"].append(inter)
         cols["type"].append(lane_type)
         cols["succ"].append(refs(v, "successors"))
         cols["pred"].append(refs(v, "predecessors"))
@@ -297,9 +331,13 @@ def _lane_columns_checked(segs: list, ids: list[int], path: Path) -> _LaneColumn
         pts = np.array(flat, dtype=np.float64).reshape(-1, 3)
     except (TypeError, ValueError) as e:
         raise DataFormatError(path, f"a lane boundary has a malformed point ({e})") from None
+    n_pts = np.asarray(counts, dtype=np.int64)  # [2N] left of lane 0, right of lane 0, left of lane 1, ...
+    left_pt = np.repeat(np.arange(len(n_pts)) % 2 == 0, n_pts)  # [sum P] True: a left boundary's point
     return _LaneColumns(
-        points=pts,
-        counts=np.asarray(counts, dtype=np.int64),
+        left_points=pts[left_pt],
+        right_points=pts[~left_pt],
+        left_counts=n_pts[0::2],
+        right_counts=n_pts[1::2],
         is_intersection=cols["inter"],
         lane_type=cols["type"],
         successors=pad_ids(cols["succ"]),
@@ -336,30 +374,27 @@ def read_map(path: Path | str) -> MapData:
         cols = None
     if cols is None:
         cols = _lane_columns_checked(segs, ids, path)
-    pts, n_pts = cols.points, cols.counts
-    bad_boundaries: np.ndarray | list = []  # the common case (every boundary long enough and finite) skips the search
-    if not (n_pts.min() >= 2 and np.isfinite(pts).all()):
-        start = np.concatenate([[0], np.cumsum(n_pts)])
-        finite = np.isfinite(pts).all(1)
-        bad_boundaries = np.flatnonzero(
-            (n_pts < 2) | ~np.logical_and.reduceat(np.append(finite, True), start[:-1]) if len(pts) else n_pts < 2
-        )
-    for k in bad_boundaries:
-        what = f"lane {ids[k // 2]} {('left', 'right')[k % 2]}_lane_boundary"
-        raise DataFormatError(
-            path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else f"{what} has non-finite coordinates"
-        )
-    # Padded [N, P, 3] boundaries: boundary b of lane b // 2, left when b is even; each row's valid
-    # entries are a prefix, and their row-major order is that of the points.
-    width = max(int(n_pts.max()), 1)
-    side_of = np.repeat(np.arange(len(n_pts)) % 2 == 0, n_pts)  # [sum P] True: a left boundary's point
-    padded = {}
-    for side, mine in (("left", side_of), ("right", ~side_of)):
-        per_lane = n_pts[0 if side == "left" else 1 :: 2]  # [N]
-        v = np.arange(width)[None] < per_lane[:, None]  # [N, P]
-        b = np.zeros((len(ids), width, 3))
-        b[v] = pts[mine]
-        padded[side] = (b, v)
+    lc, rc = cols.left_counts, cols.right_counts
+    lp, rp = cols.left_points, cols.right_points
+    # The common case (every boundary long enough and finite) skips the search for the first bad one.
+    if not (lc.min() >= 2 and rc.min() >= 2 and np.isfinite(lp).all() and np.isfinite(rp).all()):
+        bad = []  # [N] per side: True where the boundary is short or has a non-finite point
+        for counts, pts in ((lc, lp), (rc, rp)):
+            finite = np.isfinite(pts).all(1)
+            start = np.concatenate([[0], np.cumsum(counts)])[:-1]
+            bad.append(
+                (counts < 2) | ~np.logical_and.reduceat(np.append(finite, True), start) if len(pts) else counts < 2
+            )
+        n_pts = np.stack([lc, rc], 1).ravel()  # [2N] boundary k: lane k // 2, left when k is even
+        for k in np.flatnonzero(np.stack(bad, 1).ravel())[:1]:
+            what = f"lane {ids[k // 2]} {('left', 'right')[k % 2]}_lane_boundary"
+            raise DataFormatError(
+                path, f"{what} has fewer than 2 points" if n_pts[k] < 2 else f"{what} has non-finite coordinates"
+            )
+    # Padded [N, P, 3] boundaries of one width (the widest boundary's, either side): prefix masks.
+    width = max(int(lc.max()), int(rc.max()), 1)
+    left = pad_prefix(lp, lc, width)
+    right = pad_prefix(rp, rc, width)
     if cols.dangling:
         warnings.warn(
             f"{path}: dropped {cols.dangling} lane references to lanes absent from the map",
@@ -369,8 +404,8 @@ def read_map(path: Path | str) -> MapData:
     try:
         lanes = LaneGraph.from_padded(
             ids,
-            *padded["left"],
-            *padded["right"],
+            *left,
+            *right,
             cols.is_intersection,
             cols.lane_type,
             cols.successors,
@@ -379,6 +414,7 @@ def read_map(path: Path | str) -> MapData:
             cols.right_neighbor_id,
             cols.left_mark_type,
             cols.right_mark_type,
+            checked=True,  # float64, zero padding, every boundary >= 2 points and finite: checked above
         )
     except SceneError as e:
         raise DataFormatError(path, str(e)) from None

@@ -240,6 +240,36 @@ def test_successors_pointing_at_absent_lanes_are_dropped(tmp_path):
     assert 123456789 not in s.lanes.successors[row] and s.lanes.left_neighbor_id[row] == -1
 
 
+@pytest.mark.parametrize(
+    ("value", "shown"),
+    [("false", '"false"'), ("true", '"true"'), (0, "0"), (1, "1"), (None, "null"), ([], "[]")],
+    ids=["text-false", "text-true", "zero", "one", "null", "list"],
+)
+def test_a_non_boolean_is_intersection_names_the_lane(tmp_path, value, shown):
+    """Only JSON true / false (or no key: false) is read: bool("false") was True."""
+    d, _, map_json = _copy_scenario(tmp_path)
+    raw = json.loads(map_json.read_text())
+    lanes = list(raw["lane_segments"].values())
+    lanes[3]["is_intersection"] = value
+    map_json.write_text(json.dumps(raw))
+    with pytest.raises(DataFormatError) as got:
+        read_quiet(d)
+    msg = f"lane {lanes[3]['id']} is_intersection must be true or false, not {shown}"
+    assert str(got.value).endswith(msg) and "\n" not in str(got.value)
+
+
+def test_boolean_and_missing_is_intersection_read_as_given(tmp_path):
+    d, _, map_json = _copy_scenario(tmp_path)
+    raw = json.loads(map_json.read_text())
+    lanes = list(raw["lane_segments"].values())
+    lanes[0]["is_intersection"], lanes[1]["is_intersection"] = True, False
+    del lanes[2]["is_intersection"]
+    map_json.write_text(json.dumps(raw))
+    got = read_quiet(d).lanes
+    rows = [got.index_by_id[int(v["id"])] for v in lanes[:3]]
+    assert got.is_intersection[rows].tolist() == [True, False, False]
+
+
 def test_sensor_log_pose_missing_for_an_annotation(tmp_path):
     src = SENSOR_LOGS[0]
     d = tmp_path / src.name

@@ -32,7 +32,7 @@ def _segments(path: Path) -> tuple[list, list[int]]:
 
 
 def _assert_columns_equal(a: av2._LaneColumns, b: av2._LaneColumns) -> None:
-    for name in ("points", "counts"):
+    for name in ("left_points", "right_points", "left_counts", "right_counts"):
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype and np.array_equal(x, y), name
     for name in ("successors", "predecessors"):
@@ -132,6 +132,8 @@ def _first_lane(raw) -> dict:
         (lambda v: v.__setitem__("left_neighbor_id", "abc"), DataFormatError),
         (lambda v: v.__setitem__("right_neighbor_id", [1]), DataFormatError),
         (lambda v: v.__setitem__("id", 2**70), DataFormatError),
+        (lambda v: v.__setitem__("is_intersection", "false"), DataFormatError),
+        (lambda v: v.__setitem__("is_intersection", None), DataFormatError),
     ],
     ids=[
         "no-boundary",
@@ -148,6 +150,8 @@ def _first_lane(raw) -> dict:
         "text-neighbour",
         "list-neighbour",
         "huge-lane-id",
+        "text-intersection",
+        "null-intersection",
     ],
 )
 def test_bad_lanes_raise_the_checked_paths_errors(tmp_path, edit, error):
@@ -321,13 +325,12 @@ def test_padded_boundaries_equal_pad_polylines(path):
     segs, ids = _segments(path)
     cols = av2._lane_columns_checked(segs, ids, path)
     lanes = _read(path).lanes
-    bounds = np.split(cols.points, np.cumsum(cols.counts)[:-1])
-    for side, got, valid in (
-        (0, lanes.left_boundary_m, lanes.left_boundary_valid),
-        (1, lanes.right_boundary_m, lanes.right_boundary_valid),
+    width = max(int(cols.left_counts.max()), int(cols.right_counts.max()))  # both sides share the widest
+    for points, counts, got, valid in (
+        (cols.left_points, cols.left_counts, lanes.left_boundary_m, lanes.left_boundary_valid),
+        (cols.right_points, cols.right_counts, lanes.right_boundary_m, lanes.right_boundary_valid),
     ):
-        ref, ref_valid = pad_polylines(bounds[side::2], 3)
-        width = int(cols.counts.max())  # both sides share the widest boundary's width
+        ref, ref_valid = pad_polylines(np.split(points, np.cumsum(counts)[:-1]), 3)
         assert got.shape == (len(ids), width, 3) and got.dtype == ref.dtype
         assert np.array_equal(got[:, : ref.shape[1]], ref) and not got[:, ref.shape[1] :].any()
         assert np.array_equal(valid[:, : ref.shape[1]], ref_valid) and not valid[:, ref.shape[1] :].any()

@@ -11,6 +11,7 @@ it by name through ``AGENT_INDEX`` / ``ROAD_INDEX``, never by a bare slice.
 from __future__ import annotations
 
 import functools
+import math
 import weakref
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
@@ -72,6 +73,8 @@ AGENT_INDEX = {n: i for i, n in enumerate(AGENT_FEATURES)}
 ROAD_INDEX = {n: i for i, n in enumerate(ROAD_FEATURES)}
 TURN_THRESHOLD_RAD = np.deg2rad(30.0)
 DT_S = 0.1
+_TYPE_ONE_HOT = np.eye(NUM_TYPE_GROUPS)  # row g: the one-hot of type group g (read-only)
+_TYPE_ONE_HOT.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -142,29 +145,26 @@ def agent_features(
     """
     ag = scene.agents
     st = np.where(steps_ok, steps, 0)
-    valid = ag.valid[agent_rows][:, st] & steps_ok[None]  # [A, T]
-    world_pos = ag.position_m[agent_rows][:, st]  # [A, T, 2]
-    pos = frame.agent_from_world(world_pos)
+    rows = agent_rows[:, None]
+    valid = ag.valid[rows, st] & steps_ok  # [A, T]
+    pos = frame.agent_from_world(ag.position_m[rows, st])  # [A, T, 2]
     # Velocity and acceleration from the observed positions themselves (never the stored velocity,
     # which a source may have computed with later samples), smoothed over 0.3 s of the past.
     vel, acc = smoothed_kinematics(pos, valid, DT_S)  # [A, T, 2] each
-    yaw = ag.heading_rad[agent_rows][:, st] - frame.yaw_rad
-    types = np.array([AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows].tolist()], dtype=np.int64)
-    one_hot = np.eye(NUM_TYPE_GROUPS)[types]  # [A, 5]
-    feats = np.concatenate(
-        [
-            pos,
-            vel,
-            acc,
-            np.cos(yaw)[..., None],
-            np.sin(yaw)[..., None],
-            valid[..., None].astype(np.float64),
-            np.broadcast_to(one_hot[:, None], valid.shape + (NUM_TYPE_GROUPS,)),
-        ],
-        axis=-1,
-    )
-    feats = np.where(valid[..., None], feats, 0.0)
-    return feats.astype(np.float32), valid
+    yaw = ag.heading_rad[rows, st] - frame.yaw_rad
+    types = [AGENT_TYPE_GROUPS[t] for t in ag.object_type[agent_rows].tolist()]
+    # Each channel cast into its float32 slot (the values the float64 concatenation had), then
+    # every invalid step zeroed: the result of np.where(valid, feats, 0.0).astype(float32).
+    feats = np.empty(valid.shape + (len(AGENT_FEATURES),), dtype=np.float32)
+    feats[..., 0:2] = pos
+    feats[..., 2:4] = vel
+    feats[..., 4:6] = acc
+    feats[..., 6] = np.cos(yaw)
+    feats[..., 7] = np.sin(yaw)
+    feats[..., 8] = valid
+    feats[..., 9:] = _TYPE_ONE_HOT[types][:, None]
+    feats[~valid] = 0.0
+    return feats, valid
 
 
 # ------------------------------------------------------------------------------- roads
@@ -195,7 +195,8 @@ def lane_turn_direction(centerlines_m: np.ndarray) -> np.ndarray:
     return np.where(change > TURN_THRESHOLD_RAD, 0, np.where(change < -TURN_THRESHOLD_RAD, 2, 1))
 
 
-_LANE_TYPE_INDEX = {t: i for i, t in enumerate(LANE_TYPES)}
+_LANE_TYPE_ARRAY = np.array(LANE_TYPES)
+_TURNS = np.arange(3)  # lane_turn_direction's values: 0 left, 1 straight, 2 right
 
 
 @functools.lru_cache(maxsize=8)
@@ -222,20 +223,15 @@ def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
     s = (piece_k[:, None] + frac[None]) * piece_len[:, None]  # [Q, D]
     owner = np.repeat(lane_row, points)
     pts = batched_interp_polylines(lanes.centerline_m, s.reshape(-1), owner).reshape(len(lane_row), points, 2)
-    turn = lane_turn_direction(lanes.centerline_m) if n else np.zeros(0, dtype=np.int64)
-    ltype = np.array([_LANE_TYPE_INDEX[t] for t in lanes.lane_type.tolist()], dtype=np.int64)
-    attrs = (
-        np.concatenate(
-            [
-                lanes.is_intersection[:, None].astype(np.float64),
-                np.eye(3)[turn],
-                np.eye(len(LANE_TYPES))[ltype],
-            ],
-            axis=-1,
-        )[lane_row]
-        if n
-        else np.zeros((0, 1 + 3 + len(LANE_TYPES)))
-    )
+    # Per lane [N, 7]: is_intersection, turn one-hot, lane-type one-hot (exact 0/1 floats, as
+    # np.eye rows are), then one row per piece. Every lane type is one of LANE_TYPES (LaneGraph
+    # checks), so the comparison with each type is the one-hot of its index.
+    table = np.empty((n, 1 + 3 + len(LANE_TYPES)))
+    table[:, 0] = lanes.is_intersection
+    if n:
+        table[:, 1:4] = lane_turn_direction(lanes.centerline_m)[:, None] == _TURNS
+        table[:, 4:] = lanes.lane_type[:, None] == _LANE_TYPE_ARRAY
+    attrs = table[lane_row]
     out = LanePieces(points_m=pts, lane_row=lane_row, attributes=attrs)
     per_graph[key] = out
     return out
@@ -271,8 +267,11 @@ def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple
     p = pts[near]  # [k, D, 2]
     direc = _gradient_axis1(p)
     direc /= np.maximum(norm_xy(direc)[..., None], 1e-9)
-    attrs = np.broadcast_to(pieces.attributes[near][:, None], (k, d, pieces.attributes.shape[-1]))
-    x[:k] = np.concatenate([p, direc, attrs], axis=-1)
+    # Each channel cast into its float32 slot: the values of the float64 concatenation, cast.
+    xk = x[:k]
+    xk[..., 0:2] = p
+    xk[..., 2:4] = direc
+    xk[..., 4:] = pieces.attributes[near][:, None]
     valid[:k] = True
     lane_id[:k] = lanes.lane_id[pieces.lane_row[near]]
     return x, valid, lane_id
@@ -294,9 +293,16 @@ def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
     xy = points.tolist()
     hypot = np.hypot
     kx, ky = xy[first - 1]
+    # hypot(dx, dy) >= min_step_m decided on dx*dx + dy*dy where that is a billionth away from
+    # min_step_m**2 (far beyond either one's rounding error; overflow and underflow agree);
+    # np.hypot itself, a call per point, only in between, for a NaN, and for a step of 0 or less.
+    m2 = min_step_m * min_step_m
+    hi, lo = (m2 * (1 + 1e-9), m2 * (1 - 1e-9)) if min_step_m > 0 else (math.inf, -math.inf)
     for j in range(first, len(xy)):
         px, py = xy[j]
-        if hypot(px - kx, py - ky) >= min_step_m:
+        dx, dy = px - kx, py - ky
+        d2 = dx * dx + dy * dy
+        if d2 > hi or (not d2 < lo and hypot(dx, dy) >= min_step_m):
             kept.append(j)
             kx, ky = px, py
     lx, ly = xy[-1]

@@ -176,6 +176,32 @@ def test_distance_gated_equals_the_point_by_point_rule():
         assert got.shape == want.shape and np.array_equal(got, want)
 
 
+def test_distance_gated_at_the_threshold_and_odd_steps():
+    """Steps of exactly min_step_m, one ulp either side, tiny, huge, NaN and infinite steps, and
+    thresholds of 0 and below 0: where the squared distance alone cannot decide, np.hypot does."""
+    from pih.features import distance_gated
+
+    half = 0.5
+    near = [half, np.nextafter(half, 0.0), np.nextafter(half, 1.0), 0.5000000001, 0.4999999999]
+    steps = [*near, 0.3, 0.2, 1e-200, 0.0, 0.7]
+    for m in (0.5, 0.0, -1.0, 1e-3):
+        for order in (steps, steps[::-1]):
+            pts = np.zeros((len(order) + 1, 2))
+            pts[1:, 0] = np.cumsum(order)
+            for p in (pts, pts[:, ::-1].copy()):
+                got, want = distance_gated(p, m), _distance_gated_one_by_one(p, m)
+                assert got.shape == want.shape and np.array_equal(got, want), (m, p)
+    # one step after a short one (so the point-by-point part decides it), in several directions
+    for d in [*near, 1e-200, 1e200, 1e-3, 3.0]:
+        for ang in (0.0, 0.3, 1.0, 2.5):
+            p = np.array([[0.0, 0.0], [0.1, 0.0], [d * np.cos(ang), d * np.sin(ang)], [0.0, 0.0]])
+            got, want = distance_gated(p), _distance_gated_one_by_one(p)
+            assert got.shape == want.shape and np.array_equal(got, want), (d, ang)
+    odd = np.array([[0.0, 0.0], [0.1, 0.0], [np.inf, np.nan], [1.0, 1.0], [np.nan, 0.0], [2.0, 2.0]])
+    got, want = distance_gated(odd), _distance_gated_one_by_one(odd)
+    assert got.shape == want.shape and np.array_equal(got, want, equal_nan=True)
+
+
 # ---------------------------------------------------------------- the worker side needs no torch
 
 

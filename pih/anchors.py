@@ -9,6 +9,7 @@ HD map is broken.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,20 @@ class RoadFollowingCandidates:
     valid: np.ndarray
     lane_ids: np.ndarray
     fallback: bool
+
+
+@functools.lru_cache(maxsize=8)
+def _arcs_and_blend(cfg: AnchorConfig) -> tuple[np.ndarray, np.ndarray]:
+    s = cfg.arc_lengths_m
+    w = np.clip(1.0 - s / cfg.blend_m, 0.0, 1.0)[:, None]
+    s.flags.writeable = False
+    w.flags.writeable = False
+    return s, w
+
+
+def anchor_arc_lengths(cfg: AnchorConfig) -> np.ndarray:
+    """cfg.arc_lengths_m, made once per configuration (read-only)."""
+    return _arcs_and_blend(cfg)[0]
 
 
 def straight_path(cfg: AnchorConfig) -> np.ndarray:
@@ -104,14 +119,16 @@ def road_following_candidates(
     # start a path: the foot-point search runs on those rows alone (it is row by row, so their
     # values are the same as on the whole map).
     reach = cfg.start_radius_m + 1.0
-    cx, cy = cl[..., 0], cl[..., 1]
-    near = np.flatnonzero((cx.min(1) <= reach) & (cx.max(1) >= -reach) & (cy.min(1) <= reach) & (cy.max(1) >= -reach))
+    box = (cl.min(1) <= reach) & (cl.max(1) >= -reach)  # [N, 2]: x and y within reach
+    near = np.flatnonzero(box[:, 0] & box[:, 1])
     dist, s_near, t_near = point_to_polylines(cl[near], np.zeros(2))
     agree = t_near[:, 0] >= np.cos(np.deg2rad(cfg.max_heading_diff_deg))
     ok = np.flatnonzero((dist <= cfg.start_radius_m) & agree)
     if len(ok) == 0:
         return fallback()
     starts = near[ok[np.argsort(dist[ok])]]
+    s_starts = cumulative_arc_length(cl[starts])  # [K, C] each start lane's arc length (row by row)
+    start_arc = dict(zip(starts.tolist(), s_starts))
     s_foot = np.zeros(len(cl))
     s_foot[near] = s_near
     tangent = np.zeros((len(cl), 2))
@@ -133,9 +150,8 @@ def road_following_candidates(
             for x in reversed(nxt):
                 stack.append((x, seq + [x], covered + lengths[x]))
 
-    s_query = cfg.arc_lengths_m
+    s_query, w = _arcs_and_blend(cfg)  # w [M, 1]: the foot offset's weight at each waypoint
     reals, seqs = [], []
-    w = np.clip(1.0 - s_query / cfg.blend_m, 0.0, 1.0)[:, None]
     # start lane -> (foot point, rest of the lane, the foot point's fading offset w * foot)
     heads: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     arr = np.empty((len(sequences), m, 2))  # [S, M, 2] every sequence's path
@@ -143,7 +159,7 @@ def road_following_candidates(
         # Polyline: the start lane from the agent's foot point on, then whole successors.
         if st not in heads:
             first = cl[st]
-            s_first = cumulative_arc_length(first)
+            s_first = start_arc[st]
             foot = np.array([_interp(s_foot[st], s_first, first[:, 0]), _interp(s_foot[st], s_first, first[:, 1])])
             heads[st] = (foot, first[s_first > s_foot[st] + 1e-6], w * foot[None])
         foot_xy, rest, offset = heads[st]

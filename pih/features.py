@@ -21,9 +21,16 @@ import numpy as np
 if TYPE_CHECKING:  # torch is imported inside the functions that build tensors: a reader/featuriser
     import torch  # process (a forked `pih eval` worker) never pays for importing it
 
-from pih.anchors import AnchorConfig, RoadFollowingCandidates, road_following_candidates
+from pih.anchors import AnchorConfig, RoadFollowingCandidates, anchor_arc_lengths, road_following_candidates
 from pih.errors import SceneError
-from pih.geometry import Frame2D, batched_interp_polylines, norm_xy, sample_at_arc_lengths, wrap_angle
+from pih.geometry import (
+    Frame2D,
+    batched_interp_polylines,
+    norm_xy,
+    sample_at_arc_lengths,
+    sample_polyline_segments,
+    wrap_angle,
+)
 from pih.kinematics import smoothed_kinematics
 from pih.scene import LANE_TYPES, LaneGraph, Scene
 
@@ -283,7 +290,8 @@ def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple
 def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
     """Drop points closer than ``min_step_m`` to the last kept one, so that observation noise of
     a slow or standing agent does not add arc length to its path."""
-    step = np.hypot(*np.diff(points, axis=0).T)  # [P-1] distance of each point to the one before
+    d = points[1:] - points[:-1]  # np.diff(points, axis=0)
+    step = np.hypot(d[:, 0], d[:, 1])  # [P-1] distance of each point to the one before
     # Up to the first short step every point is kept (each is measured from its kept predecessor);
     # only the rest needs the point-by-point walk, on Python floats (the same differences, and
     # np.hypot on them, as on the array rows, without an array per step).
@@ -318,14 +326,20 @@ def gt_path(future_xy: np.ndarray, future_valid: np.ndarray, cfg: FeatureConfig)
     extended straight along its last direction (real = False there). A standing agent (path
     shorter than standing_path_m) gets a straight path along its heading and no real waypoint.
     """
-    a = cfg.anchors
-    s = a.arc_lengths_m
+    s = anchor_arc_lengths(cfg.anchors)
     pts = np.concatenate([np.zeros((1, 2)), future_xy[future_valid]], axis=0)
     poly = distance_gated(pts)
-    total = float(norm_xy(np.diff(poly, axis=0)).sum()) if len(poly) > 1 else 0.0
+    if len(poly) < 2:
+        total = 0.0
+    else:
+        diffs = poly[1:] - poly[:-1]  # np.diff(poly, axis=0)
+        lengths = norm_xy(diffs)
+        total = float(lengths.sum())
     if total < cfg.standing_path_m:
         return np.stack([s, np.zeros_like(s)], -1), np.zeros(len(s), dtype=bool), True
-    path, real = sample_at_arc_lengths(poly, s)
+    if len(poly) < 2 or poly.dtype != np.float64:  # (distance_gated keeps two points or more)
+        return (*sample_at_arc_lengths(poly, s), False)
+    path, real = sample_polyline_segments(poly, s, diffs, lengths)  # the segments measured once
     return path, real, False
 
 

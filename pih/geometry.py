@@ -76,7 +76,39 @@ def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.n
     short paths). Returns (points [Q, 2], real [Q]) where real marks s <= polyline length.
     """
     pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim == 2 and len(pts) >= 1:
+        diffs = pts[1:] - pts[:-1]
+        return sample_polyline_segments(pts, s_query, diffs, norm_xy(diffs))
+    # Anything else (no point, not [P, 2]) as it always went, errors included.
     s = cumulative_arc_length(pts)
+    total = s[-1]
+    out = np.empty((len(s_query), 2))
+    real = s_query <= total + 1e-9
+    if total < 1e-6:
+        out[:] = pts[0]
+        return out, real & (total > 0)
+    sq = np.minimum(s_query, total)
+    out[:, 0] = np.interp(sq, s, pts[:, 0])
+    out[:, 1] = np.interp(sq, s, pts[:, 1])
+    over = s_query > total
+    if over.any():
+        seg = np.diff(pts, axis=0)
+        seg_len = norm_xy(seg)
+        k = np.flatnonzero(seg_len > 1e-6)[-1]
+        d = seg[k] / seg_len[k]
+        out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
+    return out, real
+
+
+def sample_polyline_segments(
+    pts: np.ndarray, s_query: np.ndarray, diffs: np.ndarray, lengths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_at_arc_lengths` of a float64 [P >= 1, 2] polyline whose segment vectors
+    ``diffs`` [P-1, 2] (``pts[1:] - pts[:-1]``) and lengths ``lengths`` (norm_xy of them) the
+    caller has already computed (the same values, each computed once)."""
+    s = np.empty(len(pts))
+    s[0] = 0.0
+    np.cumsum(lengths, out=s[1:])
     total = s[-1]
     out = np.empty((len(s_query), 2))
     real = s_query <= total + 1e-9
@@ -89,10 +121,8 @@ def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.n
     over = s_query > total
     if over.any():
         # Direction of the last non-degenerate segment.
-        seg = np.diff(pts, axis=0)
-        seg_len = norm_xy(seg)
-        k = np.flatnonzero(seg_len > 1e-6)[-1]
-        d = seg[k] / seg_len[k]
+        k = np.flatnonzero(lengths > 1e-6)[-1]
+        d = diffs[k] / lengths[k]
         out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
     return out, real
 
@@ -147,7 +177,9 @@ def point_to_polylines(points: np.ndarray, query: np.ndarray) -> tuple[np.ndarra
     k = d.argmin(-1)
     rows = np.arange(len(points))
     seg_len = np.sqrt(ab2)
-    s_start = np.concatenate([np.zeros((len(points), 1)), np.cumsum(seg_len, -1)], -1)
+    s_start = np.empty(seg_len.shape[:-1] + (seg_len.shape[-1] + 1,))  # [0, cumsum(seg_len)] per line
+    s_start[:, 0] = 0.0
+    np.cumsum(seg_len, -1, out=s_start[:, 1:])
     s_foot = s_start[rows, k] + t[rows, k] * seg_len[rows, k]
     tangent = ab[rows, k] / seg_len[rows, k, None]
     return d[rows, k], s_foot, tangent

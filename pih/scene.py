@@ -109,11 +109,14 @@ def _resample_groups(points: np.ndarray, valid: np.ndarray, count: int, sizes: t
     num = valid.sum(1)  # [N]
     _check(bool((num >= 1).all()), "a polyline to resample has no valid point")
     last = np.maximum(num - 1, 0)
-    seg = np.linalg.norm(np.diff(pts[..., :2], axis=1), axis=-1)  # [N, P-1]
+    # Segment lengths as np.linalg.norm computes them (sqrt of the reduced squares), without its wrapper.
+    step = pts[:, 1:, :2] - pts[:, :-1, :2]  # [N, P-1, 2]
+    seg = np.sqrt(np.add.reduce(step * step, axis=-1))  # [N, P-1]
     seg = np.where(np.arange(p - 1)[None] < last[:, None], seg, 0.0)  # padding adds no length
-    s = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)  # [N, P]
+    s = np.zeros((n, p))  # [N, P] arc length at each point
+    np.cumsum(seg, axis=1, out=s[:, 1:])
     total = s[:, -1]  # [N]
-    t = np.linspace(0.0, 1.0, count)[None] * total[:, None]  # [N, count]
+    t = _unit_steps(count)[None] * total[:, None]  # [N, count]
     # Row-offset both so that one sorted search serves every row of a group.
     idx = np.empty((n, count), dtype=np.intp)
     start = 0
@@ -125,18 +128,35 @@ def _resample_groups(points: np.ndarray, valid: np.ndarray, count: int, sizes: t
         found = np.searchsorted((s[rows] + offset).ravel(), (t[rows] + offset).ravel(), side="right")
         idx[rows] = found.reshape(size, count) - 1 - (np.arange(size) * p)[:, None]
         start += size
-    idx = np.clip(idx, 0, np.maximum(last - 1, 0)[:, None])  # [N, count] segment start
-    rows_ = np.arange(n)[:, None]
-    nxt = np.minimum(idx + 1, last[:, None])
-    s0, s1 = s[rows_, idx], s[rows_, nxt]
-    span = s1 - s0
-    frac = np.where(span > 0, (t - s0) / np.where(span > 0, span, 1.0), 0.0)[..., None]  # [N, count, 1]
-    a, b = pts[rows_, idx], pts[rows_, nxt]
-    out = a + frac * (b - a)
+    idx = np.minimum(np.maximum(idx, 0), np.maximum(last - 1, 0)[:, None])  # [N, count] segment start
+    base = (np.arange(n) * p)[:, None]
+    i0 = base + idx  # [N, count] flat indices of each segment's two ends
+    i1 = base + np.minimum(idx + 1, last[:, None])
+    s_flat = s.ravel()
+    s0 = s_flat[i0]
+    span = s_flat[i1] - s0
+    pos = span > 0
+    frac = np.where(pos, (t - s0) / np.where(pos, span, 1.0), 0.0)[..., None]  # [N, count, 1]
+    pts_flat = pts.reshape(n * p, d)
+    a = pts_flat[i0]
+    out = a + frac * (pts_flat[i1] - a)
     degenerate = (total <= 1e-9) | (num == 1)
     if degenerate.any():
         out[degenerate] = pts[degenerate, :1]
     return out
+
+
+_UNIT_STEPS: dict[int, np.ndarray] = {}
+
+
+def _unit_steps(count: int) -> np.ndarray:
+    """``np.linspace(0, 1, count)``, made once per count (read-only)."""
+    steps = _UNIT_STEPS.get(count)
+    if steps is None:
+        steps = np.linspace(0.0, 1.0, count)
+        steps.flags.writeable = False
+        _UNIT_STEPS[count] = steps
+    return steps
 
 
 def pad_prefix(

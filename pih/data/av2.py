@@ -68,10 +68,14 @@ def _read_json(path: Path) -> dict:
     # orjson: a map archive decodes ~3x faster than with the json module (reading is most of `pih eval`).
     import orjson
 
-    if not path.is_file():
-        raise DataFormatError(path, "file is missing")
     try:
-        data = orjson.loads(path.read_bytes())
+        text = path.read_bytes()  # no stat before: a missing file is told apart below
+    except OSError:
+        if not path.is_file():
+            raise DataFormatError(path, "file is missing") from None
+        raise
+    try:
+        data = orjson.loads(text)
     except orjson.JSONDecodeError as e:
         raise DataFormatError(path, f"not valid JSON ({e})") from None
     if not isinstance(data, dict):
@@ -365,7 +369,7 @@ def read_map(path: Path | str) -> MapData:
         ids = [int(v["id"]) for v in raw.values()]
     except (KeyError, TypeError, ValueError) as e:
         raise DataFormatError(path, f"a lane segment has no valid id ({e})") from None
-    if not all(_INT64_MIN <= i <= _INT64_MAX for i in ids):
+    if not (min(ids) >= _INT64_MIN and max(ids) <= _INT64_MAX):
         raise DataFormatError(path, "a lane segment id is outside the 64-bit integer range")
     segs = list(raw.values())
     try:
@@ -422,6 +426,12 @@ def read_map(path: Path | str) -> MapData:
     areas_raw = data.get("drivable_areas") or {}
     cross_raw = data.get("pedestrian_crossings") or {}
     try:
+        areas = _areas_fast(areas_raw, cross_raw)
+    except Exception:  # noqa: BLE001 - anything unusual: the checked path below says what is wrong
+        areas = None
+    if areas is not None:
+        return MapData(lanes=lanes, areas=areas)
+    try:
         drivable = {
             int(v.get("id", k)): _points(v["area_boundary"], path, f"drivable area {k}") for k, v in areas_raw.items()
         }
@@ -435,6 +445,41 @@ def read_map(path: Path | str) -> MapData:
     except (KeyError, TypeError, ValueError) as e:
         raise DataFormatError(path, f"malformed drivable area or crossing ({e})") from None
     return MapData(lanes=lanes, areas=MapAreas.build(drivable, cross))
+
+
+def _areas_fast(areas_raw: dict, cross_raw: dict) -> MapAreas | None:
+    """What read_map's checked area path and :meth:`MapAreas.build` give for well-formed areas
+    (dicts of unique ids whose polygons and edges are non-empty lists of x, y, z points), with one
+    numpy pass per kind of polyline; None (or an exception) for anything else."""
+    if type(areas_raw) is not dict or type(cross_raw) is not dict:
+        return None
+    area_ids = [int(v.get("id", k)) for k, v in areas_raw.items()]
+    cross_ids = [int(v.get("id", k)) for k, v in cross_raw.items()]
+    if len(set(area_ids)) != len(area_ids) or len(set(cross_ids)) != len(cross_ids):
+        return None  # a repeated id: the dict of the checked path keeps the last polygon
+    area_vals, cross_vals = areas_raw.values(), cross_raw.values()
+    padded = []
+    for lines in (
+        [v["area_boundary"] for v in area_vals],
+        [v["edge1"] for v in cross_vals],
+        [v["edge2"] for v in cross_vals],
+    ):
+        counts = np.fromiter(map(len, lines), np.int64, count=len(lines))
+        if len(lines) and counts.min() == 0:
+            return None  # an empty polygon: MapAreas.build raises its error
+        points = _xyz(chain.from_iterable(lines), int(counts.sum()))  # [sum P, 3]
+        padded.append(pad_prefix(points, counts, max(int(counts.max()) if len(lines) else 0, 1)))
+    (da, dav), (e1, e1v), (e2, e2v) = padded
+    return MapAreas(
+        drivable_area_id=np.asarray(area_ids, dtype=np.int64),
+        drivable_area_m=da,
+        drivable_area_valid=dav,
+        crosswalk_id=np.asarray(cross_ids, dtype=np.int64),
+        crosswalk_edge1_m=e1,
+        crosswalk_edge1_valid=e1v,
+        crosswalk_edge2_m=e2,
+        crosswalk_edge2_valid=e2v,
+    )
 
 
 def map_to_json(lanes: LaneGraph, areas: MapAreas) -> dict:
@@ -484,9 +529,12 @@ def map_to_json(lanes: LaneGraph, areas: MapAreas) -> dict:
 def scenario_files(folder: Path | str) -> tuple[Path, Path]:
     """(parquet, map json) of a scenario folder, with a one-line error if either is missing."""
     folder = Path(folder)
-    if not folder.is_dir():
-        raise DataFormatError(folder, "not a directory")
-    names = sorted(os.listdir(folder))  # one listing, not two globs
+    try:
+        names = sorted(os.listdir(folder))  # one listing, not two globs (nor a stat before it)
+    except OSError:
+        if not folder.is_dir():
+            raise DataFormatError(folder, "not a directory") from None
+        raise
     parquets = [folder / n for n in names if n.startswith("scenario_") and n.endswith(".parquet")]
     maps = [folder / n for n in names if n.startswith("log_map_archive_") and n.endswith(".json")]
     if not parquets:
@@ -499,7 +547,13 @@ def scenario_files(folder: Path | str) -> tuple[Path, Path]:
 
 
 def is_scenario_dir(folder: Path) -> bool:
-    return folder.is_dir() and any(folder.glob("scenario_*.parquet"))
+    """Whether ``folder`` is a folder holding a ``scenario_*.parquet`` entry (one listing: what
+    ``folder.is_dir() and any(folder.glob("scenario_*.parquet"))`` says)."""
+    try:
+        names = os.listdir(folder)
+    except OSError:  # not a folder, or not readable (glob finds nothing there either)
+        return False
+    return any(n.startswith("scenario_") and n.endswith(".parquet") for n in names)
 
 
 def find_scenario_dirs(root: Path | str) -> list[Path]:
@@ -518,6 +572,8 @@ def _is_text(col) -> bool:
     return pa.types.is_string(col.type) or pa.types.is_large_string(col.type)
 
 
+#: The motion columns of a scenario file, in the order of the finite check's errors.
+_MOTION_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 #: The text columns of a scenario file; the fast read takes them as the dictionaries parquet stores.
 _TEXT_COLUMNS = ("track_id", "object_type", "scenario_id", "focal_track_id", "city", "slice_id")
 
@@ -540,11 +596,14 @@ def _clean_dict(col) -> _Dict | None:
     if col.num_chunks != 1:
         return None
     arr = col.chunk(0)
-    if not pa.types.is_dictionary(arr.type) or arr.null_count or not _is_text(arr.dictionary):
+    if not pa.types.is_dictionary(arr.type) or arr.null_count:
         return None
-    values = arr.dictionary.to_pylist()
+    dictionary = arr.dictionary  # a new wrapper on every access: taken once
+    if not _is_text(dictionary) or dictionary.null_count:
+        return None
+    values = dictionary.to_pylist()
     codes = arr.indices.to_numpy(zero_copy_only=False)
-    if arr.dictionary.null_count or len(set(values)) != len(values) or len(codes) == 0:
+    if len(set(values)) != len(values) or len(codes) == 0:
         return None
     if len(values) > 1 and not np.bincount(codes, minlength=len(values)).all():  # one value: every row has it
         return None
@@ -596,7 +655,10 @@ def _read_scenario_table(path: Path) -> tuple:
     try:
         source = pa.BufferReader(path.read_bytes())
         table = pq.ParquetFile(source, pre_buffer=False, read_dictionary=_TEXT_COLUMNS).read(use_threads=False)
-        col: dict = {c: table.column(c) for c in table.column_names}
+        names = table.column_names
+        col: dict = dict(zip(names, table.columns))
+        if len(col) != len(names):
+            raise ValueError("a column name repeats")  # the plain read raises table.column's error
         for c in _TEXT_COLUMNS:
             col[c] = _clean_dict(col[c])
             if col[c] is None:
@@ -646,23 +708,33 @@ def read_scenario(folder: Path | str) -> Scene:
         raise DataFormatError(parquet, f"timestep outside 0..{num_t - 1}")
     uniq, agent_idx = _str_codes(col["track_id"])
     a = len(uniq)
+    key = agent_idx * num_t + ts  # [rows] flat (track, timestep) index of each row
     valid = np.zeros((a, num_t), dtype=bool)
-    valid[agent_idx, ts] = True
+    valid.reshape(-1)[key] = True
     if int(np.count_nonzero(valid)) != len(ts):  # two rows share a (track, timestep)
-        key = agent_idx * num_t + ts
         dup = key[np.argsort(key)][np.flatnonzero(np.diff(np.sort(key)) == 0)[0]]
         raise DataFormatError(parquet, f"duplicate rows for track {uniq[dup // num_t]} at timestep {dup % num_t}")
-    for c in ("position_x", "position_y", "heading", "velocity_x", "velocity_y"):
-        bad = ~np.isfinite(df[c].astype(np.float64))
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise DataFormatError(parquet, f"{c} is not finite (track {uniq[agent_idx[i]]}, timestep {ts[i]})")
+    motion = [df[c] for c in _MOTION_COLUMNS]
+    # The common case (every column float64 and finite) in one test; anything else: column by column.
+    stacked = np.stack(motion, -1) if all(x.dtype == np.float64 for x in motion) else None  # [rows, 5]
+    if stacked is None or not np.isfinite(stacked).all():
+        stacked = None
+        for c, x in zip(_MOTION_COLUMNS, motion):
+            bad = ~np.isfinite(x.astype(np.float64))
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise DataFormatError(parquet, f"{c} is not finite (track {uniq[agent_idx[i]]}, timestep {ts[i]})")
     pos = np.zeros((a, num_t, 2))
     vel = np.zeros((a, num_t, 2))
     head = np.zeros((a, num_t))
-    pos[agent_idx, ts] = np.stack([df["position_x"], df["position_y"]], -1)
-    vel[agent_idx, ts] = np.stack([df["velocity_x"], df["velocity_y"]], -1)
-    head[agent_idx, ts] = df["heading"]
+    if stacked is not None:
+        pos.reshape(-1, 2)[key] = stacked[:, 0:2]
+        head.reshape(-1)[key] = stacked[:, 2]
+        vel.reshape(-1, 2)[key] = stacked[:, 3:5]
+    else:
+        pos[agent_idx, ts] = np.stack([df["position_x"], df["position_y"]], -1)
+        vel[agent_idx, ts] = np.stack([df["velocity_x"], df["velocity_y"]], -1)
+        head[agent_idx, ts] = df["heading"]
     # Each agent's type is that of its last row (a later row overwrites an earlier one).
     type_values, type_code = _str_codes(col["object_type"])
     agent_type_code = np.zeros(a, dtype=np.int64)

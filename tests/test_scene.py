@@ -263,3 +263,80 @@ def test_from_padded_takes_padded_successors_and_still_names_a_bad_lane():
     short[0, 1:] = False
     with pytest.raises(SceneError, match=f"lane {lanes.lane_id[0]} has a boundary of < 2 points"):
         LaneGraph.from_padded(**{**args, "left_boundary_valid": short}, successors=succ, predecessors=pred)
+
+
+def test_both_sides_in_one_resample_pass_equal_one_call_per_side_bit_for_bit():
+    """_resample_groups offsets each group's sorted search by that group's own longest line, so
+    one pass over left and right boundaries gives exactly the two calls' bits."""
+    from pih.scene import _resample_groups, pad_polylines, resample_polylines
+
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        n = int(rng.integers(1, 40))
+        scale = 10.0 ** rng.integers(-2, 5, size=2)  # sides of very different lengths
+        sides = []
+        for side in range(2):
+            lines = [np.cumsum(rng.normal(size=(int(rng.integers(1, 25)), 2)), 0) * scale[side] for _ in range(n)]
+            if trial % 4 == 0:
+                lines[0][:] = lines[0][0]  # a degenerate line
+            sides.append(pad_polylines(lines, 2))
+        p = max(sides[0][0].shape[1], sides[1][0].shape[1])
+        (lp, lv), (rp, rv) = [
+            (np.pad(x, ((0, 0), (0, p - x.shape[1]), (0, 0))), np.pad(v, ((0, 0), (0, p - v.shape[1]))))
+            for x, v in sides
+        ]
+        both = _resample_groups(np.concatenate([lp, rp]), np.concatenate([lv, rv]), 20, (n, n))
+        assert both[:n].tobytes() == resample_polylines(lp, lv, 20).tobytes()
+        assert both[n:].tobytes() == resample_polylines(rp, rv, 20).tobytes()
+
+
+def test_from_padded_checked_equals_the_checking_build():
+    """checked=True (boundaries the caller has zero-padded and checked) builds the same graph."""
+    lanes = straight_lanes()
+    args = dict(
+        lane_id=lanes.lane_id,
+        left_boundary_m=np.array(lanes.left_boundary_m),
+        left_boundary_valid=lanes.left_boundary_valid,
+        right_boundary_m=np.array(lanes.right_boundary_m),
+        right_boundary_valid=lanes.right_boundary_valid,
+        is_intersection=lanes.is_intersection,
+        lane_type=lanes.lane_type,
+        successors=(lanes.successors, lanes.successors_valid),
+        predecessors=(lanes.predecessors, lanes.predecessors_valid),
+        left_neighbor_id=[None] * lanes.num_lanes,
+        right_neighbor_id=[None] * lanes.num_lanes,
+    )
+    a, b = LaneGraph.from_padded(**args), LaneGraph.from_padded(**args, checked=True)
+    for f in dataclasses.fields(LaneGraph):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), f.name
+
+
+@pytest.mark.parametrize(
+    "rows",
+    [[[3, 1], [], [7]], [], [[], []], [[np.int64(4)], [2]], [[1.0, 2.0]], [[True]], [["5"]]],
+    ids=["ints", "no-rows", "empty-rows", "numpy-ints", "floats", "bools", "text"],
+)
+def test_pad_ids_equals_one_row_at_a_time(rows):
+    from pih.scene import NO_LANE, pad_ids
+
+    s = max([len(r) for r in rows] + [1])
+    out = np.full((len(rows), s), NO_LANE, dtype=np.int64)
+    valid = np.zeros((len(rows), s), dtype=bool)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+        valid[i, : len(r)] = True
+    got, got_valid = pad_ids(rows)
+    assert got.dtype == out.dtype and np.array_equal(got, out) and np.array_equal(got_valid, valid)
+    with pytest.raises(OverflowError):
+        pad_ids([[2**70]])
+
+
+def test_pad_polylines_is_pad_prefix_of_the_concatenation():
+    from pih.scene import pad_polylines, pad_prefix
+
+    lines = [np.arange(6.0).reshape(2, 3), np.zeros((0, 3)), np.ones((4, 3))]
+    pts, valid = pad_polylines(lines, 3)
+    ref, ref_valid = pad_prefix(np.concatenate(lines), np.array([2, 0, 4]), 4)
+    assert pts.tobytes() == ref.tobytes() and np.array_equal(valid, ref_valid)
+    assert pad_polylines([], 3)[0].shape == (0, 1, 3)

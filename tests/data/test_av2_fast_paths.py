@@ -76,9 +76,23 @@ def _read(path: Path):
         return av2.read_map(path)
 
 
-def test_points_without_z_or_as_strings_read_as_before(tmp_path):
+def _count_checked_lane_reads(monkeypatch) -> list[Path]:
+    """The maps whose lanes :func:`av2._lane_columns_checked` (the fast path's fallback) reads."""
+    calls: list[Path] = []
+    checked = av2._lane_columns_checked
+
+    def counting(segs, ids, path):
+        calls.append(path)
+        return checked(segs, ids, path)
+
+    monkeypatch.setattr(av2, "_lane_columns_checked", counting)
+    return calls
+
+
+def test_points_without_z_or_as_strings_read_as_before(tmp_path, monkeypatch):
     """The fast path needs x, y and z on every point; other points go the checked way (z = 0)."""
     src = _map_files()[0]
+    calls = _count_checked_lane_reads(monkeypatch)
 
     def zero_z(raw):
         for v in raw["lane_segments"].values():
@@ -104,8 +118,15 @@ def test_points_without_z_or_as_strings_read_as_before(tmp_path):
         first["right_lane_boundary"][0]["x"] = str(first["right_lane_boundary"][0]["x"])
 
     ref = _read(_write_map(src, tmp_path / "z.json", zero_z))
-    for name, edit in (("noz", drop_z), ("str", as_strings)):
+    assert not calls  # the reference is the fast path's
+    # A point without z is the checked path's; a numeric string converts in the fast path, as there.
+    for name, edit, checked in (("noz", drop_z, True), ("str", as_strings, False)):
         got = _read(_write_map(src, tmp_path / f"{name}.json", edit))
+        assert calls == ([tmp_path / f"{name}.json"] if checked else [])
+        calls.clear()
+        if not checked:
+            segs, ids = _segments(tmp_path / f"{name}.json")
+            _assert_columns_equal(av2._lane_columns_fast(segs, ids), av2._lane_columns_checked(segs, ids, src))
         for field in ("centerline_m", "left_boundary_m", "right_boundary_m", "successors", "lane_id"):
             assert np.array_equal(getattr(got.lanes, field), getattr(ref.lanes, field)), (name, field)
         assert np.array_equal(got.areas.drivable_area_m, ref.areas.drivable_area_m), name
@@ -161,6 +182,12 @@ def test_bad_lanes_raise_the_checked_paths_errors(tmp_path, edit, error):
         _read(path)
     segs, ids = _segments(path)
     map_level = ("fewer than 2", "non-finite", "64-bit")  # read_map's own checks, not the lane columns'
+    if not any(m in str(got.value) for m in map_level):  # the lane columns' error: the fast path refused the map
+        try:
+            refused = av2._lane_columns_fast(segs, ids) is None
+        except Exception:  # noqa: BLE001 - raising is the fast path's other way to refuse
+            refused = True
+        assert refused
     if error is DataFormatError and not any(m in str(got.value) for m in map_level):
         with pytest.raises(error) as expected:
             av2._lane_columns_checked(segs, ids, path)
@@ -234,15 +261,33 @@ def _scene_arrays(scene) -> dict:
     return out
 
 
+def _count_plain_reads(monkeypatch) -> list[Path]:
+    """The files :func:`av2._read_table` (the plain read, the fast read's fallback) is called on."""
+    calls: list[Path] = []
+    plain = av2._read_table
+
+    def counting(path, kind):
+        calls.append(path)
+        return plain(path, kind)
+
+    monkeypatch.setattr(av2, "_read_table", counting)
+    return calls
+
+
 def _read_both(folder: Path, monkeypatch) -> tuple:
-    """(fast read, plain read) of a scenario folder: the plain one with the dictionary read refused."""
+    """(fast read, plain read, whether the fast read fell back to the plain one) of a scenario
+    folder: the plain one with the dictionary read refused (and checked to have run)."""
+    calls = _count_plain_reads(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fast = av2.read_scenario(folder)
+        fell_back = bool(calls)
+        calls.clear()
         with monkeypatch.context() as m:
             m.setattr(av2, "_clean_dict", lambda col: None)
             plain = av2.read_scenario(folder)
-    return fast, plain
+    assert calls, "the plain read did not run"
+    return fast, plain, fell_back
 
 
 def _scenario_folders() -> list[Path]:
@@ -255,7 +300,8 @@ def test_dictionary_read_equals_the_plain_read(folder, monkeypatch):
     parquet, _ = av2.scenario_files(folder)
     _, col = av2._read_scenario_table(parquet)
     assert all(isinstance(col[c], av2._Dict) for c in av2._TEXT_COLUMNS)  # the fast path serves these files
-    fast, plain = _read_both(folder, monkeypatch)
+    fast, plain, fell_back = _read_both(folder, monkeypatch)
+    assert not fell_back
     assert _scene_arrays(fast) == _scene_arrays(plain)
 
 
@@ -275,38 +321,78 @@ def _set(name: str, values):
 @pytest.mark.parametrize(
     ("edit", "write"),
     [
-        (lambda t: t, {"row_group_size": 100}),
         (_set("track_id", lambda c: pa.array(c.to_pylist()).dictionary_encode()), {}),
         (_set("track_id", lambda c: pa.array(c.to_pylist(), pa.large_string())), {}),
-        (_set("object_type", lambda c: pa.array([None, *c.to_pylist()[1:]])), {}),
         (_set("track_id", lambda c: pa.array([c[0].as_py() + "\x00", *c.to_pylist()[1:]])), {}),
+        (lambda t: t.drop_columns(["length_m", "width_m"]), {}),
+        (lambda t: t.replace_schema_metadata({}), {}),
     ],
-    ids=["row-groups", "stored-dictionary", "large-string", "null-type", "nul-char"],
+    ids=["stored-dictionary", "large-string", "nul-char", "no-sizes", "no-metadata"],
 )
-def test_unusual_scenario_files_read_as_the_plain_read(tmp_path, monkeypatch, edit, write):
-    fast, plain = _read_both(_edited_scene(tmp_path, "s", edit, **write), monkeypatch)
+def test_unusual_files_the_fast_read_serves_read_as_the_plain_read(tmp_path, monkeypatch, edit, write):
+    fast, plain, fell_back = _read_both(_edited_scene(tmp_path, "s", edit, **write), monkeypatch)
+    assert not fell_back  # the fast read served the file: the comparison below is fast vs plain
     assert _scene_arrays(fast) == _scene_arrays(plain)
 
 
+def test_several_row_groups_take_the_plain_read_and_read_as_one(tmp_path, monkeypatch):
+    """A file of several row groups (columns of several chunks) is the plain read's; it reads as
+    the same rows in one row group do through the fast read."""
+    one = _edited_scene(tmp_path, "one", lambda t: t)
+    several = _edited_scene(tmp_path, "several", lambda t: t, row_group_size=100)
+    assert pq.ParquetFile(next(several.glob("scenario_*.parquet"))).num_row_groups > 1
+    calls = _count_plain_reads(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = av2.read_scenario(one)
+        assert not calls  # the fast read
+        got = av2.read_scenario(several)
+    assert len(calls) == 1  # the plain read
+    assert _scene_arrays(got) == _scene_arrays(ref)
+
+
+def test_a_null_object_type_takes_the_plain_read_and_reads_as_numpy_does(tmp_path, monkeypatch):
+    folder = _edited_scene(tmp_path, "s", _set("object_type", lambda c: pa.array([None, *c.to_pylist()[1:]])))
+    ref = av2.read_scenario(_edited_scene(tmp_path, "ref", lambda t: t))  # the fast read of the unedited rows
+    calls = _count_plain_reads(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got = av2.read_scenario(folder)
+    assert len(calls) == 1  # a null is not for the fast read
+    ids, types = _numpy_reference(pq.read_table(next(folder.glob("scenario_*.parquet"))))
+    assert np.array_equal(got.agents.track_id, ids) and np.array_equal(got.agents.object_type, types)
+    got_arrays, ref_arrays = _scene_arrays(got), _scene_arrays(ref)
+    del got_arrays["agents.object_type"], ref_arrays["agents.object_type"]
+    assert got_arrays == ref_arrays
+
+
 @pytest.mark.parametrize(
-    "edit",
+    ("edit", "fast_runs", "message"),
     [
-        lambda t: t.drop_columns(["track_id"]),
-        lambda t: t.slice(0, 0),
-        _set("city", lambda c: pa.array(["a"] * (len(c) - 1) + ["b"])),
-        _set("focal_track_id", lambda c: pa.array(["nobody"] * len(c))),
-        lambda t: pa.concat_tables([t, t.slice(0, 1)]),
+        (lambda t: t.drop_columns(["track_id"]), False, "missing columns ['track_id']"),
+        (lambda t: t.slice(0, 0), False, "scenario has no rows"),
+        (_set("city", lambda c: pa.array(["a"] * (len(c) - 1) + ["b"])), True, "column city is not constant"),
+        (_set("focal_track_id", lambda c: pa.array(["nobody"] * len(c))), True, "focal track nobody has no rows"),
+        (lambda t: pa.concat_tables([t, t.slice(0, 1)]), True, "duplicate rows for track"),
+        (_set("position_y", lambda c: pa.array([*c.to_pylist()[:-1], float("nan")])), True, "position_y is not finite"),
     ],
-    ids=["no-track-id", "no-rows", "city-varies", "focal-absent", "duplicate-row"],
+    ids=["no-track-id", "no-rows", "city-varies", "focal-absent", "duplicate-row", "nan-y"],
 )
-def test_bad_scenario_files_give_the_plain_reads_one_line_error(tmp_path, monkeypatch, edit):
+def test_bad_scenario_files_give_the_plain_reads_one_line_error(tmp_path, monkeypatch, edit, fast_runs, message):
+    """Where the fast read serves a bad file, its error is the plain read's; a file it cannot
+    serve (a column or every row missing) goes to the plain read, which names what is wrong."""
     folder = _edited_scene(tmp_path, "s", edit)
+    calls = _count_plain_reads(monkeypatch)
     with pytest.raises(DataFormatError) as fast:
         av2.read_scenario(folder)
+    assert bool(calls) is not fast_runs
+    calls.clear()
     with monkeypatch.context() as m, pytest.raises(DataFormatError) as plain:
         m.setattr(av2, "_clean_dict", lambda col: None)
         av2.read_scenario(folder)
+    assert calls  # the plain read ran
     assert str(fast.value) == str(plain.value) and "\n" not in str(fast.value)
+    assert message in str(fast.value)
 
 
 def test_garbage_parquet_gives_its_one_line_error(tmp_path):
@@ -341,3 +427,86 @@ def test_padded_boundaries_equal_pad_polylines(path):
     ):
         ref, ref_valid = pad_ids([[int(x) for x in v.get(key) or [] if int(x) in known] for v in segs])
         assert got.dtype == ref.dtype and np.array_equal(got, ref) and np.array_equal(valid, ref_valid)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda t: t,
+        _set("position_x", lambda c: pa.array(np.round(c.to_numpy()).astype(np.int64))),
+        _set("heading", lambda c: pa.array(c.to_numpy().astype(np.float32))),
+    ],
+    ids=["float64", "integer-x", "float32-heading"],
+)
+def test_every_row_lands_at_its_track_and_timestep(tmp_path, edit):
+    """The motion columns placed by one flat index (float64 columns) or column by column (others)."""
+    folder = _edited_scene(tmp_path, "s", edit)
+    table = pq.read_table(next(folder.glob("scenario_*.parquet")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scene = av2.read_scenario(folder)
+    ag = scene.agents
+    row = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    a = np.searchsorted(ag.track_id, row["track_id"].astype(str))
+    t = row["timestep"]
+    assert np.array_equal(ag.track_id[a], row["track_id"].astype(str))
+    expect = {
+        "position_m": np.stack([row["position_x"], row["position_y"]], -1).astype(np.float64),
+        "velocity_mps": np.stack([row["velocity_x"], row["velocity_y"]], -1).astype(np.float64),
+        "heading_rad": row["heading"].astype(np.float64),
+    }
+    for name, want in expect.items():
+        got = getattr(ag, name)
+        assert got[a, t].tobytes() == want.tobytes(), name
+        rest = np.ones(ag.valid.shape, bool)
+        rest[a, t] = False
+        assert not got[rest].any() and np.array_equal(ag.valid, ~rest), name
+
+
+@pytest.mark.parametrize("path", _map_files(), ids=lambda p: p.parent.name[:16])
+def test_fast_areas_equal_the_checked_build(path, monkeypatch):
+    """read_map's one-pass areas equal those of the per-polygon path (MapAreas.build)."""
+    from pih.scene import MapAreas
+
+    data = json.loads(path.read_text())
+    areas_raw, cross_raw = data.get("drivable_areas") or {}, data.get("pedestrian_crossings") or {}
+    fast = av2._areas_fast(areas_raw, cross_raw)
+    assert fast is not None
+    ref = MapAreas.build(
+        {int(v.get("id", k)): av2._points(v["area_boundary"], path, "") for k, v in areas_raw.items()},
+        {
+            int(v.get("id", k)): (av2._points(v["edge1"], path, ""), av2._points(v["edge2"], path, ""))
+            for k, v in cross_raw.items()
+        },
+    )
+    for k, v in vars(ref).items():
+        assert v.dtype == getattr(fast, k).dtype and v.tobytes() == getattr(fast, k).tobytes(), k
+        assert v.shape == getattr(fast, k).shape, k
+    monkeypatch.setattr(av2, "_areas_fast", lambda *a: None)  # and read_map gives either one
+    assert _read(path).areas.drivable_area_m.tobytes() == fast.drivable_area_m.tobytes()
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda raw: raw.__setitem__("pedestrian_crossings", {"1": {"edge1": [], "edge2": []}}),
+        lambda raw: next(iter(raw["drivable_areas"].values())).pop("area_boundary"),
+        lambda raw: [p.pop("z") for v in raw["drivable_areas"].values() for p in v["area_boundary"]],
+        lambda raw: raw.__setitem__(
+            "drivable_areas",
+            {
+                "1": {"id": 5, "area_boundary": [{"x": 0, "y": 0, "z": 0}]},
+                "2": {"id": 5, "area_boundary": [{"x": 1, "y": 1, "z": 1}]},
+            },
+        ),
+    ],
+    ids=["empty-crossing", "no-boundary", "no-z", "repeated-id"],
+)
+def test_unusual_areas_are_refused_by_the_fast_path(tmp_path, edit):
+    path = _write_map(_map_files()[0], tmp_path / "m.json", edit)
+    data = json.loads(path.read_text())
+    try:
+        refused = av2._areas_fast(data.get("drivable_areas") or {}, data.get("pedestrian_crossings") or {}) is None
+    except Exception:  # noqa: BLE001 - raising is the fast path's other way to refuse
+        refused = True
+    assert refused

@@ -114,7 +114,7 @@ def _resample_groups(points: np.ndarray, valid: np.ndarray, count: int, sizes: t
     seg = np.sqrt(np.add.reduce(step * step, axis=-1))  # [N, P-1]
     seg = np.where(np.arange(p - 1)[None] < last[:, None], seg, 0.0)  # padding adds no length
     s = np.zeros((n, p))  # [N, P] arc length at each point
-    np.cumsum(seg, axis=1, out=s[:, 1:])
+    np.add.accumulate(seg, axis=1, out=s[:, 1:])  # np.cumsum's own loop, without its wrapper
     total = s[:, -1]  # [N]
     t = _unit_steps(count)[None] * total[:, None]  # [N, count]
     # Row-offset both so that one sorted search serves every row of a group.
@@ -132,14 +132,15 @@ def _resample_groups(points: np.ndarray, valid: np.ndarray, count: int, sizes: t
     base = (np.arange(n) * p)[:, None]
     i0 = base + idx  # [N, count] flat indices of each segment's two ends
     i1 = base + np.minimum(idx + 1, last[:, None])
+    # np.take: the same gathers as fancy indexing, several times faster on these small arrays.
     s_flat = s.ravel()
-    s0 = s_flat[i0]
-    span = s_flat[i1] - s0
+    s0 = np.take(s_flat, i0)
+    span = np.take(s_flat, i1) - s0
     pos = span > 0
     frac = np.where(pos, (t - s0) / np.where(pos, span, 1.0), 0.0)[..., None]  # [N, count, 1]
     pts_flat = pts.reshape(n * p, d)
-    a = pts_flat[i0]
-    out = a + frac * (pts_flat[i1] - a)
+    a = np.take(pts_flat, i0, axis=0)
+    out = a + frac * (np.take(pts_flat, i1, axis=0) - a)
     degenerate = (total <= 1e-9) | (num == 1)
     if degenerate.any():
         out[degenerate] = pts[degenerate, :1]

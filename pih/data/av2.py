@@ -635,14 +635,25 @@ def _str_codes(col) -> tuple[np.ndarray, np.ndarray]:
     import pyarrow.compute as pc
 
     if isinstance(col, _Dict):
-        uniq, inverse = np.unique(np.asarray(col.values, dtype=object).astype(str), return_inverse=True)
-        return uniq, inverse[col.codes]
+        uniq, inverse = _unique_inverse(np.asarray(col.values, dtype=object).astype(str))
+        return uniq, np.take(inverse, col.codes)
     if not _is_text(col):
         return np.unique(col.to_numpy(zero_copy_only=False).astype(str), return_inverse=True)
     enc = pc.dictionary_encode(col.combine_chunks(), null_encoding="encode")
     values = np.asarray(enc.dictionary.to_pylist(), dtype=object).astype(str)  # None -> "None", as numpy does
-    uniq, inverse = np.unique(values, return_inverse=True)
-    return uniq, inverse[enc.indices.to_numpy(zero_copy_only=False)]
+    uniq, inverse = _unique_inverse(values)
+    return uniq, np.take(inverse, enc.indices.to_numpy(zero_copy_only=False))
+
+
+def _unique_inverse(strs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(strs, return_inverse=True)`` of a 1-D numpy str array of a few distinct values,
+    by a Python sort (numpy's order: by code point; ``tolist`` gives each value as numpy compares
+    it, without trailing NULs) instead of numpy's argsort-and-mask steps."""
+    vals = strs.tolist()
+    uniq = sorted(set(vals))
+    where = {v: i for i, v in enumerate(uniq)}
+    inverse = np.fromiter(map(where.__getitem__, vals), np.intp, count=len(vals))
+    return np.array(uniq, dtype=strs.dtype), inverse
 
 
 def _read_scenario_table(path: Path) -> tuple:

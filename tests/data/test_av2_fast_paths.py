@@ -510,3 +510,22 @@ def test_unusual_areas_are_refused_by_the_fast_path(tmp_path, edit):
     except Exception:  # noqa: BLE001 - raising is the fast path's other way to refuse
         refused = True
     assert refused
+
+
+@pytest.mark.parametrize(
+    "values",
+    [
+        ["b", "a", "b", "c", "a"],
+        ["", "None", "none", "0", "00", "10", "9"],
+        ["a\x00", "a", "a\x00b", "a\x00\x00", "ab", "\x00"],  # numpy drops trailing NULs
+        ["é", "e", "z", "\U0001f600", "ß", "É", "\u00a0"],
+        ["x"],
+    ],
+    ids=["letters", "digits-and-empty", "nul-chars", "unicode", "one"],
+)
+def test_unique_inverse_equals_numpy_unique(values):
+    strs = np.asarray(values, dtype=object).astype(str)
+    uniq, inverse = av2._unique_inverse(strs)
+    ref_uniq, ref_inverse = np.unique(strs, return_inverse=True)
+    assert uniq.dtype == ref_uniq.dtype and uniq.tobytes() == ref_uniq.tobytes()
+    assert inverse.dtype == ref_inverse.dtype and np.array_equal(inverse, ref_inverse)

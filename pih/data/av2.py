@@ -103,7 +103,8 @@ def _read_table(path: Path, kind: str):
 
 
 def _require_columns(table, path: Path, columns: tuple[str, ...]) -> None:
-    have = set(table.column_names)  # the property builds a new list on every access
+    """A one-line error naming the columns missing from ``table`` (a Table, or a dict of its columns by name)."""
+    have = table if isinstance(table, dict) else set(table.column_names)  # the property builds a new list each time
     missing = [c for c in columns if c not in have]
     if missing:
         raise DataFormatError(path, f"missing columns {missing}")
@@ -204,10 +205,10 @@ def _lane_columns_fast(segs: list, ids: list[int]) -> _LaneColumns | None:
     is unusual: the checked path then builds the columns or raises its one-line error."""
     n = len(segs)
     lb, rb, inter, lane_type, lm, rm, succ, pred, ln, rn = zip(*_lane_field_rows(segs))
-    left_counts = np.fromiter(map(len, lb), np.int64, count=n)
-    right_counts = np.fromiter(map(len, rb), np.int64, count=n)
-    left_points = _xyz(chain.from_iterable(lb), int(left_counts.sum()))  # [sum P, 3]
-    right_points = _xyz(chain.from_iterable(rb), int(right_counts.sum()))
+    counts = np.fromiter(map(len, chain(lb, rb)), np.int64, count=2 * n)  # [2N] left boundaries, then right
+    points = _xyz(chain(chain.from_iterable(lb), chain.from_iterable(rb)), int(counts.sum()))  # [sum P, 3]
+    left_counts, right_counts = counts[:n], counts[n:]
+    left_points, right_points = np.split(points, [int(left_counts.sum())])
     if not set(map(type, inter)) <= {bool} or not set(lane_type) <= _LANE_TYPE_SET:
         return None  # a non-boolean is_intersection, an unknown lane type: the checked path names the lane
     known = set(ids)
@@ -684,7 +685,7 @@ def read_scenario(folder: Path | str) -> Scene:
     """Read one AV2 motion-forecasting scenario folder into a Scene."""
     parquet, map_path = scenario_files(folder)
     table, col = _read_scenario_table(parquet)
-    _require_columns(table, parquet, SCENARIO_COLUMNS)
+    _require_columns(col, parquet, SCENARIO_COLUMNS)  # col: the table's columns by name
     if table.num_rows == 0:
         raise DataFormatError(parquet, "scenario has no rows")
     # Text columns stay Arrow columns (or their dictionaries): a numpy copy of them is one Python str per row.

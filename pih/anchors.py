@@ -59,12 +59,13 @@ class RoadFollowingCandidates:
 
 
 @functools.lru_cache(maxsize=8)
-def _arcs_and_blend(cfg: AnchorConfig) -> tuple[np.ndarray, np.ndarray]:
+def _arcs_and_blend(cfg: AnchorConfig) -> tuple[np.ndarray, np.ndarray, np.float64]:
+    """(arc lengths [M], blend weights [M, 1], cosine of the heading limit) of a configuration."""
     s = cfg.arc_lengths_m
     w = np.clip(1.0 - s / cfg.blend_m, 0.0, 1.0)[:, None]
     s.flags.writeable = False
     w.flags.writeable = False
-    return s, w
+    return s, w, np.cos(np.deg2rad(cfg.max_heading_diff_deg))
 
 
 def anchor_arc_lengths(cfg: AnchorConfig) -> np.ndarray:
@@ -122,17 +123,16 @@ def road_following_candidates(
     box = (cl.min(1) <= reach) & (cl.max(1) >= -reach)  # [N, 2]: x and y within reach
     near = np.flatnonzero(box[:, 0] & box[:, 1])
     dist, s_near, t_near = point_to_polylines(cl[near], np.zeros(2))
-    agree = t_near[:, 0] >= np.cos(np.deg2rad(cfg.max_heading_diff_deg))
+    s_query, w, cos_limit = _arcs_and_blend(cfg)  # w [M, 1]: the foot offset's weight at each waypoint
+    agree = t_near[:, 0] >= cos_limit
     ok = np.flatnonzero((dist <= cfg.start_radius_m) & agree)
     if len(ok) == 0:
         return fallback()
-    starts = near[ok[np.argsort(dist[ok])]]
-    s_starts = cumulative_arc_length(cl[starts])  # [K, C] each start lane's arc length (row by row)
-    start_arc = dict(zip(starts.tolist(), s_starts))
-    s_foot = np.zeros(len(cl))
-    s_foot[near] = s_near
-    tangent = np.zeros((len(cl), 2))
-    tangent[near] = t_near
+    ok = ok[np.argsort(dist[ok])]
+    starts = near[ok]
+    # start lane -> (foot point's arc length, tangent there, the lane's arc length at each point)
+    s_starts = cumulative_arc_length(cl[starts])  # [K, C] (row by row)
+    at_start = {st: (sf, tg, sa) for st, sf, tg, sa in zip(starts.tolist(), s_near[ok], t_near[ok], s_starts)}
     lengths = lanes.lane_length_m
     succ = _successor_rows(lanes)
     need = cfg.length_m
@@ -140,7 +140,7 @@ def road_following_candidates(
     # Depth-first search: each sequence is a list of lane rows starting at a start lane.
     sequences: list[tuple[int, list[int]]] = []
     for start in starts.tolist():
-        stack = [(start, [start], lengths[start] - s_foot[start])]
+        stack = [(start, [start], lengths[start] - at_start[start][0])]
         while stack and len(sequences) < cfg.max_sequences:
             lane, seq, covered = stack.pop()
             nxt = [x for x in succ[lane] if x >= 0 and x not in seq]
@@ -150,47 +150,50 @@ def road_following_candidates(
             for x in reversed(nxt):
                 stack.append((x, seq + [x], covered + lengths[x]))
 
-    s_query, w = _arcs_and_blend(cfg)  # w [M, 1]: the foot offset's weight at each waypoint
-    reals, seqs = [], []
     # start lane -> (foot point, rest of the lane, the foot point's fading offset w * foot)
     heads: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     arr = np.empty((len(sequences), m, 2))  # [S, M, 2] every sequence's path
+    reals = np.empty((len(sequences), m), dtype=bool)  # [S, M]
     for k, (st, seq) in enumerate(sequences):
         # Polyline: the start lane from the agent's foot point on, then whole successors.
         if st not in heads:
             first = cl[st]
-            s_first = start_arc[st]
-            foot = np.array([_interp(s_foot[st], s_first, first[:, 0]), _interp(s_foot[st], s_first, first[:, 1])])
-            heads[st] = (foot, first[s_first > s_foot[st] + 1e-6], w * foot[None])
+            sf, _, s_first = at_start[st]
+            foot = np.array([_interp(sf, s_first, first[:, 0]), _interp(sf, s_first, first[:, 1])])
+            heads[st] = (foot, first[s_first > sf + 1e-6], w * foot[None])
         foot_xy, rest, offset = heads[st]
         poly = np.concatenate([foot_xy[None], rest, *(cl[x][1:] for x in seq[1:])], axis=0)
         if len(poly) < 2:
-            poly = np.stack([foot_xy, foot_xy + tangent[st]])
-        pts, real = sample_at_arc_lengths(poly, s_query)
+            poly = np.stack([foot_xy, foot_xy + at_start[st][1]])
+        pts, reals[k] = sample_at_arc_lengths(poly, s_query)
         # Start at the agent: the foot point's offset from the agent fades out over blend_m (w).
         np.subtract(pts, offset, out=arr[k])
-        reals.append(real)
-        seqs.append(seq)
 
     # Deduplicate near-identical paths, keep the first (nearest start lane, DFS order): the mean
     # waypoint distance of every pair at once (each row the same sums as one row at a time) while
     # the pairs are few, else one path at a time.
     kept: list[int] = []
     n_seq = len(arr)
-    pair_d = norm_xy(arr[:, None] - arr[None]).mean(-1) if 1 < n_seq <= _PAIRWISE_MAX else None  # [S, S]
+    # [S][S] as Python floats (np.mean's sums: add.reduce, then the division by M)
+    pair_d = (np.add.reduce(norm_xy(arr[:, None] - arr[None]), -1) / m).tolist() if 1 < n_seq <= _PAIRWISE_MAX else None
     for i in range(n_seq):
         if len(kept) >= l_max:
             break
         if kept:
-            d = pair_d[kept, i] if pair_d is not None else norm_xy(arr[kept] - arr[i][None]).mean(-1)
-            if d.min() < cfg.dedup_m:
+            d = [pair_d[j][i] for j in kept] if pair_d is not None else None
+            if d is None or any(x != x for x in d):  # no table, or a NaN: np.min decides as before
+                near_dup = norm_xy(arr[kept] - arr[i][None]).mean(-1).min() < cfg.dedup_m
+            else:  # no NaN: the smallest is below the limit iff one is
+                near_dup = any(x < cfg.dedup_m for x in d)
+            if near_dup:
                 continue
         kept.append(i)
+    n_kept = len(kept)
+    path_out[:n_kept] = arr[kept]
+    real_out[:n_kept] = reals[kept]
+    valid_out[:n_kept] = True
     for slot, i in enumerate(kept):
-        path_out[slot] = arr[i]
-        real_out[slot] = reals[i]
-        valid_out[slot] = True
-        ids = lanes.lane_id[seqs[i]]
+        ids = lanes.lane_id[sequences[i][1]]
         lanes_out[slot, : len(ids)] = ids
     return RoadFollowingCandidates(path_out, real_out, valid_out, lanes_out, False)
 

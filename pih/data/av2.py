@@ -68,14 +68,10 @@ def _read_json(path: Path) -> dict:
     # orjson: a map archive decodes ~3x faster than with the json module (reading is most of `pih eval`).
     import orjson
 
+    if not path.is_file():  # also keeps a FIFO or a device from being read (a stat: a few us)
+        raise DataFormatError(path, "file is missing")
     try:
-        text = path.read_bytes()  # no stat before: a missing file is told apart below
-    except OSError:
-        if not path.is_file():
-            raise DataFormatError(path, "file is missing") from None
-        raise
-    try:
-        data = orjson.loads(text)
+        data = orjson.loads(path.read_bytes())
     except orjson.JSONDecodeError as e:
         raise DataFormatError(path, f"not valid JSON ({e})") from None
     if not isinstance(data, dict):

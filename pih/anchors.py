@@ -88,7 +88,7 @@ def _successor_rows(lanes: LaneGraph) -> list[list[int]]:
     empty: LaneGraph.successor_index with the padding kept (one vectorised lookup, no per-lane
     loop; every valid id is a lane of the graph, as LaneGraph checks)."""
     n = lanes.num_lanes
-    order = np.argsort(lanes.lane_id, kind="stable")
+    order = lanes.lane_id.argsort(kind="stable")
     at = np.minimum(np.searchsorted(lanes.lane_id[order], lanes.successors), n - 1)
     return np.where(lanes.successors_valid, order[at], -1).tolist()
 
@@ -121,14 +121,14 @@ def road_following_candidates(
     # values are the same as on the whole map).
     reach = cfg.start_radius_m + 1.0
     box = (cl.min(1) <= reach) & (cl.max(1) >= -reach)  # [N, 2]: x and y within reach
-    near = np.flatnonzero(box[:, 0] & box[:, 1])
+    near = (box[:, 0] & box[:, 1]).nonzero()[0]
     dist, s_near, t_near = point_to_polylines(cl[near], np.zeros(2))
     s_query, w, cos_limit = _arcs_and_blend(cfg)  # w [M, 1]: the foot offset's weight at each waypoint
     agree = t_near[:, 0] >= cos_limit
-    ok = np.flatnonzero((dist <= cfg.start_radius_m) & agree)
+    ok = ((dist <= cfg.start_radius_m) & agree).nonzero()[0]
     if len(ok) == 0:
         return fallback()
-    ok = ok[np.argsort(dist[ok])]
+    ok = ok[dist[ok].argsort()]
     starts = near[ok]
     # start lane -> (foot point's arc length, tangent there, the lane's arc length at each point)
     s_starts = cumulative_arc_length(cl[starts])  # [K, C] (row by row)

@@ -223,12 +223,12 @@ def lane_pieces(lanes: LaneGraph, piece_m: float, points: int) -> LanePieces:
     n = lanes.num_lanes
     length = lanes.lane_length_m  # [N]
     n_pieces = np.maximum(1, np.ceil(length / piece_m - 1e-6)).astype(np.int64)  # [N]
-    lane_row = np.repeat(np.arange(n), n_pieces)  # [Q]
-    piece_k = np.arange(len(lane_row)) - np.repeat(np.cumsum(n_pieces) - n_pieces, n_pieces)
+    lane_row = np.arange(n).repeat(n_pieces)  # [Q]
+    piece_k = np.arange(len(lane_row)) - (n_pieces.cumsum() - n_pieces).repeat(n_pieces)
     piece_len = (length / n_pieces)[lane_row]  # [Q]
     frac = _unit_steps(points)  # [D]
     s = (piece_k[:, None] + frac[None]) * piece_len[:, None]  # [Q, D]
-    owner = np.repeat(lane_row, points)
+    owner = lane_row.repeat(points)
     pts = batched_interp_polylines(lanes.centerline_m, s.reshape(-1), owner).reshape(len(lane_row), points, 2)
     # Per lane [N, 7]: is_intersection, turn one-hot, lane-type one-hot (exact 0/1 floats, as
     # np.eye rows are), then one row per piece. Every lane type is one of LANE_TYPES (LaneGraph
@@ -266,10 +266,10 @@ def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple
     pieces = lane_pieces(lanes, cfg.road_piece_m, d)
     pts = frame.agent_from_world(pieces.points_m)  # [Q, D, 2]
     dist = norm_xy(pts).min(-1)  # [Q]
-    near = np.flatnonzero(dist <= cfg.road_radius_m)
+    near = (dist <= cfg.road_radius_m).nonzero()[0]  # (np.flatnonzero of a 1-D mask)
     if len(near) > r:
         near = near[np.argpartition(dist[near], r - 1)[:r]]
-    near = near[np.argsort(dist[near], kind="stable")]
+    near = near[dist[near].argsort(kind="stable")]
     k = len(near)
     p = pts[near]  # [k, D, 2]
     direc = _gradient_axis1(p)
@@ -295,7 +295,7 @@ def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
     # Up to the first short step every point is kept (each is measured from its kept predecessor);
     # only the rest needs the point-by-point walk, on Python floats (the same differences, and
     # np.hypot on them, as on the array rows, without an array per step).
-    short = np.flatnonzero(step < min_step_m)
+    short = (step < min_step_m).nonzero()[0]
     first = int(short[0]) + 1 if len(short) else len(points)
     kept = list(range(first))
     xy = points.tolist()
@@ -356,9 +356,9 @@ def scene_features(scene: Scene, cfg: FeatureConfig = FeatureConfig(), with_futu
     steps_ok = steps >= 0
 
     # Neighbours: the P nearest other agents valid at the current step.
-    others = np.flatnonzero(ag.valid[:, cur] & (np.arange(ag.num_agents) != f))
+    others = (ag.valid[:, cur] & (np.arange(ag.num_agents) != f)).nonzero()[0]
     dist = norm_xy(ag.position_m[others, cur] - ag.position_m[f, cur])
-    others = others[np.argsort(dist, kind="stable")][: cfg.num_neighbours]
+    others = others[dist.argsort(kind="stable")][: cfg.num_neighbours]
     # The target and its neighbours in one pass (rows are independent: the same values as one
     # pass each, in half the numpy calls).
     feats, feats_valid = agent_features(scene, np.concatenate([[f], others]), frame, steps, steps_ok)  # [1+k, T, I_A]

@@ -65,7 +65,7 @@ def cumulative_arc_length(points: np.ndarray) -> np.ndarray:
     seg = norm_xy(points[..., 1:, :] - points[..., :-1, :])
     out = np.empty(points.shape[:-1])
     out[..., 0] = 0.0
-    np.cumsum(seg, axis=-1, out=out[..., 1:])
+    seg.cumsum(axis=-1, out=out[..., 1:])
     return out
 
 
@@ -108,7 +108,7 @@ def sample_polyline_segments(
     caller has already computed (the same values, each computed once)."""
     s = np.empty(len(pts))
     s[0] = 0.0
-    np.cumsum(lengths, out=s[1:])
+    lengths.cumsum(out=s[1:])
     total = s[-1]
     out = np.empty((len(s_query), 2))
     real = s_query <= total + 1e-9
@@ -121,7 +121,7 @@ def sample_polyline_segments(
     over = s_query > total
     if over.any():
         # Direction of the last non-degenerate segment.
-        k = np.flatnonzero(lengths > 1e-6)[-1]
+        k = (lengths > 1e-6).nonzero()[0][-1]
         d = diffs[k] / lengths[k]
         out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
     return out, real
@@ -171,7 +171,7 @@ def point_to_polylines(points: np.ndarray, query: np.ndarray) -> tuple[np.ndarra
     abx, aby = ab[..., 0], ab[..., 1]
     qa = query - a
     ab2 = np.maximum(abx * abx + aby * aby, 1e-12)
-    t = np.clip((qa[..., 0] * abx + qa[..., 1] * aby) / ab2, 0.0, 1.0)  # [N, C-1]
+    t = ((qa[..., 0] * abx + qa[..., 1] * aby) / ab2).clip(0.0, 1.0)  # [N, C-1] (np.clip calls this)
     foot = a + t[..., None] * ab
     d = norm_xy(foot - query)
     k = d.argmin(-1)
@@ -179,7 +179,7 @@ def point_to_polylines(points: np.ndarray, query: np.ndarray) -> tuple[np.ndarra
     seg_len = np.sqrt(ab2)
     s_start = np.empty(seg_len.shape[:-1] + (seg_len.shape[-1] + 1,))  # [0, cumsum(seg_len)] per line
     s_start[:, 0] = 0.0
-    np.cumsum(seg_len, -1, out=s_start[:, 1:])
+    seg_len.cumsum(-1, out=s_start[:, 1:])
     s_foot = s_start[rows, k] + t[rows, k] * seg_len[rows, k]
     tangent = ab[rows, k] / seg_len[rows, k, None]
     return d[rows, k], s_foot, tangent

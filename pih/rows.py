@@ -65,7 +65,7 @@ def target_speed(scene: Scene, window_s: float = SPEED_WINDOW_S) -> float:
     if not ag.valid[i, t]:
         return float("nan")
     # The earliest step before t inside the window with a valid position (one array pass).
-    steps = np.flatnonzero((ts[:t] >= lo) & ag.valid[i, :t])
+    steps = ((ts[:t] >= lo) & ag.valid[i, :t]).nonzero()[0]
     if not len(steps):
         return float("nan")
     j = steps[0]

@@ -14,6 +14,7 @@ under ``~/.cache/pih/results/`` (or ``--cache-dir``).
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -369,6 +370,12 @@ def _score_batch_of_paths(paths: list[str], job: dict) -> list[dict]:
     return rows
 
 
+def _start_forked_worker() -> None:
+    """A forked worker leaves everything it inherited (the model, every imported module) out of
+    garbage collection: the collector's passes over those ~200,000 objects took ~6 % of its time."""
+    gc.freeze()
+
+
 def _score_forked_batch(paths: list[str]) -> list[dict]:
     """One job of a forked worker (:data:`_FORKED_JOB`)."""
     return _score_batch_of_paths(paths, _FORKED_JOB)
@@ -417,7 +424,7 @@ def _score_paths(
         _FORKED_JOB.update(job)
         # An executor, not a Pool: a worker that dies (a crash in a native reader, the OOM
         # killer) breaks it with an error instead of leaving the run waiting for its batch.
-        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_start_forked_worker)
         try:
             collect(pool.map(_score_forked_batch, batches))
         except BrokenProcessPool:

@@ -299,3 +299,22 @@ def test_a_worker_that_dies_is_a_one_line_error_not_a_hang(model, monkeypatch, t
 class _NullBar:
     def update(self, k):
         pass
+
+
+def test_forked_workers_leave_what_they_inherit_out_of_garbage_collection(monkeypatch):
+    import gc
+
+    monkeypatch.setattr(
+        results, "_score_batch_of_paths", lambda paths, job: [{"frozen": gc.get_freeze_count()}] * len(paths)
+    )
+
+    class Bar:
+        def update(self, k):
+            pass
+
+    before = gc.get_freeze_count()
+    rows = results._score_paths(
+        [f"p{i}" for i in range(12)], "cv", 0.0, 0, results.SelectorSettings(), 2, Bar(), None, 4
+    )
+    assert len(rows) == 12 and all(r["frozen"] > 10_000 for r in rows)  # the modules, torch, numpy...
+    assert gc.get_freeze_count() == before  # this process is left as it was

@@ -14,7 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pih.geometry import Frame2D, _interp, cumulative_arc_length, norm_xy, point_to_polylines, sample_at_arc_lengths
+from pih.geometry import (
+    Frame2D,
+    _interp,
+    cumulative_arc_length,
+    norm_xy,
+    point_to_polylines,
+    sample_polyline_segments,
+)
 from pih.scene import LaneGraph
 
 
@@ -83,16 +90,6 @@ def straight_path(cfg: AnchorConfig) -> np.ndarray:
 _PAIRWISE_MAX = 16
 
 
-def _successor_rows(lanes: LaneGraph) -> list[list[int]]:
-    """Per lane, its successors' rows in the successor columns' order, -1 where a column is
-    empty: LaneGraph.successor_index with the padding kept (one vectorised lookup, no per-lane
-    loop; every valid id is a lane of the graph, as LaneGraph checks)."""
-    n = lanes.num_lanes
-    order = lanes.lane_id.argsort(kind="stable")
-    at = np.minimum(np.searchsorted(lanes.lane_id[order], lanes.successors), n - 1)
-    return np.where(lanes.successors_valid, order[at], -1).tolist()
-
-
 def road_following_candidates(
     lanes: LaneGraph, frame: Frame2D, cfg: AnchorConfig, centerlines_agent: np.ndarray | None = None
 ) -> RoadFollowingCandidates:
@@ -120,8 +117,10 @@ def road_following_candidates(
     # start a path: the foot-point search runs on those rows alone (it is row by row, so their
     # values are the same as on the whole map).
     reach = cfg.start_radius_m + 1.0
-    box = (cl.min(1) <= reach) & (cl.max(1) >= -reach)  # [N, 2]: x and y within reach
-    near = (box[:, 0] & box[:, 1]).nonzero()[0]
+    # (x and y reduced one at a time: a reduction over the points axis of [N, C, 2] runs its
+    # inner loop over the 2 coordinates, several times slower than these four)
+    cx, cy = cl[..., 0], cl[..., 1]
+    near = ((cx.min(1) <= reach) & (cx.max(1) >= -reach) & (cy.min(1) <= reach) & (cy.max(1) >= -reach)).nonzero()[0]
     dist, s_near, t_near = point_to_polylines(cl[near], np.zeros(2))
     s_query, w, cos_limit = _arcs_and_blend(cfg)  # w [M, 1]: the foot offset's weight at each waypoint
     agree = t_near[:, 0] >= cos_limit
@@ -134,7 +133,10 @@ def road_following_candidates(
     s_starts = cumulative_arc_length(cl[starts])  # [K, C] (row by row)
     at_start = {st: (sf, tg, sa) for st, sf, tg, sa in zip(starts.tolist(), s_near[ok], t_near[ok], s_starts)}
     lengths = lanes.lane_length_m
-    succ = _successor_rows(lanes)
+    # Successors as rows, looked up for the lanes the search reaches only: LaneGraph.successor_index
+    # of those lanes (every valid id is a lane of the graph, as LaneGraph checks).
+    row_of = dict(zip(lanes.lane_id.tolist(), range(lanes.num_lanes)))
+    succ_ids, succ_ok = lanes.successors.tolist(), lanes.successors_valid.tolist()
     need = cfg.length_m
 
     # Depth-first search: each sequence is a list of lane rows starting at a start lane.
@@ -143,7 +145,7 @@ def road_following_candidates(
         stack = [(start, [start], lengths[start] - at_start[start][0])]
         while stack and len(sequences) < cfg.max_sequences:
             lane, seq, covered = stack.pop()
-            nxt = [x for x in succ[lane] if x >= 0 and x not in seq]
+            nxt = [r for r in (row_of[x] for x, ok in zip(succ_ids[lane], succ_ok[lane]) if ok) if r not in seq]
             if covered >= need or not nxt or len(seq) >= seq_len_max:
                 sequences.append((start, seq))
                 continue
@@ -165,7 +167,8 @@ def road_following_candidates(
         poly = np.concatenate([foot_xy[None], rest, *(cl[x][1:] for x in seq[1:])], axis=0)
         if len(poly) < 2:
             poly = np.stack([foot_xy, foot_xy + at_start[st][1]])
-        pts, reals[k] = sample_at_arc_lengths(poly, s_query)
+        diffs = poly[1:] - poly[:-1]
+        pts, reals[k] = sample_polyline_segments(poly, s_query, diffs, norm_xy(diffs))
         # Start at the agent: the foot point's offset from the agent fades out over blend_m (w).
         np.subtract(pts, offset, out=arr[k])
 

@@ -8,13 +8,25 @@ from torch import nn
 
 
 def scaled_linear(x: torch.Tensor, lin: nn.Linear, scale: float = 1.0) -> torch.Tensor:
-    """``lin(scale * x)`` with the scale folded into the matmul (addmm's alpha): no extra pass
-    over ``x``. [..., I] -> [..., O]."""
+    """``lin(scale * x)`` with the scale folded into the matmul (no extra pass over ``x``).
+    [..., I] -> [..., O]."""
+    return linear(x, lin.weight, lin.bias, scale)
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+    """``F.linear(scale * x, weight, bias)``: [..., I] -> [..., O]. With autograd off the bias is
+    added in place to a bias-free matmul's output, while it is still in the cache (addmm first
+    copies the broadcast bias into its fresh output, a pass over cold memory)."""
+    if not torch.is_grad_enabled():
+        x2 = x.reshape(-1, x.shape[-1])  # [N, I]
+        out = torch.mm(x2, weight.t())  # [N, O]
+        out = out.add_(bias) if scale == 1.0 else torch.add(bias, out, alpha=scale, out=out)
+        return out.view(*x.shape[:-1], weight.shape[0])
     if scale == 1.0:
-        return F.linear(x, lin.weight, lin.bias)
+        return F.linear(x, weight, bias)
     x2 = x.reshape(-1, x.shape[-1])  # [N, I]
-    out = torch.addmm(lin.bias, x2, lin.weight.t(), alpha=scale)  # [N, O]
-    return out.view(*x.shape[:-1], lin.out_features)
+    out = torch.addmm(bias, x2, weight.t(), alpha=scale)  # [N, O]
+    return out.view(*x.shape[:-1], weight.shape[0])
 
 
 class MLP(nn.Module):
@@ -41,5 +53,5 @@ class MLP(nn.Module):
         h = scaled_linear(x, self._linears[0], scale)
         for norm, lin in zip(self._norms, self._linears[1:]):
             h = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps).relu_()
-            h = F.linear(h, lin.weight, lin.bias)
+            h = linear(h, lin.weight, lin.bias)
         return h

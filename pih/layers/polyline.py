@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pih.layers.chunks import chunked, rows_per_chunk
-from pih.layers.mlp import MLP
+from pih.layers.mlp import MLP, linear
 
 
 def neighbourhood(x: torch.Tensor) -> torch.Tensor:
@@ -53,7 +53,7 @@ class PolylineEncoder(nn.Module):
     def _pool(self, x: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """relu(conv) max-pooled over the valid points: [N, S, I] -> [N, H]. Every sequence has
         a valid point and relu is monotone, so the relu is applied after the max (on [N, H])."""
-        h = F.linear(neighbourhood(x), weight, self.conv.bias)  # [N, S, H]
+        h = linear(neighbourhood(x), weight, self.conv.bias)  # [N, S, H]
         # An added -max-float bias masks invalid points (a broadcast masked_fill_ is ~10x slower).
         neg = torch.zeros(valid.shape + (1,), dtype=h.dtype, device=h.device)  # [N, S, 1]
         h = h.add_(neg.masked_fill_(~valid.unsqueeze(-1), torch.finfo(h.dtype).min))
@@ -72,7 +72,8 @@ class PointSetEncoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         xs = x.reshape(-1, *x.shape[-2:])  # [N, M, I]
         per = rows_per_chunk(x.shape[-2] * self.point.out_features)
-        pooled = chunked(lambda xc: self.point(xc).amax(dim=-2).relu(), per, xs)  # [N, H]
+        w, b = self.point.weight, self.point.bias
+        pooled = chunked(lambda xc: linear(xc, w, b).amax(dim=-2).relu(), per, xs)  # [N, H]
         return self.out(pooled).reshape(*x.shape[:-2], -1)
 
 

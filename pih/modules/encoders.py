@@ -10,6 +10,7 @@ from torch import nn
 
 from pih.features import AGENT_FEATURES, ROAD_FEATURES
 from pih.layers import MCG, CrossNetwork, PolylineEncoder
+from pih.layers.mlp import linear
 
 # Input scaling by channel name (metres, m/s, m/s^2 to order-one numbers).
 _AGENT_SCALE = {"x": 20.0, "y": 20.0, "vx": 10.0, "vy": 10.0, "ax": 5.0, "ay": 5.0}
@@ -69,7 +70,8 @@ class TemporalEncoder(nn.Module):
         real); the max is a scatter into the (batch, step) cells."""
         b, _, t, _ = x.shape
         rows = valid.nonzero()  # [N, 3] (batch, agent, step)
-        h = self.project(self.cross(x[rows[:, 0], rows[:, 1], rows[:, 2]] * self.agent_scale))  # [N, H]
+        crossed = self.cross(x[rows[:, 0], rows[:, 1], rows[:, 2]] * self.agent_scale)  # [N, I]
+        h = linear(crossed, self.project.weight, self.project.bias)  # [N, H]
         cell = (rows[:, 0] * t + rows[:, 2]).unsqueeze(-1).expand_as(h)  # [N, H] index into [B*T, H]
         neg = torch.finfo(h.dtype).min
         out = h.new_full((b * t, h.shape[-1]), neg).scatter_reduce(0, cell, h, "amax")  # [B*T, H]

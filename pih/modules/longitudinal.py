@@ -13,6 +13,7 @@ from torch import nn
 
 from pih.layers import MCG, MLP, waypoint_inputs
 from pih.layers.chunks import chunked_tuple, rows_per_chunk
+from pih.layers.mlp import linear
 
 
 class LongitudinalPredictor(nn.Module):
@@ -22,7 +23,9 @@ class LongitudinalPredictor(nn.Module):
     def __init__(self, hidden: int, mcg_blocks: int) -> None:
         super().__init__()
         self.hidden = hidden
-        self.goal_encoder = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden))
+        first, second = nn.Linear(3, hidden), nn.Linear(hidden, hidden)
+        self.goal_encoder = nn.Sequential(first, nn.ReLU(inplace=True), second)
+        self._goal_linears = (first, second)  # called functionally (pih.layers.mlp.linear)
         self.fusion = MCG(hidden, mcg_blocks)
         self.head = MLP(hidden, hidden, 3)
 
@@ -32,7 +35,9 @@ class LongitudinalPredictor(nn.Module):
         return chunked_tuple(self._rows, per, context, candidates, arc_frac, valid)
 
     def _rows(self, context: torch.Tensor, candidates: torch.Tensor, arc_frac: torch.Tensor, valid: torch.Tensor):
-        e_g = self.goal_encoder(waypoint_inputs(candidates, arc_frac))  # [N, G, H]
+        first, second = self._goal_linears
+        h = linear(waypoint_inputs(candidates, arc_frac), first.weight, first.bias).relu_()  # [N, G, H]
+        e_g = linear(h, second.weight, second.bias)  # [N, G, H]
         _, e_g2 = self.fusion(context, e_g, valid)
         out = self.head(e_g2)
         logits = out[..., 0].masked_fill(~valid, float("-inf"))

@@ -374,17 +374,10 @@ def eval_cmd(
     ] = None,
 ) -> None:
     """minADE/minFDE/MR at K=6 and K=1, brier-minFDE and lateral DE of a model or baseline."""
-    from concurrent.futures import ThreadPoolExecutor
+    from pih.evaluate import evaluate, model_name, resolve_model, write_json
 
     n_workers = workers if workers is not None else _usable_cpus()
-    # The folder is listed (~0.1 ms per scene, mostly waiting on the file system) while torch and
-    # the model load; the thread has ended before any worker is forked.
-    with ThreadPoolExecutor(1) as pool:
-        listing = pool.submit(_scene_sources, data)
-        from pih.evaluate import evaluate, model_name, resolve_model, write_json
-
-        model = resolve_model(checkpoint, variant, baseline)
-        sources = listing.result()
+    model = resolve_model(checkpoint, variant, baseline)
     if per_scene is not None:
         from pih.results import per_scene_results, scored, summary_from_rows, write_rows
 
@@ -399,7 +392,6 @@ def eval_cmd(
             cache=False if no_cache else cache_dir,
             progress=sys.stderr.isatty(),
             workers=n_workers,
-            sources=sources,
         )
         try:
             write_rows(rows, per_scene)
@@ -420,7 +412,7 @@ def eval_cmd(
             file=sys.stderr,
         )
     else:
-        res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit, workers=n_workers, sources=sources)
+        res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit, workers=n_workers)
     if json_out:
         write_json(res, json_out)
     k6, k1 = res["K6"], res["K1"]
@@ -435,13 +427,6 @@ def eval_cmd(
     print(f"lateral DE: {lat}")
     if res["skipped"]:
         print(f"skipped {len(res['skipped'])} unreadable scenes", file=sys.stderr)
-
-
-def _scene_sources(data: Path) -> list[str]:
-    """The scene sources under ``data`` as path strings (pih.data.find_scenes)."""
-    from pih.data import find_scenes
-
-    return [str(p) for p in find_scenes(data)]
 
 
 def _usable_cpus() -> int:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -133,18 +132,16 @@ def evaluate(
     sel: SelectorSettings = SelectorSettings(),
     progress: bool = True,
     workers: int = 2,
-    sources: Sequence[str] | None = None,
 ) -> dict:
     """The `pih eval` JSON: metrics plus num_scenes, drop_rate, model, data, skipped (every scene
     that could not be read or scored, with its reason). Reading and features run in ``workers``
-    processes while the network scores full batches (pih.results.per_scene_results; ``sources``:
-    the scene sources of ``data`` if already listed)."""
+    processes while the network scores full batches (pih.results.per_scene_results)."""
     from pih.results import per_scene_results, summary_from_rows
 
     if not 0.0 <= drop_rate <= 1.0:
         raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
     rows, _ = per_scene_results(
-        data, model, drop_rate, seed, limit, sel, cache=False, progress=progress, workers=workers, sources=sources
+        data, model, drop_rate, seed, limit, sel, cache=False, progress=progress, workers=workers
     )
     bad = [f"{r['path']}: {r['error']}" for r in rows if r["error"]]
     if len(bad) == len(rows):

@@ -325,18 +325,17 @@ def per_scene_results(
     progress: bool = False,
     on_progress: Callable[[int, int], None] | None = None,
     workers: int = 0,
-    sources: Sequence[str] | None = None,
 ) -> tuple[list[dict], bool]:
     """(rows, from cache) of every scene source under ``data`` (sorted, the first ``limit``).
     ``cache``: a folder, None for the default folder, False for no cache. ``workers`` > 1 reads and
     scores in that many forked processes, each of which reads, featurises and runs the network on
     its batches (command-line use only: never fork a process that runs threads, such as the
-    viewer). ``sources``: the scene sources of ``data`` (find_scenes order), if already listed."""
+    viewer)."""
     from pih.data import find_scenes
 
     if not 0.0 <= drop_rate <= 1.0:
         raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
-    paths = (list(sources) if sources is not None else [str(p) for p in find_scenes(data)])[:limit]
+    paths = [str(p) for p in find_scenes(data)][:limit]
     if not paths:
         raise DataFormatError(data, "no scenario folders found")
     store = None if cache is False else ResultsCache(cache)

@@ -78,15 +78,6 @@ def test_drop_rate_counts_lanes_dropped(few_scenes, tmp_path):
     assert all(math.isnan(r["top_score"]) is False for r in rows)
 
 
-def test_listed_sources_are_scored_as_given_without_a_second_listing(few_scenes, monkeypatch):
-    import pih.data
-
-    listed = [str(few_scenes / n) for n in (FEW[2], FEW[0])]
-    monkeypatch.setattr(pih.data, "find_scenes", lambda *_: pytest.fail("listed the folder again"))
-    rows, _ = per_scene_results(few_scenes, "cv", cache=False, sources=listed, limit=1)
-    assert [r["path"] for r in rows] == listed[:1]
-
-
 def test_an_unreadable_scene_is_a_row_with_its_error(few_scenes, tmp_path):
     bad = few_scenes / "zz_bad"
     bad.mkdir()

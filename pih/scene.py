@@ -645,17 +645,30 @@ def without_lanes(scene: Scene, lane_ids: Iterable[int]) -> Scene:
 def lanes_near_points(lanes: LaneGraph, points_m: np.ndarray, radius_m: float) -> np.ndarray:
     """[N] bool: lanes whose centreline passes within ``radius_m`` of any of ``points_m`` [Q, 2].
 
-    Distance is measured to the centreline's segments, not only its vertices.
+    Distance is measured to the centreline's segments, not only its vertices. Lanes whose bounding
+    box lies farther than ``radius_m`` from the points' bounding box cannot be near and are skipped
+    (the same answer; the test's margin is far above rounding).
     """
     if lanes.num_lanes == 0 or len(points_m) == 0:
         return np.zeros(lanes.num_lanes, dtype=bool)
-    a = lanes.centerline_m[:, :-1]  # [N, C-1, 2]
-    b = lanes.centerline_m[:, 1:]
-    ab = b - a
-    p = np.asarray(points_m, dtype=np.float64)[:, None, None, :]  # [Q, 1, 1, 2]
-    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # [Q, N, C-1]
+    pts = np.asarray(points_m, dtype=np.float64)  # [Q, 2]
+    cl = lanes.centerline_m  # [N, C, 2]
+    if np.isfinite(radius_m) and np.isfinite(pts).all():
+        grow = radius_m + 1e-6 * (1.0 + abs(radius_m))
+        lo, hi = pts.min(0) - grow, pts.max(0) + grow  # [2]
+        idx = np.flatnonzero(((cl.max(1) >= lo) & (cl.min(1) <= hi)).all(-1))  # lanes whose box meets
+    else:  # NaN or infinite input: every lane through the formula, as before
+        idx = np.arange(lanes.num_lanes)
+    near = np.zeros(lanes.num_lanes, dtype=bool)
+    if len(idx) == 0:
+        return near
+    c = cl[idx]  # [N', C, 2]
+    a, ab = c[:, :-1], c[:, 1:] - c[:, :-1]  # [N', C-1, 2]
+    p = pts[:, None, None, :]  # [Q, 1, 1, 2]
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # [Q, N', C-1]
     d = np.linalg.norm(a + t[..., None] * ab - p, axis=-1)
-    return d.min(axis=(0, 2)) <= radius_m
+    near[idx] = d.min(axis=(0, 2)) <= radius_m
+    return near
 
 
 #: Map-drop protocol constants (docs/design.md: Evaluation): radius around the ground-truth future and

@@ -75,6 +75,50 @@ def test_lanes_near_points_measures_distance_to_segments_not_vertices():
     assert not lanes_near_points(lanes, np.array([[3.0, 10.0]]), radius_m=2.0).any()
 
 
+def _near_by_every_segment(lanes, points, radius_m):
+    """lanes_near_points without the bounding-box skip: every point against every segment."""
+    a, b = lanes.centerline_m[:, :-1], lanes.centerline_m[:, 1:]
+    d = np.array(
+        [
+            [
+                min(
+                    np.linalg.norm(
+                        p - (x + np.clip(np.dot(p - x, y - x) / max(np.dot(y - x, y - x), 1e-12), 0, 1) * (y - x))
+                    )
+                    for x, y in zip(ai, bi)
+                )
+                for ai, bi in zip(a, b)
+            ]
+            for p in points
+        ]
+    )
+    return d.min(0) <= radius_m
+
+
+def test_lanes_near_points_skips_only_lanes_that_cannot_be_near():
+    """The bounding-box skip gives the answer of the full search, also for points at the radius
+    from a lane's end or corner, far from every lane, and for NaN or infinite input."""
+    lanes = straight_lanes()
+    end = lanes.centerline_m[0, -1]
+    rng = np.random.default_rng(4)
+    cases = [
+        (end[None] + [[3.0, 4.0]], 5.0),  # exactly 5 m beyond the end of lane row 0
+        (end[None] + [[3.0, 4.0]], 4.999),
+        (rng.normal(0, 30, (9, 2)), 2.0),
+        (np.array([[500.0, 500.0]]), 5.0),
+        (np.array([[3.0, 2.0], [np.nan, 0.0]]), 5.0),
+        (np.array([[3.0, 2.0]]), np.inf),
+        (np.array([[3.0, 2.0]]), float("nan")),
+    ]
+    for points, r in cases:
+        got = lanes_near_points(lanes, points, r)
+        want = _near_by_every_segment(lanes, points, r)
+        if not np.isfinite(points).all() or np.isnan(r):
+            want = np.zeros_like(want)  # a NaN distance is never within the radius
+        assert got.dtype == bool and np.array_equal(got, want), (points, r)
+    assert lanes_near_points(lanes, end[None] + [[3.0, 4.0]], 5.0)[0]
+
+
 def test_map_drop_count_and_locality_and_determinism():
     s = straight_scene()
     n = s.lanes.num_lanes  # 8

@@ -64,6 +64,12 @@ EXTRAS_KEY = b"pih_extras"
 # ------------------------------------------------------------------------------ file helpers
 
 
+def _json_kind(value: object) -> str:
+    """The JSON name of a decoded value's type (for errors)."""
+    names = {list: "array", str: "string", bool: "boolean", int: "number", float: "number", dict: "object"}
+    return "null" if value is None else names.get(type(value), type(value).__name__)
+
+
 def _read_json(path: Path) -> dict:
     # orjson: a map archive decodes ~3x faster than with the json module (reading is most of `pih eval`).
     import orjson
@@ -360,7 +366,9 @@ def read_map(path: Path | str) -> MapData:
     path = Path(path)
     data = _read_json(path)
     raw = data.get("lane_segments")
-    if not isinstance(raw, dict) or len(raw) == 0:
+    if raw is not None and not isinstance(raw, dict):
+        raise DataFormatError(path, f"lane_segments is a JSON {_json_kind(raw)}, not an object of lanes by id")
+    if not raw:
         raise DataFormatError(path, "map has no lane segments")
     try:
         ids = [int(v["id"]) for v in raw.values()]
@@ -422,6 +430,9 @@ def read_map(path: Path | str) -> MapData:
 
     areas_raw = data.get("drivable_areas") or {}
     cross_raw = data.get("pedestrian_crossings") or {}
+    for key, value in (("drivable_areas", areas_raw), ("pedestrian_crossings", cross_raw)):
+        if not isinstance(value, dict):
+            raise DataFormatError(path, f"{key} is a JSON {_json_kind(value)}, not an object by id")
     try:
         areas = _areas_fast(areas_raw, cross_raw)
     except Exception:  # noqa: BLE001 - anything unusual: the checked path below says what is wrong
@@ -653,6 +664,58 @@ def _unique_inverse(strs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array(uniq, dtype=strs.dtype), inverse
 
 
+def _as_number(x: np.ndarray, name: str, path: Path, whole: bool = False) -> np.ndarray:
+    """Column ``name`` as float64, or int64 when ``whole``: a one-line DataFormatError when it is
+    not numeric (numeric text converts, as lane ids do) or, ``whole``, holds a fraction (a
+    timestep of 3.5 was cut to 3 before: a silently wrong scene)."""
+    if x.dtype == np.float64 and not whole:
+        return x
+    if whole and x.dtype.kind in "iu":
+        return x.astype(np.int64)
+    try:
+        f = x.astype(np.float64)
+    except (TypeError, ValueError, OverflowError):
+        example = next((v for v in x.tolist() if not _is_number_like(v)), x[0] if len(x) else None)
+        raise DataFormatError(path, f"column {name} is not numeric (e.g. {str(example)[:40]!r})") from None
+    if whole:
+        bad = ~np.isfinite(f) | (f != np.round(f))
+        if bad.any():
+            raise DataFormatError(
+                path, f"column {name} must hold whole numbers, not {float(f[np.flatnonzero(bad)[0]])!r}"
+            )
+        return f.astype(np.int64)
+    return f
+
+
+def _is_number_like(v: object) -> bool:
+    try:
+        float(v)  # type: ignore[arg-type]
+        return True
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
+def _check_column_types(col: dict, path: Path) -> None:
+    """Every scenario column holds text, numbers or booleans (a list or struct column is named here
+    instead of failing later with numpy's message)."""
+    import pyarrow as pa
+
+    for name in (*SCENARIO_COLUMNS, *SIZE_COLUMNS):
+        c = col.get(name)
+        if c is None or isinstance(c, _Dict):
+            continue
+        t = c.type.value_type if pa.types.is_dictionary(c.type) else c.type
+        if not (
+            pa.types.is_string(t)
+            or pa.types.is_large_string(t)
+            or pa.types.is_integer(t)
+            or pa.types.is_floating(t)
+            or pa.types.is_boolean(t)
+            or pa.types.is_null(t)
+        ):
+            raise DataFormatError(path, f"column {name} holds {t}, not text or numbers")
+
+
 def _read_scenario_table(path: Path) -> tuple:
     """(table, columns by name) of a scenario file. The fast read (the file's bytes in one call,
     text columns as the dictionaries parquet stores) serves a well-formed file; anything else
@@ -682,6 +745,7 @@ def read_scenario(folder: Path | str) -> Scene:
     parquet, map_path = scenario_files(folder)
     table, col = _read_scenario_table(parquet)
     _require_columns(col, parquet, SCENARIO_COLUMNS)  # col: the table's columns by name
+    _check_column_types(col, parquet)
     if table.num_rows == 0:
         raise DataFormatError(parquet, "scenario has no rows")
     # Text columns stay Arrow columns (or their dictionaries): a numpy copy of them is one Python str per row.
@@ -711,7 +775,7 @@ def read_scenario(folder: Path | str) -> Scene:
         raise DataFormatError(parquet, f"num_timestamps {df['num_timestamps'][0]!r} is not a whole number") from None
     if not 1 <= num_t <= MAX_TIMESTEPS:  # bounds the [agents, timesteps] arrays allocated below
         raise DataFormatError(parquet, f"num_timestamps {num_t} is outside 1..{MAX_TIMESTEPS}")
-    ts = df["timestep"].astype(np.int64)
+    ts = _as_number(df["timestep"], "timestep", parquet, whole=True)
     if ts.min() < 0 or ts.max() >= num_t:
         raise DataFormatError(parquet, f"timestep outside 0..{num_t - 1}")
     uniq, agent_idx = _str_codes(col["track_id"])
@@ -722,7 +786,8 @@ def read_scenario(folder: Path | str) -> Scene:
     if int(np.count_nonzero(valid)) != len(ts):  # two rows share a (track, timestep)
         dup = key[np.argsort(key)][np.flatnonzero(np.diff(np.sort(key)) == 0)[0]]
         raise DataFormatError(parquet, f"duplicate rows for track {uniq[dup // num_t]} at timestep {dup % num_t}")
-    motion = [df[c] for c in _MOTION_COLUMNS]
+    motion = [_as_number(df[c], c, parquet) for c in _MOTION_COLUMNS]  # float64 columns as they are
+    df.update(zip(_MOTION_COLUMNS, motion))
     # The common case (every column float64 and finite) in one test; anything else: column by column.
     stacked = np.stack(motion, -1) if all(x.dtype == np.float64 for x in motion) else None  # [rows, 5]
     if stacked is None or not np.isfinite(stacked).all():
@@ -752,12 +817,18 @@ def read_scenario(folder: Path | str) -> Scene:
     if bad_types:
         raise DataFormatError(parquet, f"unknown object_type {sorted(bad_types)}")
     category = np.zeros(a, dtype=np.int64)
-    category[agent_idx] = df["object_category"].astype(np.int64)
+    category[agent_idx] = _as_number(df["object_category"], "object_category", parquet, whole=True)
     size = np.full((a, 2), np.nan)
     if all(c in df for c in SIZE_COLUMNS):
-        size[agent_idx] = np.stack([df["length_m"], df["width_m"]], -1).astype(np.float64)
+        size[agent_idx] = np.stack([_as_number(df[c], c, parquet) for c in SIZE_COLUMNS], -1)
 
-    observed_steps = ts[df["observed"].astype(bool)]
+    observed = df["observed"]
+    if observed.dtype != bool:  # 0/1 numbers are booleans too; text such as "False" is not
+        observed = _as_number(observed, "observed", parquet, whole=True)
+        if not np.isin(observed, (0, 1)).all():
+            raise DataFormatError(parquet, "column observed must hold booleans (or 0/1)")
+        observed = observed.astype(bool)
+    observed_steps = ts[observed]
     num_observed = int(observed_steps.max()) + 1 if len(observed_steps) else 0
     if num_observed == 0:
         raise DataFormatError(parquet, "no row is marked observed")
@@ -765,8 +836,8 @@ def read_scenario(folder: Path | str) -> Scene:
     hits = np.flatnonzero(uniq == focal)
     if len(hits) == 0:
         raise DataFormatError(parquet, f"focal track {focal} has no rows")
-    start_ns = float(df["start_timestamp"][0])
-    end_ns = float(df["end_timestamp"][0])
+    start_ns = float(_as_number(df["start_timestamp"][:1], "start_timestamp", parquet)[0])
+    end_ns = float(_as_number(df["end_timestamp"][:1], "end_timestamp", parquet)[0])
     timestamps = (
         np.round(np.linspace(start_ns, end_ns, num_t)).astype(np.int64) if num_t > 1 else np.array([int(start_ns)])
     )
@@ -793,7 +864,11 @@ def read_scenario(folder: Path | str) -> Scene:
             lanes=map_data.lanes,
             areas=map_data.areas,
             description=description,
-            extras={**extras, "map_id": int(df["map_id"][0]), "slice_id": str(_first(col["slice_id"]))},
+            extras={
+                **extras,
+                "map_id": int(_as_number(df["map_id"][:1], "map_id", parquet, whole=True)[0]),
+                "slice_id": str(_first(col["slice_id"])),
+            },
         )
     except SceneError as e:
         raise DataFormatError(parquet, str(e)) from None

@@ -227,6 +227,67 @@ def test_map_without_lanes_and_broken_json(tmp_path):
         read_scenario(d)
 
 
+def _column_as(name: str, fn, typ=None):
+    """A _rewrite function replacing column ``name`` by ``fn(its values)``."""
+
+    def rewrite(t):
+        i = t.schema.get_field_index(name)
+        arr = pa.array(fn(t.column(name).to_pylist()), typ)
+        return t.set_column(i, pa.field(name, arr.type), arr)
+
+    return rewrite
+
+
+@pytest.mark.parametrize(
+    ("name", "fn", "message"),
+    [
+        ("position_x", lambda v: ["abc"] * len(v), "column position_x is not numeric \\(e.g. 'abc'\\)"),
+        ("heading", lambda v: [None if i == 3 else "x" for i in range(len(v))], "column heading is not numeric"),
+        ("object_category", lambda v: ["cat"] * len(v), "column object_category is not numeric"),
+        ("object_category", lambda v: [1.5] * len(v), "object_category must hold whole numbers, not 1.5"),
+        ("timestep", lambda v: [x + 0.5 for x in v], "timestep must hold whole numbers, not 0.5"),
+        ("timestep", lambda v: ["t"] * len(v), "column timestep is not numeric"),
+        ("track_id", lambda v: [[x] for x in v], "column track_id holds list<element: string>, not text or numbers"),
+        ("observed", lambda v: ["False"] * len(v), "column observed is not numeric"),
+        ("observed", lambda v: [2] * len(v), "observed must hold booleans"),
+        ("start_timestamp", lambda v: ["soon"] * len(v), "column start_timestamp is not numeric"),
+    ],
+)
+def test_a_malformed_column_is_a_one_line_error_naming_it(tmp_path, name, fn, message):
+    """Text where numbers belong, fractions in whole-number columns (a timestep of 3.5 was cut to 3
+    before: a silently wrong scene) and list columns: one line naming the column."""
+    d, parquet, _ = _copy_scenario(tmp_path)
+    _rewrite(parquet, _column_as(name, fn))
+    with pytest.raises(DataFormatError, match=message) as e:
+        read_scenario(d)
+    assert "\n" not in str(e.value) and str(e.value).startswith(str(parquet))
+
+
+def test_numeric_text_and_whole_floats_still_read_as_numbers(tmp_path, real_scene):
+    d, parquet, _ = _copy_scenario(tmp_path)
+    _rewrite(parquet, _column_as("position_x", lambda v: [repr(x) for x in v]))
+    _rewrite(parquet, _column_as("timestep", lambda v: [float(x) for x in v]))
+    _rewrite(parquet, _column_as("observed", lambda v: [int(x) for x in v]))
+    assert_scenes_equal(read_quiet(d), real_scene, atol=0.0)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("lane_segments", [1], "lane_segments is a JSON array, not an object"),
+        ("drivable_areas", [1, 2], "drivable_areas is a JSON array, not an object"),
+        ("pedestrian_crossings", "x", "pedestrian_crossings is a JSON string, not an object"),
+    ],
+)
+def test_a_map_section_of_the_wrong_kind_is_named(tmp_path, key, value, message):
+    d, _, map_json = _copy_scenario(tmp_path)
+    raw = json.loads(map_json.read_text())
+    raw[key] = value
+    map_json.write_text(json.dumps(raw))
+    with pytest.raises(DataFormatError, match=message):
+        read_scenario(d)
+
+
 def test_successors_pointing_at_absent_lanes_are_dropped(tmp_path):
     d, _, map_json = _copy_scenario(tmp_path)
     raw = json.loads(map_json.read_text())

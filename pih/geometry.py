@@ -76,28 +76,10 @@ def sample_at_arc_lengths(points: np.ndarray, s_query: np.ndarray) -> tuple[np.n
     short paths). Returns (points [Q, 2], real [Q]) where real marks s <= polyline length.
     """
     pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim == 2 and len(pts) >= 1:
-        diffs = pts[1:] - pts[:-1]
-        return sample_polyline_segments(pts, s_query, diffs, norm_xy(diffs))
-    # Anything else (no point, not [P, 2]) as it always went, errors included.
-    s = cumulative_arc_length(pts)
-    total = s[-1]
-    out = np.empty((len(s_query), 2))
-    real = s_query <= total + 1e-9
-    if total < 1e-6:
-        out[:] = pts[0]
-        return out, real & (total > 0)
-    sq = np.minimum(s_query, total)
-    out[:, 0] = np.interp(sq, s, pts[:, 0])
-    out[:, 1] = np.interp(sq, s, pts[:, 1])
-    over = s_query > total
-    if over.any():
-        seg = np.diff(pts, axis=0)
-        seg_len = norm_xy(seg)
-        k = np.flatnonzero(seg_len > 1e-6)[-1]
-        d = seg[k] / seg_len[k]
-        out[over] = pts[-1] + (s_query[over] - total)[:, None] * d
-    return out, real
+    if pts.ndim != 2 or len(pts) == 0 or pts.shape[1] != 2:
+        raise ValueError(f"sample_at_arc_lengths needs a [P >= 1, 2] polyline, not shape {pts.shape}")
+    diffs = pts[1:] - pts[:-1]  # [P-1, 2]
+    return sample_polyline_segments(pts, s_query, diffs, norm_xy(diffs))
 
 
 def sample_polyline_segments(

@@ -279,6 +279,7 @@ def test_numeric_text_and_whole_floats_still_read_as_numbers(tmp_path, real_scen
         ("pedestrian_crossings", "x", "pedestrian_crossings is a JSON string, not an object"),
     ],
 )
+@pytest.mark.filterwarnings("ignore::pih.errors.DataRepairWarning")  # the real map's dangling references
 def test_a_map_section_of_the_wrong_kind_is_named(tmp_path, key, value, message):
     d, _, map_json = _copy_scenario(tmp_path)
     raw = json.loads(map_json.read_text())

@@ -337,7 +337,7 @@ def gt_path(future_xy: np.ndarray, future_valid: np.ndarray, cfg: FeatureConfig)
         total = float(lengths.sum())
     if total < cfg.standing_path_m:
         return np.stack([s, np.zeros_like(s)], -1), np.zeros(len(s), dtype=bool), True
-    if len(poly) < 2 or poly.dtype != np.float64:  # (distance_gated keeps two points or more)
+    if len(poly) < 2:  # only with standing_path_m <= 0: one point, sampled as such
         return (*sample_at_arc_lengths(poly, s), False)
     path, real = sample_polyline_segments(poly, s, diffs, lengths)  # the segments measured once
     return path, real, False

@@ -131,10 +131,7 @@ def prepare(
             f = scene_features(seen, cfg)
     except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
         return empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id), None
-    # empty_row's columns in their order, the scene's identity over them (its scenario id, not
-    # the file name, so no Path is built for a name that is replaced at once)
-    row = _EMPTY_ROW.copy()
-    row.update(path=path, model=name, drop_rate=float(drop_rate), error="")
+    row = empty_row(path, "", name, drop_rate, scene.scenario_id)  # the scene's identity over it:
     row.update(_scene_info(scene, path))
     row["lanes_dropped"] = int(scene.lanes.num_lanes - seen.lanes.num_lanes)
     if not f.has_future:

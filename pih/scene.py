@@ -10,6 +10,7 @@ Map editing is pure: :func:`without_lanes` and :func:`drop_map` return new scene
 from __future__ import annotations
 
 import dataclasses
+import functools
 import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -147,16 +148,11 @@ def _resample_groups(points: np.ndarray, valid: np.ndarray, count: int, sizes: t
     return out
 
 
-_UNIT_STEPS: dict[int, np.ndarray] = {}
-
-
+@functools.lru_cache(maxsize=16)
 def _unit_steps(count: int) -> np.ndarray:
     """``np.linspace(0, 1, count)``, made once per count (read-only)."""
-    steps = _UNIT_STEPS.get(count)
-    if steps is None:
-        steps = np.linspace(0.0, 1.0, count)
-        steps.flags.writeable = False
-        _UNIT_STEPS[count] = steps
+    steps = np.linspace(0.0, 1.0, count)
+    steps.flags.writeable = False
     return steps
 
 

@@ -459,8 +459,6 @@ def _areas_fast(areas_raw: dict, cross_raw: dict) -> MapAreas | None:
     """What read_map's checked area path and :meth:`MapAreas.build` give for well-formed areas
     (dicts of unique ids whose polygons and edges are non-empty lists of x, y, z points), with one
     numpy pass per kind of polyline; None (or an exception) for anything else."""
-    if type(areas_raw) is not dict or type(cross_raw) is not dict:
-        return None
     area_ids = [int(v.get("id", k)) for k, v in areas_raw.items()]
     cross_ids = [int(v.get("id", k)) for k, v in cross_raw.items()]
     if len(set(area_ids)) != len(area_ids) or len(set(cross_ids)) != len(cross_ids):
@@ -678,7 +676,7 @@ def _as_number(x: np.ndarray, name: str, path: Path, whole: bool = False) -> np.
         example = next((v for v in x.tolist() if not _is_number_like(v)), x[0] if len(x) else None)
         raise DataFormatError(path, f"column {name} is not numeric (e.g. {str(example)[:40]!r})") from None
     if whole:
-        bad = ~np.isfinite(f) | (f != np.round(f))
+        bad = ~np.isfinite(f) | (f != np.round(f)) | (np.abs(f) >= 2.0**63)  # int64 holds it exactly
         if bad.any():
             raise DataFormatError(
                 path, f"column {name} must hold whole numbers, not {float(f[np.flatnonzero(bad)[0]])!r}"

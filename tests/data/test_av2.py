@@ -245,6 +245,7 @@ def _column_as(name: str, fn, typ=None):
         ("heading", lambda v: [None if i == 3 else "x" for i in range(len(v))], "column heading is not numeric"),
         ("object_category", lambda v: ["cat"] * len(v), "column object_category is not numeric"),
         ("object_category", lambda v: [1.5] * len(v), "object_category must hold whole numbers, not 1.5"),
+        ("object_category", lambda v: [1e30] * len(v), "object_category must hold whole numbers, not 1e\\+30"),
         ("timestep", lambda v: [x + 0.5 for x in v], "timestep must hold whole numbers, not 0.5"),
         ("timestep", lambda v: ["t"] * len(v), "column timestep is not numeric"),
         ("track_id", lambda v: [[x] for x in v], "column track_id holds list<element: string>, not text or numbers"),

@@ -2,11 +2,12 @@
 matmul rate, and training throughput, measured in one run on the same scenes.
 
 FLOPs are those torch's FlopCounterMode counts (matmuls) in one batch-64 inference, less the
-selector's; the network time they are divided by is predictor.run on the featurised batch
-(collate, network and selector), so achieved_gflops / matmul_gflops (matmul_share) is a lower
-bound of the network's share of the machine's dense matmul rate. The two rates are medians of
-rounds that time one batch and then the matmul, so a drift of the machine's speed hits both.
-``one_thread`` repeats that at one torch thread, the setting of each `pih eval` worker."""
+selector's. ``matmul_share`` divides them by the network's own time (the forward pass less the
+K-means selector, which runs inside it, and without the collate before it): the share of the
+machine's dense matmul rate that the network reaches. ``run_matmul_share`` divides the same FLOPs
+by the whole of predictor.run (collate, network and selector), a lower bound. The rates are
+medians of rounds that time one batch and then the matmul, so a drift of the machine's speed hits
+both. ``one_thread`` repeats that at one torch thread, the setting of each `pih eval` worker."""
 
 from __future__ import annotations
 
@@ -41,16 +42,16 @@ def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
-def _alternating(network, rounds: int) -> tuple[float, float]:
-    """(median ms of ``network()``, median matmul GFLOP/s), timed in alternating rounds."""
-    network()
-    net_times, mm_rates = [], []
+def _alternating(run, rounds: int) -> tuple[dict[str, float], float]:
+    """(median ms of each part ``run()`` reports, median matmul GFLOP/s), in alternating rounds."""
+    run()
+    parts: dict[str, list[float]] = {}
+    mm_rates = []
     for _ in range(rounds):
-        t0 = time.perf_counter()
-        network()
-        net_times.append(time.perf_counter() - t0)
+        for k, v in run().items():
+            parts.setdefault(k, []).append(v)
         mm_rates.append(matmul_gflops(repeats=3))
-    return float(np.median(net_times) * 1e3), float(np.median(mm_rates))
+    return {k: float(np.median(v)) for k, v in parts.items()}, float(np.median(mm_rates))
 
 
 def run_bench(
@@ -81,26 +82,35 @@ def run_bench(
         predictor.run([predictor.features(s) for s in batch_scenes], sel)
 
     pipe_ms = _median_ms(pipeline, max(3, repeats // 10))
-    # Network time: collate + network + selector of predictor.run (the selector's share is
-    # reported apart; achieved_gflops keeps it in the denominator, the conservative figure).
-    sel_ms: list[float] = []
 
-    def network() -> None:
+    # One batch as predictor.run runs it, timed in its parts (ms): collate, the network (the
+    # forward pass less its selector) and the K-means selector.
+    def run() -> dict[str, float]:
         t: dict[str, float] = {}
-        predictor.run(feats, sel, t)
-        sel_ms.append(t["selector_ms"])
+        t0 = time.perf_counter()
+        batch_in = collate(feats)
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            predictor.model(batch_in, sel.num_paths, sel.num_goals, sel.num_modes, timings=t)
+        t2 = time.perf_counter()
+        forward_ms = (t2 - t1) * 1e3
+        return {
+            "run": (t2 - t0) * 1e3,
+            "collate": (t1 - t0) * 1e3,
+            "network": forward_ms - t["selector_ms"],
+            "selector": t["selector_ms"],
+        }
 
     # The network and the machine's matmul rate are timed in alternation, round by round: this
     # machine's speed drifts by up to 2x with its neighbours' load, and two figures taken a
     # minute apart would put that drift into their ratio.
     rounds = max(5, repeats // 6)
-    net_ms, mm_gflops = _alternating(network, rounds)
-    selector_ms = float(np.median(sel_ms))  # of these rounds only, not the one-thread ones below
+    parts, mm_gflops = _alternating(run, rounds)
     # The same at one torch thread: what each `pih eval` worker runs (one thread per worker).
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        net1_ms, mm1_gflops = _alternating(network, max(3, rounds // 2))
+        parts1, mm1_gflops = _alternating(run, max(3, rounds // 2))
     finally:
         torch.set_num_threads(threads)
     batch_t = collate(feats)
@@ -130,14 +140,16 @@ def run_bench(
         "latency_ms": latency,
         "throughput_scenes_per_s": batch / (pipe_ms * 1e-3),
         "network_gflop_per_scene": flops / batch / 1e9,
-        "achieved_gflops": flops / (net_ms * 1e-3) / 1e9,
+        "achieved_gflops": flops / (parts["network"] * 1e-3) / 1e9,
         "matmul_gflops": mm_gflops,
-        "matmul_share": flops / (net_ms * 1e-3) / 1e9 / mm_gflops,
-        "batch_ms": {"run": net_ms, "selector": selector_ms},
+        "matmul_share": flops / (parts["network"] * 1e-3) / 1e9 / mm_gflops,
+        "run_matmul_share": flops / (parts["run"] * 1e-3) / 1e9 / mm_gflops,
+        "batch_ms": parts,
         "one_thread": {
-            "batch_ms": net1_ms,
+            "batch_ms": parts1,
             "matmul_gflops": mm1_gflops,
-            "matmul_share": flops / (net1_ms * 1e-3) / 1e9 / mm1_gflops,
+            "matmul_share": flops / (parts1["network"] * 1e-3) / 1e9 / mm1_gflops,
+            "run_matmul_share": flops / (parts1["run"] * 1e-3) / 1e9 / mm1_gflops,
         },
         "train_samples_per_s": batch / (train_ms * 1e-3),
         "batch": batch,

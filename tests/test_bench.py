@@ -27,11 +27,20 @@ def test_bench_counts_network_flops_and_reports_the_share():
     # The selector's matmuls (distances, means) are left out of the network's FLOPs.
     assert 0 < res["network_gflop_per_scene"] * 4e9 < counter.get_total_flops()
     assert res["matmul_share"] == pytest.approx(res["achieved_gflops"] / res["matmul_gflops"])
-    assert 0 < res["batch_ms"]["selector"] < res["batch_ms"]["run"]
+    ms = res["batch_ms"]
+    assert set(ms) == {"run", "collate", "network", "selector"}
+    # The network's own time leaves out the selector and the collate that run inside predictor.run.
+    assert 0 < ms["selector"] < ms["run"] and 0 < ms["collate"] < ms["run"] and 0 < ms["network"] < ms["run"]
     assert res["achieved_gflops"] == pytest.approx(
-        res["network_gflop_per_scene"] * 4 / (res["batch_ms"]["run"] * 1e-3), rel=1e-6
+        res["network_gflop_per_scene"] * 4 / (ms["network"] * 1e-3), rel=1e-6
     )
+    # The lower bound divides the same FLOPs by the whole run.
+    assert res["run_matmul_share"] == pytest.approx(
+        res["network_gflop_per_scene"] * 4 / (ms["run"] * 1e-3) / res["matmul_gflops"], rel=1e-6
+    )
+    assert res["run_matmul_share"] < res["matmul_share"]
     one = res["one_thread"]
     assert one["matmul_share"] == pytest.approx(
-        res["network_gflop_per_scene"] * 4 / (one["batch_ms"] * 1e-3) / one["matmul_gflops"], rel=1e-6
+        res["network_gflop_per_scene"] * 4 / (one["batch_ms"]["network"] * 1e-3) / one["matmul_gflops"], rel=1e-6
     )
+    assert one["run_matmul_share"] < one["matmul_share"]

@@ -1,6 +1,6 @@
 """Inference in cache-sized chunks: the network's layers are thin (H = 64), so on a CPU their
 elementwise passes are memory-bound; running a large batch of independent rows in slices of
-~0.5 MB activations keeps each slice's temporaries in the L2 cache between passes."""
+~1 MB activations keeps each slice's temporaries in the L2 cache between passes."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ from collections.abc import Callable
 
 import torch
 
-#: Float32 elements per chunk activation (2048 states of H = 64, ~0.5 MB).
-CHUNK_ELEMENTS = 2048 * 64
+#: Float32 elements per chunk activation (4096 states of H = 64, ~1 MB: half this core's 2 MB L2;
+#: 2048 states ran 2 % slower, with twice the ops).
+CHUNK_ELEMENTS = 4096 * 64
 
 
 def rows_per_chunk(row_elements: int) -> int:

@@ -42,16 +42,31 @@ def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
-def _alternating(run, rounds: int) -> tuple[dict[str, float], float]:
-    """(median ms of each part ``run()`` reports, median matmul GFLOP/s), in alternating rounds."""
+def _alternating(run, rounds: int, flops: int) -> dict:
+    """``run()`` (a dict of ms per part, "network" and "run" among them) and the matmul rate,
+    timed in alternating rounds; the shares are taken round by round (each batch against the
+    matmul rate measured just after it) and their median reported, with the quartiles."""
     run()
     parts: dict[str, list[float]] = {}
-    mm_rates = []
+    mm_rates, shares, run_shares = [], [], []
     for _ in range(rounds):
-        for k, v in run().items():
+        ms = run()
+        for k, v in ms.items():
             parts.setdefault(k, []).append(v)
-        mm_rates.append(matmul_gflops(repeats=3))
-    return {k: float(np.median(v)) for k, v in parts.items()}, float(np.median(mm_rates))
+        rate = matmul_gflops(repeats=3)
+        mm_rates.append(rate)
+        shares.append(flops / (ms["network"] * 1e-3) / 1e9 / rate)
+        run_shares.append(flops / (ms["run"] * 1e-3) / 1e9 / rate)
+    net_ms = float(np.median(parts["network"]))
+    return {
+        "batch_ms": {k: float(np.median(v)) for k, v in parts.items()},
+        "achieved_gflops": flops / (net_ms * 1e-3) / 1e9,
+        "matmul_gflops": float(np.median(mm_rates)),
+        "matmul_share": float(np.median(shares)),
+        "matmul_share_quartiles": [float(q) for q in np.percentile(shares, [25, 75])],
+        "run_matmul_share": float(np.median(run_shares)),
+        "share_by_round": [float(v) for v in shares],
+    }
 
 
 def run_bench(
@@ -83,6 +98,16 @@ def run_bench(
 
     pipe_ms = _median_ms(pipeline, max(3, repeats // 10))
 
+    batch_t = collate(feats)
+    with FlopCounterMode(display=False) as counter, torch.inference_mode():
+        out = predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
+    # The K-means selector runs inside forward but is not network work: its matmuls are not counted.
+    with FlopCounterMode(display=False) as sel_counter, torch.inference_mode():
+        select_trajectories(
+            out.decoded.flatten(1, 2), out.joint_prob.flatten(1), out.mode_valid.flatten(1), sel.num_modes
+        )
+    flops = counter.get_total_flops() - sel_counter.get_total_flops()
+
     # One batch as predictor.run runs it, timed in its parts (ms): collate, the network (the
     # forward pass less its selector) and the K-means selector.
     def run() -> dict[str, float]:
@@ -105,23 +130,14 @@ def run_bench(
     # machine's speed drifts by up to 2x with its neighbours' load, and two figures taken a
     # minute apart would put that drift into their ratio.
     rounds = max(5, repeats // 6)
-    parts, mm_gflops = _alternating(run, rounds)
+    two = _alternating(run, rounds, flops)
     # The same at one torch thread: what each `pih eval` worker runs (one thread per worker).
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        parts1, mm1_gflops = _alternating(run, max(3, rounds // 2))
+        one = _alternating(run, max(3, rounds // 2), flops)
     finally:
         torch.set_num_threads(threads)
-    batch_t = collate(feats)
-    with FlopCounterMode(display=False) as counter, torch.inference_mode():
-        out = predictor.model(batch_t, sel.num_paths, sel.num_goals, sel.num_modes)
-    # The K-means selector runs inside forward but is not network work: its matmuls are not counted.
-    with FlopCounterMode(display=False) as sel_counter, torch.inference_mode():
-        select_trajectories(
-            out.decoded.flatten(1, 2), out.joint_prob.flatten(1), out.mode_valid.flatten(1), sel.num_modes
-        )
-    flops = counter.get_total_flops() - sel_counter.get_total_flops()
 
     # Training throughput (teacher-forced loss + backward + Adam step) on a copy of the model.
     import copy
@@ -140,17 +156,8 @@ def run_bench(
         "latency_ms": latency,
         "throughput_scenes_per_s": batch / (pipe_ms * 1e-3),
         "network_gflop_per_scene": flops / batch / 1e9,
-        "achieved_gflops": flops / (parts["network"] * 1e-3) / 1e9,
-        "matmul_gflops": mm_gflops,
-        "matmul_share": flops / (parts["network"] * 1e-3) / 1e9 / mm_gflops,
-        "run_matmul_share": flops / (parts["run"] * 1e-3) / 1e9 / mm_gflops,
-        "batch_ms": parts,
-        "one_thread": {
-            "batch_ms": parts1,
-            "matmul_gflops": mm1_gflops,
-            "matmul_share": flops / (parts1["network"] * 1e-3) / 1e9 / mm1_gflops,
-            "run_matmul_share": flops / (parts1["run"] * 1e-3) / 1e9 / mm1_gflops,
-        },
+        **two,
+        "one_thread": one,
         "train_samples_per_s": batch / (train_ms * 1e-3),
         "batch": batch,
         "num_scenes": len(scenes),

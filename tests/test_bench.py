@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -26,21 +27,18 @@ def test_bench_counts_network_flops_and_reports_the_share():
         pred.model(collate(feats))
     # The selector's matmuls (distances, means) are left out of the network's FLOPs.
     assert 0 < res["network_gflop_per_scene"] * 4e9 < counter.get_total_flops()
-    assert res["matmul_share"] == pytest.approx(res["achieved_gflops"] / res["matmul_gflops"])
-    ms = res["batch_ms"]
-    assert set(ms) == {"run", "collate", "network", "selector"}
-    # The network's own time leaves out the selector and the collate that run inside predictor.run.
-    assert 0 < ms["selector"] < ms["run"] and 0 < ms["collate"] < ms["run"] and 0 < ms["network"] < ms["run"]
-    assert res["achieved_gflops"] == pytest.approx(
-        res["network_gflop_per_scene"] * 4 / (ms["network"] * 1e-3), rel=1e-6
-    )
-    # The lower bound divides the same FLOPs by the whole run.
-    assert res["run_matmul_share"] == pytest.approx(
-        res["network_gflop_per_scene"] * 4 / (ms["run"] * 1e-3) / res["matmul_gflops"], rel=1e-6
-    )
-    assert res["run_matmul_share"] < res["matmul_share"]
-    one = res["one_thread"]
-    assert one["matmul_share"] == pytest.approx(
-        res["network_gflop_per_scene"] * 4 / (one["batch_ms"]["network"] * 1e-3) / one["matmul_gflops"], rel=1e-6
-    )
-    assert one["run_matmul_share"] < one["matmul_share"]
+    flops = res["network_gflop_per_scene"] * 4e9
+    for block in (res, res["one_thread"]):
+        ms = block["batch_ms"]
+        assert set(ms) == {"run", "collate", "network", "selector"}
+        # The network's own time leaves out the selector and the collate that run inside predictor.run.
+        assert 0 < ms["selector"] < ms["run"] and 0 < ms["collate"] < ms["run"] and 0 < ms["network"] < ms["run"]
+        assert block["achieved_gflops"] == pytest.approx(flops / (ms["network"] * 1e-3) / 1e9, rel=1e-6)
+        # The share is the median of the rounds' shares (each batch against the matmul rate
+        # measured just after it), inside its quartiles.
+        rounds = block["share_by_round"]
+        assert len(rounds) >= 3 and block["matmul_share"] == pytest.approx(float(np.median(rounds)))
+        lo, hi = block["matmul_share_quartiles"]
+        assert min(rounds) <= lo <= block["matmul_share"] <= hi <= max(rounds)
+        # The lower bound divides the same FLOPs by the whole run, round by round.
+        assert 0 < block["run_matmul_share"] < block["matmul_share"]

@@ -3,7 +3,8 @@
 Three writers share the same logging functions (:func:`log_prediction_stages` logs the stages
 of one prediction; :func:`log_map` / :func:`log_tracks` / :func:`log_boxes` the scene):
 
-* :func:`record_scenes` (``pih record``): one recording per run, one entity subtree per scene
+* :func:`record_scenes` (``pih record``) and :func:`write_recording` (the same for a list of
+  scenes and a loaded model: the viewer's "Record these"): one recording per run, one entity subtree per scene
   (``scenes/<scenario_id>/...``) and one blueprint tab per scene. A ``frame`` timeline (10 Hz)
   plays the whole scenario, the prediction appears at the current frame; with ``drop_sweep`` a
   ``drop_rate`` timeline (sequence = rate in per cent) holds the prediction and metrics at every
@@ -95,7 +96,7 @@ from pih.display import (
     stage_geometry,
 )
 from pih.errors import DataFormatError, PiHError
-from pih.predictor import Prediction
+from pih.predictor import Prediction, Predictor
 from pih.scene import Scene
 
 FRAME_TIMELINE = "frame"
@@ -830,6 +831,101 @@ def _expand(scene_dirs: Iterable[Path | str], warn: Callable[[str], None]) -> li
     return out
 
 
+class RecordingStopped(PiHError):
+    """A recording was stopped before its end (``should_stop``); no file was left behind."""
+
+
+class NothingToRecord(DataFormatError):
+    """None of a recording's scenes could be read or predicted; no file was left behind."""
+
+
+@dataclass(frozen=True)
+class RecordingResult:
+    """What :func:`write_recording` wrote: the file, how many scenes it holds, the skipped ones."""
+
+    path: Path
+    recorded: int
+    skipped: tuple[str, ...]
+
+
+def write_recording(
+    sources: Iterable[tuple[str, Callable[[], Scene]]],
+    out: Path | str,
+    predictor: Predictor,
+    model: str,
+    *,
+    drop_sweep: bool = False,
+    seed: int = 0,
+    warn: Callable[[str], None] | None = None,
+    on_scene: Callable[[int], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> RecordingResult:
+    """One recording of ``sources`` ((name, read) pairs: ``read()`` gives the scene) predicted by
+    ``predictor``, laid out as ``pih record`` writes it (see the module docstring).
+
+    A source whose read or prediction raises a PiHError is skipped with one ``warn`` line. If no
+    source is readable :class:`NothingToRecord` is raised; if ``should_stop()`` turns true (it is
+    asked before each source) :class:`RecordingStopped` is. Either way no file is left behind: the
+    file is written next to ``out`` under a temporary name and renamed when complete.
+    ``on_scene(done)`` is called after each source."""
+    from pih.evaluate import ROBUSTNESS_RATES
+    from pih.scene import drop_map
+
+    out = Path(out)
+    if out.suffix != ".rrd":
+        raise DataFormatError(out, "a recording's file name must end in .rrd")
+    rec = None
+    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.partial")
+    tabs: list[tuple[str, str]] = []
+    used: set[str] = set()
+    skipped: list[str] = []
+    try:
+        for done, (name, read) in enumerate(sources, 1):
+            if should_stop is not None and should_stop():
+                raise RecordingStopped(f"recording stopped after {done - 1} scenes; nothing written")
+            try:
+                scene = read()
+                prediction = predictor.predict(scene)
+                sweep = None
+                if drop_sweep:
+                    fl = predictor.feature_config.future_steps
+                    sweep = [
+                        (r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
+                        for r in ROBUSTNESS_RATES
+                        if drop_rate_sequence(r) != 0
+                    ]
+            except PiHError as e:
+                skipped.append(name)
+                if warn is not None:
+                    warn(_skipped(name, e))
+                if on_scene is not None:
+                    on_scene(done)
+                continue
+            key = str(scene.scenario_id)
+            n = 2
+            while key in used:
+                key, n = f"{scene.scenario_id}_{n}", n + 1
+            used.add(key)
+            root = scene_root(key)
+            if rec is None:
+                rec = _open(tmp, "pih")
+            _record_scene(rec, root, prediction, model=model, sweep=sweep)
+            tabs.append((root, key))
+            if on_scene is not None:
+                on_scene(done)
+        if rec is None:
+            raise NothingToRecord(out, f"no readable scene to record (of {len(skipped)})")
+        rec.send_blueprint(make_blueprint(tabs), make_active=True, make_default=True)
+        rec.disconnect()
+        rec = None
+        tmp.replace(out)
+    finally:
+        if rec is not None:
+            rec.disconnect()
+        tmp.unlink(missing_ok=True)
+    return RecordingResult(out, len(tabs), tuple(skipped))
+
+
 def record_scenes(
     scene_dirs: Iterable[Path | str],
     out: Path | str,
@@ -844,14 +940,13 @@ def record_scenes(
     Each entry is a scenario folder or a folder holding some. Unreadable scenes are reported on
     stderr in one line and skipped; if none is readable a :class:`PiHError` is raised and no file
     is left behind. With ``drop_sweep`` every rate of ROBUSTNESS_RATES is predicted (map-drop
-    protocol with ``seed``). The file is written next to ``out`` and renamed when complete.
+    protocol with ``seed``). See :func:`write_recording`.
     """
+    from functools import partial
+
     from tqdm import tqdm
 
     from pih.data import read_scene
-    from pih.evaluate import ROBUSTNESS_RATES
-    from pih.predictor import Predictor
-    from pih.scene import drop_map
 
     out = Path(out)
     if out.suffix != ".rrd":
@@ -863,49 +958,29 @@ def record_scenes(
     dirs = _expand(scene_dirs, warn)
     predictor = Predictor.from_checkpoint(checkpoint)  # a bad checkpoint is an error, not a bad scene
     model = f"{predictor.name} ({checkpoint})" if checkpoint else f"{predictor.name} (bundled checkpoint)"
-    rec = None
-    tmp = out.with_name(out.name + ".partial")
-    tabs: list[tuple[str, str]] = []
-    used: set[str] = set()
+    sources = [(str(d), partial(read_scene, d)) for d in dirs]
+    bar = tqdm(total=len(dirs), desc="record", unit="scene", disable=not progress, file=sys.stderr)
     try:
-        for d in tqdm(dirs, desc="record", unit="scene", disable=not progress, file=sys.stderr):
-            try:
-                scene = read_scene(d)
-                prediction = predictor.predict(scene)
-                sweep = None
-                if drop_sweep:
-                    fl = predictor.feature_config.future_steps
-                    sweep = [
-                        (r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
-                        for r in ROBUSTNESS_RATES
-                        if drop_rate_sequence(r) != 0
-                    ]
-            except PiHError as e:
-                warn(_skipped(d, e))
-                continue
-            key = str(scene.scenario_id)
-            n = 2
-            while key in used:
-                key, n = f"{scene.scenario_id}_{n}", n + 1
-            used.add(key)
-            root = scene_root(key)
-            if rec is None:
-                rec = _open(tmp, "pih")
-            _record_scene(rec, root, prediction, model=model, sweep=sweep)
-            tabs.append((root, key))
-        if rec is None:
-            raise DataFormatError(
-                ", ".join(str(d) for d in scene_dirs) or "(no scene folders)", "no readable scene to record"
+        if not sources:
+            raise NothingToRecord(
+                ", ".join(map(str, scene_dirs)) or "(no scene folders)", "no readable scene to record"
             )
-        rec.send_blueprint(make_blueprint(tabs), make_active=True, make_default=True)
-        rec.disconnect()
-        rec = None
-        tmp.replace(out)
+        result = write_recording(
+            sources,
+            out,
+            predictor,
+            model,
+            drop_sweep=drop_sweep,
+            seed=seed,
+            warn=warn,
+            on_scene=lambda _d: bar.update(),
+        )
+    except NothingToRecord:
+        # Name what the user gave, not every folder found in it.
+        raise NothingToRecord(", ".join(map(str, scene_dirs)), "no readable scene to record") from None
     finally:
-        if rec is not None:
-            rec.disconnect()
-        tmp.unlink(missing_ok=True)
-    return out
+        bar.close()
+    return result.path
 
 
 def record_prediction_file(

@@ -292,3 +292,38 @@ def test_all_bad_raises(tmp_path, scene_dirs, capsys):
         record_scenes([bad, empty], out, progress=False)
     assert not out.exists() and not list(tmp_path.glob("*.partial"))
     assert len([ln for ln in capsys.readouterr().err.splitlines() if "skipped" in ln]) == 2
+
+
+def test_write_recording_from_a_loaded_model_counts_skips_and_stops(tmp_path, scene_dirs, predictor):
+    from functools import partial
+
+    from pih.data import read_scene
+    from pih.record import NothingToRecord, RecordingStopped, write_recording
+
+    def broken():
+        raise PiHError("unreadable on purpose")
+
+    sources = [(str(scene_dirs[0]), partial(read_scene, scene_dirs[0])), ("broken", broken)]
+    sources.append((str(scene_dirs[1]), partial(read_scene, scene_dirs[1])))
+    done: list[int] = []
+    warned: list[str] = []
+    res = write_recording(
+        sources, tmp_path / "these.rrd", predictor, "full (test)", warn=warned.append, on_scene=done.append
+    )
+    assert res.path == tmp_path / "these.rrd" and res.recorded == 2 and res.skipped == ("broken",)
+    assert done == [1, 2, 3] and len(warned) == 1 and "unreadable on purpose" in warned[0]
+    rb = Readback(res.path)
+    roots = {k.split("/")[2] for k in rb.rows if k.startswith("/scenes/")}
+    assert roots == {read_quiet(d).scenario_id for d in scene_dirs}
+    # Stopped after the first scene: an error, and neither the file nor a partial one is left.
+    asked: list[int] = []
+
+    def stop() -> bool:
+        asked.append(1)
+        return len(asked) > 1
+
+    with pytest.raises(RecordingStopped, match="after 1 scenes"):
+        write_recording(sources, tmp_path / "stopped.rrd", predictor, "m", should_stop=stop)
+    with pytest.raises(NothingToRecord):
+        write_recording([("broken", broken)], tmp_path / "none.rrd", predictor, "m")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["these.rrd"]

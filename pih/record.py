@@ -54,6 +54,7 @@ import sys
 import threading
 import uuid
 from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -859,6 +860,7 @@ def write_recording(
     warn: Callable[[str], None] | None = None,
     on_scene: Callable[[int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    lock: AbstractContextManager | None = None,
 ) -> RecordingResult:
     """One recording of ``sources`` ((name, read) pairs: ``read()`` gives the scene) predicted by
     ``predictor``, laid out as ``pih record`` writes it (see the module docstring).
@@ -867,7 +869,8 @@ def write_recording(
     source is readable :class:`NothingToRecord` is raised; if ``should_stop()`` turns true (it is
     asked before each source) :class:`RecordingStopped` is. Either way no file is left behind: the
     file is written next to ``out`` under a temporary name and renamed when complete.
-    ``on_scene(done)`` is called after each source."""
+    ``on_scene(done)`` is called after each source; ``lock``, if given, is held around each
+    scene's predictions (the viewer's model lock, so that its clicks wait for one scene at most)."""
     from pih.evaluate import ROBUSTNESS_RATES
     from pih.scene import drop_map
 
@@ -885,15 +888,16 @@ def write_recording(
                 raise RecordingStopped(f"recording stopped after {done - 1} scenes; nothing written")
             try:
                 scene = read()
-                prediction = predictor.predict(scene)
-                sweep = None
-                if drop_sweep:
-                    fl = predictor.feature_config.future_steps
-                    sweep = [
-                        (r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
-                        for r in ROBUSTNESS_RATES
-                        if drop_rate_sequence(r) != 0
-                    ]
+                with lock if lock is not None else nullcontext():
+                    prediction = predictor.predict(scene)
+                    sweep = None
+                    if drop_sweep:
+                        fl = predictor.feature_config.future_steps
+                        sweep = [
+                            (r, predictor.predict(drop_map(scene, r, seed, future_len=fl)))
+                            for r in ROBUSTNESS_RATES
+                            if drop_rate_sequence(r) != 0
+                        ]
             except PiHError as e:
                 skipped.append(name)
                 if warn is not None:

@@ -231,3 +231,41 @@ def test_second_start_reads_the_results_cache(scenes_dir, checkpoints, tmp_path)
         c.close()
     finally:
         b.stop()
+
+
+def test_record_these_writes_the_filtered_scenes_in_the_background(app, tab):  # noqa: F811
+    pytest.importorskip("rerun")
+    from tests.test_record import Readback
+
+    c, s = tab
+    assert app.table is not None and app.table.wait(120)
+    done = sorted((r for r in app.table.rows() if r["state"] == "done"), key=lambda r: -r["minFDE_K6"])
+    assert len(done) > 3
+    # The scenes whose minFDE is at least the third worst's: three of them (or a tie more).
+    s.set_table_query(sort="minFDE K6 (worst first)", threshold_on="minFDE K6", threshold=done[2]["minFDE_K6"])
+    wanted = s.table_page.rows
+    assert 3 <= len(wanted) < len(done) and all(r["state"] == "done" for r in wanted)
+    thread = s.record_filtered()
+    assert thread is not None
+    assert s.record_filtered() is None and "already" in s.g_tbl_record_md.content  # one at a time
+    thread.join(120)
+    assert not thread.is_alive() and not s.g_tbl_record.disabled
+    assert s.g_tbl_record_md.content.startswith("Wrote") and f"({len(wanted)} scenes)" in s.g_tbl_record_md.content
+    path = s.last_record
+    assert path is not None and path.parent == app.record_dir and path.suffix == ".rrd"
+    rb = Readback(path)
+    roots = {k.split("/")[2] for k in rb.rows if k.startswith("/scenes/")}
+    assert roots == {r["scenario_id"] for r in wanted}
+    # The cap keeps the first rows in the table's order and says so.
+    thread = s.record_filtered(max_scenes=1)
+    assert thread is not None
+    thread.join(120)
+    assert f"the first 1 of {len(wanted)} that match" in s.g_tbl_record_md.content
+    one = Readback(s.last_record)
+    assert {k.split("/")[2] for k in one.rows if k.startswith("/scenes/")} == {wanted[0]["scenario_id"]}
+    # Only failed rows match: nothing to record, no thread, no file.
+    before = sorted(app.record_dir.iterdir())
+    s.set_table_query(threshold=None, text="zz_broken")
+    assert s.record_filtered() is None and "nothing to record" in s.g_tbl_record_md.content
+    assert sorted(app.record_dir.iterdir()) == before
+    s.set_table_query(text="")

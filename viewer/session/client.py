@@ -91,6 +91,7 @@ class ClientSession(
         self.last_click: dict | None = None
         self.robustness: dict | None = None
         self.last_record: Path | None = None
+        self._record_these: threading.Thread | None = None  # the Scenes panel's "Record these"
         self.updates = 0
         self.table_query = TableQuery(page_size=app.table_page_size)
         self.table_page = None  # the TablePage shown (its rows back the open buttons)

@@ -32,6 +32,7 @@ class SessionState:
     robustness: dict | None
     last_record: Path | None
     table_page: TablePage | None
+    _record_these: threading.Thread | None
 
 
 @dataclass

@@ -1,17 +1,29 @@
 """The Dataset and Scenes folders of one tab: pooled metrics, the minFDE histogram and the
 paged, sortable, filterable table of every scene, drawn from the app's shared ScenesTable
-(TableMixin). Each tab has its own query and page.
+(TableMixin). Each tab has its own query and page. "Record these" writes a Rerun recording of
+the scenes its filters match, in a background thread.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from datetime import datetime
+from functools import partial
+from pathlib import Path
 
 import numpy as np
 
-from viewer.mdsafe import md_text
+from pih.errors import PiHError
+from pih.paths import inside
+from viewer.catalog import one_line
+from viewer.mdsafe import md_code, md_text
 from viewer.scenes_table import ALL, SORTS, THRESHOLDS, histogram, page_markdown, pooled, step_series, summary_markdown
-from viewer.session.common import TABLE_REFRESH_S, SessionState
+from viewer.session.common import TABLE_REFRESH_S, SessionState, has_full_future
+
+#: "Record these" records at most this many of the matching scenes (in the table's order): a
+#: recording of every scene of a 25,000-scene folder would take an hour and gigabytes.
+RECORD_THESE_MAX = 500
 
 
 class TableMixin(SessionState):
@@ -34,6 +46,12 @@ class TableMixin(SessionState):
             self.g_tbl_type = gui.add_dropdown("Agent type", (ALL,), initial_value=ALL)
             self.g_tbl_thr_on = gui.add_dropdown("Threshold on", tuple(THRESHOLDS), initial_value=q.threshold_on)
             self.g_tbl_thr = gui.add_number("At least (0 = off)", 0.0, min=0.0, step=0.5)
+            self.g_tbl_record = gui.add_button(
+                "Record these (.rrd)",
+                hint=f"A Rerun recording of the scenes the filters match, in this order (at most {RECORD_THESE_MAX}).",
+            )
+            self.g_tbl_record.on_click(lambda e: self.record_filtered())
+            self.g_tbl_record_md = gui.add_markdown("")
             self.g_tbl_pages = gui.add_button_group("Page", ["◀ Prev page", "Next page ▶"])
             self.g_tbl_info = gui.add_markdown("")
             self.g_tbl_md = gui.add_markdown("")
@@ -120,6 +138,90 @@ class TableMixin(SessionState):
             return False
         row = page.rows[k]
         return self.select(int(row["index"]), t0=t0, reason=f"open #{page.first_rank + k} from the table")
+
+    def record_filtered(self, max_scenes: int = RECORD_THESE_MAX) -> threading.Thread | None:
+        """Start a Rerun recording of the scenes this tab's filters match (as ``pih record`` lays
+        it out, the main model at the table's selector sizes), in the table's order, skipping rows
+        that failed, at most ``max_scenes``. Runs in a thread; the panel shows its progress and
+        then the path. Returns the thread, or None when there is nothing to record."""
+        table = self.app.table
+        if table is None:
+            return None
+        from viewer.scenes_table import query
+
+        with self._table_lock:
+            running = self._record_these is not None and self._record_these.is_alive()
+            q = self.table_query
+        if running:
+            self.g_tbl_record_md.content = "⚠ a recording of the filtered scenes is already being written."
+            return None
+        hits = query(table.rows(), q.with_(page=0, page_size=max(1, table.total))).rows
+        rows = [r for r in hits if r["state"] != "failed"]
+        if not rows:
+            self.g_tbl_record_md.content = "⚠ no readable scene matches the filters: nothing to record."
+            return None
+        chosen = rows[: max(1, int(max_scenes))]
+        note = f", the first {len(chosen)} of {len(rows)} that match" if len(rows) > len(chosen) else ""
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")[:-3]
+        rec_dir = self.app.record_dir
+        path = inside(rec_dir, rec_dir / f"scenes_{stamp}.rrd")
+        thread = threading.Thread(
+            target=self._record_filtered_run, args=(chosen, path, note), name="pih-record-these", daemon=True
+        )
+        with self._table_lock:
+            self._record_these = thread
+        self.g_tbl_record.disabled = True
+        self.g_tbl_record_md.content = f"Recording 0/{len(chosen)} scenes{note}…"
+        thread.start()
+        return thread
+
+    def _read_for_recording(self, index: int):
+        """The scene of catalog entry ``index``, refused (skipped) without a full future."""
+        scene = self.app.catalog.scene(index)
+        if not has_full_future(scene, self.app.future_steps):
+            raise PiHError(f"{scene.scenario_id}: no full ground-truth future to score")
+        return scene
+
+    def _record_filtered_run(self, rows: list[dict], path: Path, note: str) -> None:
+        from pih.record import write_recording
+
+        n = len(rows)
+        shown = [0.0]
+
+        def progress(done: int) -> None:
+            now = time.monotonic()
+            if done < n and now - shown[0] < TABLE_REFRESH_S:
+                return
+            shown[0] = now
+            self.g_tbl_record_md.content = f"Recording {done}/{n} scenes{note}…"
+
+        sources = [(str(r["name"]), partial(self._read_for_recording, int(r["index"]))) for r in rows]
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            res = write_recording(
+                sources,
+                path,
+                self.app.predictor,
+                self.app.model_desc,
+                on_scene=progress,
+                should_stop=lambda: self.closed,
+                lock=self.app.model_lock,
+            )
+        except Exception as e:  # noqa: BLE001 - a failed recording must not take the tab down
+            if not self.closed:
+                self.g_tbl_record_md.content = f"⚠ recording failed: {md_text(one_line(e))}"
+            return
+        finally:
+            self.g_tbl_record.disabled = False
+        skipped = f"; {len(res.skipped)} skipped (unreadable)" if res.skipped else ""
+        self.last_record = res.path
+        self.g_tbl_record_md.content = (
+            f"Wrote {md_code(res.path.resolve())} ({res.recorded} scenes{note}{skipped}); open it with `rerun`."
+        )
+        try:
+            self.client.add_notification("Recording written", str(res.path.resolve()), auto_close_seconds=8.0)
+        except Exception:  # noqa: BLE001
+            pass
 
     def _on_table_progress(self, done: int, total: int) -> None:
         if self.closed:

@@ -250,3 +250,25 @@ def test_scenes_table_sort_and_open_the_worst_scene(page_and_session):
     save_png(wait_settled(page), OUT / "06_worst_scene_from_table.png")
     green = (img[..., 1] > 130) & (img[..., 0] < 80) & (img[..., 2] < 120)
     assert green.sum() > 200, "the opened scene's prediction (green) is not drawn"
+
+
+def test_record_these_from_the_page(page_and_session):
+    """In the page: filter the table to the scenes at least 2 m off, click "Record these" and the
+    panel names the written recording, which holds those scenes."""
+    app, page, s = page_and_session
+    assert app.table is not None and app.table.wait(120)
+    s.set_table_query(sort="minFDE K6 (worst first)", threshold_on="minFDE K6", threshold=2.0)
+    wanted = {r["scenario_id"] for r in s.table_page.rows}
+    assert wanted, "no sample scene is 2 m off: pick a lower threshold"
+    button = page.get_by_role("button", name="Record these (.rrd)").first
+    button.scroll_into_view_if_needed()
+    button.click()
+    t_end = time.monotonic() + 120
+    while not s.g_tbl_record_md.content.startswith(("Wrote", "⚠")) and time.monotonic() < t_end:
+        time.sleep(0.1)
+    assert s.g_tbl_record_md.content.startswith("Wrote"), s.g_tbl_record_md.content
+    assert s.last_record is not None and s.last_record.is_file() and s.last_record.parent == app.record_dir
+    assert f"({len(wanted)} scenes)" in s.g_tbl_record_md.content
+    page.get_by_text("Wrote", exact=False).first.scroll_into_view_if_needed()
+    save_png(wait_settled(page), OUT / "07_record_these.png")
+    s.set_table_query(threshold=None)

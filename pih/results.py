@@ -335,7 +335,10 @@ def per_scene_results(
 
     if not 0.0 <= drop_rate <= 1.0:
         raise PiHError(f"--drop-rate {drop_rate} is outside 0..1 (a fraction: 0.1 = 10 %)")
-    paths = [str(p) for p in find_scenes(data)][:limit]
+    # Listed from the resolved folder, as the viewer's catalog lists it: the cache keys (which
+    # hold the paths) then match, and a table scored here opens from the cache in `pih view`.
+    root = Path(data).expanduser()
+    paths = [str(p) for p in find_scenes(root.resolve() if root.exists() else root)][:limit]
     if not paths:
         raise DataFormatError(data, "no scenario folders found")
     store = None if cache is False else ResultsCache(cache)

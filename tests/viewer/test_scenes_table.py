@@ -269,3 +269,42 @@ def test_record_these_writes_the_filtered_scenes_in_the_background(app, tab):  #
     assert s.record_filtered() is None and "nothing to record" in s.g_tbl_record_md.content
     assert sorted(app.record_dir.iterdir()) == before
     s.set_table_query(text="")
+
+
+def test_a_table_scored_by_pih_eval_opens_from_the_cache(checkpoints, tmp_path, monkeypatch):  # noqa: F811
+    """`pih eval --per-scene` with both models fills the cache the viewer's table reads, whatever
+    form the folder was named in (here a relative path from its parent)."""
+    import shutil
+
+    from pih.predictor import Predictor
+    from pih.results import per_scene_results
+    from tests.conftest import SAMPLE_SCENES
+    from viewer.app import TABLE_SELECTOR
+
+    root = tmp_path / "three"
+    for name in SCENES[:3]:
+        shutil.copytree(SAMPLE_SCENES / name, root / name)
+    cache = tmp_path / "cache"
+    monkeypatch.chdir(tmp_path)
+    for variant in ("full", "road_only"):
+        rows, hit = per_scene_results(
+            "three", Predictor.from_checkpoint(checkpoints[variant]), sel=TABLE_SELECTOR, cache=cache
+        )
+        assert not hit and len(rows) == 3
+    monkeypatch.chdir(SAMPLE_SCENES.parent)
+    b = ViewerApp(
+        root,
+        checkpoint=checkpoints["full"],
+        compare_checkpoint=checkpoints["road_only"],
+        port=0,
+        record_dir=tmp_path / "rec",
+        session_recording=False,
+        results_cache=cache,
+    )
+    b.table.scorer = lambda idx: (_ for _ in ()).throw(AssertionError("scored again"))
+    b.start()
+    try:
+        assert b.table.wait(30) and b.table.from_cache
+        assert all(r["state"] == "done" and r["minFDE_K6"] == r["minFDE_K6"] for r in b.table.rows())
+    finally:
+        b.stop()

@@ -462,12 +462,23 @@ def robustness_cmd(
             "reports the pull of mass toward it) or random (future-blind)."
         ),
     ] = "near-future",
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Worker processes, each breaking the maps of its share of the scenes and scoring them at every "
+            "rate with one torch thread (default: one per CPU core this process may use; 1 = in this process).",
+            min=1,
+        ),
+    ] = None,
 ) -> None:
     """Map-drop sweep 0-10 %: table and plot of each metric's relative increase."""
     from pih.checkpoint import BUNDLED
     from pih.robustness import run_robustness, sweep_table
 
-    res = run_robustness(data, model or list(BUNDLED), out, seed=seed, limit=limit, drop_mode=drop_mode)
+    n_workers = workers if workers is not None else _usable_cpus()
+    res = run_robustness(
+        data, model or list(BUNDLED), out, seed=seed, limit=limit, drop_mode=drop_mode, workers=n_workers
+    )
     print(sweep_table(res["sweep"]))
     for name, r in res.get("route_pull", {}).items():
         print(

@@ -22,6 +22,11 @@ class DataFormatError(PiHError):
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")
 
+    def __reduce__(self):
+        # Rebuilt from (path, reason), not from the message: a worker process's error crosses
+        # to the parent intact (the default pickle would call __init__ with the message alone).
+        return (type(self), (self.path, self.reason))
+
 
 class CheckpointError(PiHError):
     """A checkpoint file is missing, corrupt, or of the wrong kind."""

@@ -8,6 +8,7 @@ import multiprocessing as mp
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -159,18 +160,58 @@ def robustness_sweep(
     sel: SelectorSettings = SelectorSettings(),
     progress: bool = True,
     drop_mode: str = "near-future",
+    workers: int = 0,
 ) -> dict:
     """{model: {rate: summary}} with features built once per rate and shared by all models; holes
-    are placed by ``drop_mode`` (pih.scene.DROP_MODES)."""
-    cfgs = {id(m): (m.feature_config if isinstance(m, Predictor) else FeatureConfig()) for m in models}
-    out: dict[str, dict[str, dict]] = {model_name(m): {} for m in models}
-    for rate in rates:
+    are placed by ``drop_mode`` (pih.scene.DROP_MODES). With ``workers`` > 1 the scenes are split
+    into runs of :data:`SWEEP_CHUNK` that forked workers break, featurise and score at every rate
+    (one torch thread each); the batches of 64 are the same as in one process, so are the metrics."""
+    job: dict[str, Any] = {
+        "scenes": scenes,
+        "models": models,
+        "cfgs": [m.feature_config if isinstance(m, Predictor) else FeatureConfig() for m in models],
+        "rates": tuple(rates),
+        "seed": seed,
+        "sel": sel,
+        "drop_mode": drop_mode,
+    }
+    from pih.workers import can_fork, forked_map
+
+    chunks = [range(i, min(i + SWEEP_CHUNK, len(scenes))) for i in range(0, len(scenes), SWEEP_CHUNK)]
+    if workers > 1 and len(chunks) > 1 and can_fork():
+        accs: dict[tuple[int, float], MetricAccumulator] = {}
+        bar = tqdm(total=len(scenes), desc="map-drop sweep", unit="scene", disable=not progress)
+        try:
+            for chunk, part in zip(chunks, forked_map(_sweep_chunk, chunks, job, workers, "sweep")):
+                for key, acc in part.items():
+                    into = accs.setdefault(key, MetricAccumulator(k=acc.k))
+                    for name, arrays in acc.rows.items():
+                        into.rows.setdefault(name, []).extend(arrays)
+                bar.update(len(chunk))
+        finally:
+            bar.close()
+    else:
+        accs = _sweep_chunk(job, range(len(scenes)), progress=progress)
+    return {
+        model_name(m): {f"{rate:.2f}": accs[(j, rate)].summary() for rate in job["rates"]} for j, m in enumerate(models)
+    }
+
+
+#: Scenes per job of a forked sweep worker: a multiple of score_rows' batch of 64.
+SWEEP_CHUNK = 128
+
+
+def _sweep_chunk(job: dict, idx: range, progress: bool = False) -> dict[tuple[int, float], MetricAccumulator]:
+    """Per-scene metrics of the scenes ``idx`` of a sweep (:func:`robustness_sweep`): one
+    accumulator per (model index, rate)."""
+    scenes = [job["scenes"][i] for i in idx]
+    out: dict[tuple[int, float], MetricAccumulator] = {}
+    for rate in job["rates"]:
         by_cfg: dict[FeatureConfig, list[SceneFeatures]] = {}
-        for m in models:
-            cfg = cfgs[id(m)]
+        for j, (m, cfg) in enumerate(zip(job["models"], job["cfgs"])):
             if cfg not in by_cfg:
-                by_cfg[cfg] = featurise(scenes, cfg, rate, seed, progress=progress, drop_mode=drop_mode)
-            out[model_name(m)][f"{rate:.2f}"] = score(m, by_cfg[cfg], sel)
+                by_cfg[cfg] = featurise(scenes, cfg, rate, job["seed"], progress=progress, drop_mode=job["drop_mode"])
+            out[(j, rate)] = score_rows(m, by_cfg[cfg], job["sel"])
     return out
 
 

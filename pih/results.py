@@ -14,7 +14,6 @@ under ``~/.cache/pih/results/`` (or ``--cache-dir``).
 
 from __future__ import annotations
 
-import gc
 import hashlib
 import json
 import os
@@ -42,6 +41,7 @@ from pih.rows import (  # noqa: F401 - the row layout and helpers are part of th
     target_speed,
 )
 from pih.scene import Scene
+from pih.workers import can_fork, forked_map
 
 if TYPE_CHECKING:
     from pih.features import SceneFeatures
@@ -357,11 +357,6 @@ def per_scene_results(
     return rows, False
 
 
-#: The job of forked scoring workers: set just before the fork and inherited by the children, so
-#: that the model is not pickled once per batch.
-_FORKED_JOB: dict = {}
-
-
 def _score_batch_of_paths(paths: list[str], job: dict) -> list[dict]:
     """Read, featurise and score ``paths`` as one batch (``job``: model, sel, cfg, name, drop_rate, seed)."""
     prepared = [read_and_prepare(p, job["cfg"], job["name"], job["drop_rate"], job["seed"]) for p in paths]
@@ -372,15 +367,9 @@ def _score_batch_of_paths(paths: list[str], job: dict) -> list[dict]:
     return rows
 
 
-def _start_forked_worker() -> None:
-    """A forked worker leaves everything it inherited (the model, every imported module) out of
-    garbage collection: the collector's passes over those ~200,000 objects took ~6 % of its time."""
-    gc.freeze()
-
-
-def _score_forked_batch(paths: list[str]) -> list[dict]:
-    """One job of a forked worker (:data:`_FORKED_JOB`)."""
-    return _score_batch_of_paths(paths, _FORKED_JOB)
+def _score_job(job: dict, paths: list[str]) -> list[dict]:
+    """One batch of a forked worker (:func:`pih.workers.forked_map`)."""
+    return _score_batch_of_paths(paths, job)
 
 
 def _score_paths(
@@ -398,9 +387,6 @@ def _score_paths(
     batch is one job of a forked worker that reads, featurises and runs the network on it with one
     torch thread (the workers share the loaded model copy-on-write; the network and the metrics
     are the same as here, so are the rows); this process only collects the rows."""
-    import multiprocessing as mp
-
-    import torch
 
     from pih.evaluate import model_name
 
@@ -415,29 +401,9 @@ def _score_paths(
             if on_progress is not None:
                 on_progress(len(rows), len(paths))
 
-    if workers > 1 and len(batches) > 2 and hasattr(os, "fork"):
-        from concurrent.futures import ProcessPoolExecutor
-        from concurrent.futures.process import BrokenProcessPool
-
-        threads = torch.get_num_threads()
-        # One thread per worker: the workers are the parallelism (and a fork must not inherit a
-        # running thread pool).
-        torch.set_num_threads(1)
-        _FORKED_JOB.update(job)
-        # An executor, not a Pool: a worker that dies (a crash in a native reader, the OOM
-        # killer) breaks it with an error instead of leaving the run waiting for its batch.
-        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_start_forked_worker)
-        try:
-            collect(pool.map(_score_forked_batch, batches))
-        except BrokenProcessPool:
-            raise PiHError(
-                f"a scoring worker process died after {len(rows)} of {len(paths)} scenes; "
-                "rerun with --workers 1 to see which scene ends it"
-            ) from None
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-            _FORKED_JOB.clear()
-            torch.set_num_threads(threads)
+    if workers > 1 and len(batches) > 2 and can_fork():
+        # Each batch is one job of a forked worker; the workers share the loaded model copy-on-write.
+        collect(forked_map(_score_job, batches, job, workers))
     else:
         collect(_score_batch_of_paths(b, job) for b in batches)
     return rows

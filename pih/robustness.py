@@ -137,8 +137,10 @@ def run_robustness(
     limit: int | None = None,
     progress: bool = True,
     drop_mode: str = "near-future",
+    workers: int = 0,
 ) -> dict:
-    """Sweep, then write robustness.json, robustness.md and robustness.png into ``out_dir``.
+    """Sweep (in ``workers`` forked processes when > 1), then write robustness.json, robustness.md
+    and robustness.png into ``out_dir``.
 
     ``drop_mode`` picks where holes go (pih.scene.DROP_MODES); with ``off-route`` the result also
     holds each model's route pull (:func:`route_pull`) at 10 %.
@@ -153,7 +155,7 @@ def run_robustness(
     if dup:
         raise PiHError(f"two models are named {dup[0]!r}; label them as LABEL=PATH, e.g. {dup[0]}_aug=runs/x/model.pt")
     ss = load_scenes(data, limit, progress=progress)
-    sweep = robustness_sweep(ss.scenes, models, seed=seed, progress=progress, drop_mode=drop_mode)
+    sweep = robustness_sweep(ss.scenes, models, seed=seed, progress=progress, drop_mode=drop_mode, workers=workers)
     result: dict[str, Any] = {
         "data": str(data),
         "num_scenes": len(ss.scenes),

@@ -72,3 +72,48 @@ def test_model_specs_take_labels_and_refuse_duplicate_names(tmp_path):
     with pytest.raises(PiHError, match="two models are named 'full'"):
         run_robustness(tmp_path, ["full", "full"], tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_forked_sweep_equals_the_one_process_sweep(sample_scenes, predictor, monkeypatch):
+    import pih.evaluate as ev
+
+    scenes = sample_scenes[:10]
+    monkeypatch.setattr(ev, "SWEEP_CHUNK", 4)  # three jobs: 4 + 4 + 2 scenes
+    kw = dict(rates=(0.0, 0.05, 0.1), seed=3, progress=False)
+    here = robustness_sweep(scenes, [predictor, "cv"], **kw)
+    forked = robustness_sweep(scenes, [predictor, "cv"], workers=2, **kw)
+    assert forked.keys() == here.keys() and all(forked[m].keys() == here[m].keys() for m in here)
+    for m in here:
+        for rate, summary in here[m].items():
+            got = forked[m][rate]
+            assert got["num_scenes"] == summary["num_scenes"] == len(scenes)
+            for block in ("K6", "K1"):
+                for metric, v in summary[block].items():
+                    assert got[block][metric] == pytest.approx(v, rel=1e-5, abs=1e-6), (m, rate, block, metric)
+            assert [c for _, c in got["lateral_DE"].values()] == [c for _, c in summary["lateral_DE"].values()]
+    # The map-drop holes are the same in the workers: the drop changes the model's minFDE the same way.
+    assert forked["road_only"]["0.10"]["K6"]["minFDE"] != forked["road_only"]["0.00"]["K6"]["minFDE"]
+
+
+def test_forked_sweep_raises_a_scene_error_as_one_process_does(sample_scenes, predictor, monkeypatch):
+    import dataclasses
+
+    import pih.evaluate as ev
+    from pih.errors import DataFormatError
+
+    s = sample_scenes[0]
+    t = s.num_observed + 5  # five future steps: too few to score
+    ag = s.agents
+    agents = dataclasses.replace(
+        ag,
+        position_m=ag.position_m[:, :t].copy(),
+        heading_rad=ag.heading_rad[:, :t].copy(),
+        velocity_mps=ag.velocity_mps[:, :t].copy(),
+        valid=ag.valid[:, :t].copy(),
+    )
+    cut = s.replace(scenario_id="short", agents=agents, timestamps_ns=s.timestamps_ns[:t].copy())
+    monkeypatch.setattr(ev, "SWEEP_CHUNK", 2)
+    scenes = list(sample_scenes[1:5]) + [cut]
+    for workers in (0, 2):
+        with pytest.raises(DataFormatError, match="short.*future"):
+            robustness_sweep(scenes, ["cv"], rates=(0.0,), progress=False, workers=workers)

@@ -272,3 +272,37 @@ def test_record_these_from_the_page(page_and_session):
     page.get_by_text("Wrote", exact=False).first.scroll_into_view_if_needed()
     save_png(wait_settled(page), OUT / "07_record_these.png")
     s.set_table_query(threshold=None)
+
+
+def test_scrub_the_frame_then_predict_from_here(page_and_session):
+    """In the page: the Step button redraws the agents at a later step without re-running the
+    model or turning the camera; "Predict from here" then re-runs it from that step."""
+    app, page, s = page_and_session
+    i = next(k for k, e in enumerate(app.catalog.entries) if e.path.name == SCENE)
+    s.select(i)
+    t_end = time.monotonic() + 30
+    while (s.prediction is None or s.frame != s.base.current_step) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    pred, cur = s.prediction, s.base.current_step
+    step = page.get_by_role("button", name="+1 ▶").first
+    step.scroll_into_view_if_needed()
+    before = wait_settled(page, _clip(page))
+    cam = np.array(s.client.camera.position)
+    for k in range(15):  # 15 steps = 1.5 s later
+        step.click()
+        t_end = time.monotonic() + 10
+        while s.frame != cur + k + 1 and time.monotonic() < t_end:
+            time.sleep(0.02)
+    assert s.frame == cur + 15 and s.prediction is pred  # scrubbing does not predict
+    after = wait_settled(page, _clip(page))
+    assert np.allclose(np.array(s.client.camera.position), cam, atol=1e-3)  # the view did not turn
+    assert _diff(before, after) > 0.05, "the agents did not move on screen"
+    save_png(wait_settled(page), OUT / "08_scrubbed_frame.png")
+    n = len(s.timings)
+    page.get_by_role("button", name="Predict from here").first.click()
+    t_end = time.monotonic() + 60
+    while (s.prediction is pred or len(s.timings) <= n) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert s.prediction is not pred and s.prediction.scene.current_step == cur + 15
+    save_png(wait_settled(page), OUT / "09_predicted_from_here.png")
+    s.back_to_own_step()

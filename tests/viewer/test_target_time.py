@@ -242,3 +242,20 @@ def test_a_target_without_a_future_is_predicted_without_metrics(tab):
     # Back at the scene's own step: agent 2 is valid there and keeps being the target.
     s.back_to_own_step()
     assert s.target == 2 and s.metrics is not None
+
+
+def test_step_buttons_move_the_frame_one_step_and_clamp(tab, calls):
+    _, s = tab
+    n = calls["predict"]
+    s.set_frame(10)
+    s.step_frame(+1)
+    assert s.frame == 11 and s.g_frame.value == 11
+    s.step_frame(-1)
+    s.step_frame(-1)
+    assert s.frame == 9
+    s.step_frame(-100)
+    assert s.frame == 0
+    s.step_frame(+10_000)
+    assert s.frame == s.base.num_timesteps - 1
+    assert calls["predict"] == n  # stepping draws, it does not predict
+    assert f"Frame **{s.frame}**" in s.g_time_md.content

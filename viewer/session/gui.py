@@ -53,9 +53,12 @@ class GuiMixin(SessionState):
                 1,
                 1,
                 0,
-                hint="The step drawn (agents, history, ground-truth "
-                "future); the prediction stays until 'Predict from here'.",
+                hint="The step drawn (agents, history, ground-truth future); the prediction stays until "
+                "'Predict from here'. Drag it, type the step, or use Step: arrow keys also turn the camera.",
             )
+            # One step at a time. Viser's arrow-key camera control ignores only text fields, so
+            # arrow keys on the slider turn the camera as well as the slider.
+            self.g_step = gui.add_button_group("Step", ["◀ −1", "+1 ▶"])
             self.g_play = gui.add_button("▶ Play")
             self.g_time_md = gui.add_markdown("")
             self.g_here = gui.add_button(
@@ -126,6 +129,7 @@ class GuiMixin(SessionState):
         self.g_target.on_update(lambda e: self._on_target_dropdown())
         self.g_frame.on_update(lambda e: self._on_frame_slider())
         self.g_play.on_click(lambda e: self.set_playing(not self.playing))
+        self.g_step.on_click(lambda e: self.step_frame(-1 if str(self.g_step.value).startswith("◀") else 1))
         self.g_here.on_click(lambda e: self.predict_from_here())
         self.g_back.on_click(lambda e: self.back_to_own_step())
 

@@ -151,6 +151,10 @@ class TimeMixin(SessionState):
             self.g_time_md.content = self._time_md()
         self.redraw()
 
+    def step_frame(self, steps: int) -> None:
+        """Move the drawn frame by ``steps`` (the Step buttons; clamped to the scene)."""
+        self.set_frame(self.frame + int(steps))
+
     def set_playing(self, on: bool) -> None:
         """Play (a thread of this tab steps the frame at PLAY_HZ until the last frame, Pause or
         the tab closing) or pause."""

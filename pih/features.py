@@ -290,6 +290,9 @@ def road_features(lanes: LaneGraph, frame: Frame2D, cfg: FeatureConfig) -> tuple
 def distance_gated(points: np.ndarray, min_step_m: float = 0.5) -> np.ndarray:
     """Drop points closer than ``min_step_m`` to the last kept one, so that observation noise of
     a slow or standing agent does not add arc length to its path."""
+    if not math.isfinite(min_step_m):
+        # NaN would keep every point (no comparison with it holds) and inf only the ends.
+        raise ValueError(f"min_step_m must be a finite distance, got {min_step_m}")
     d = points[1:] - points[:-1]  # np.diff(points, axis=0)
     step = np.hypot(d[:, 0], d[:, 1])  # [P-1] distance of each point to the one before
     # Up to the first short step every point is kept (each is measured from its kept predecessor);

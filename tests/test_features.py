@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pih.features import AGENT_INDEX, ROAD_INDEX, FeatureConfig, collate, gt_path, lane_turn_direction, scene_features
 from pih.scene import transform_scene, without_lanes
@@ -228,3 +229,11 @@ def test_worker_side_modules_do_not_import_torch():
 
     folder = next(p for p in sorted(SAMPLE_SCENES.iterdir()) if p.is_dir())
     subprocess.run([sys.executable, "-c", code, str(folder)], check=True)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_distance_gated_refuses_a_threshold_that_is_not_a_distance(bad):
+    from pih.features import distance_gated
+
+    with pytest.raises(ValueError, match="finite"):
+        distance_gated(np.zeros((3, 2)), bad)

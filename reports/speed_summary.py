@@ -22,9 +22,10 @@ def main(path: str) -> None:
         parts = [p.strip() for p in line.split(" | ")]
         if len(parts) == 3 and parts[1] == "bench":
             bench[parts[0]].append(json.loads(parts[2]))
-        elif len(parts) == 4 and (m := re.search(r"wall ([\d.]+) s", parts[3])):
+        elif len(parts) >= 4 and (m := re.search(r"wall ([\d.]+) s", parts[-1])):
+            # tree | label | the command's first output line (may hold " | " itself) | /usr/bin/time
             walls[parts[1]][parts[0]].append(float(m.group(1)))
-            outs[parts[1]].add(parts[2])
+            outs[parts[1]].add(" | ".join(parts[2:-1]))
     print("## summary (reports/speed_summary.py)")
     for label, by_tree in walls.items():
         old, new = np.array(by_tree.get("ref_596", [])), np.array(by_tree.get("main", []))

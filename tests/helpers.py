@@ -111,3 +111,20 @@ def plain_mcg(mcg, context: torch.Tensor, state: torch.Tensor, valid: torch.Tens
         c_outs.append(masked_max(gated, valid, dim=-2))
     n = len(mcg.blocks) + 1
     return (context + sum(c_outs)) / n, (state + sum(s_outs)) / n
+
+
+def cut_scene(scene: Scene, num_timesteps: int, scenario_id: str) -> Scene:
+    """``scene`` with only its first ``num_timesteps`` steps (tracks and timestamps), renamed."""
+    import dataclasses
+
+    t = int(num_timesteps)
+    ag = scene.agents
+    agents = dataclasses.replace(
+        ag,
+        position_m=ag.position_m[:, :t].copy(),
+        heading_rad=ag.heading_rad[:, :t].copy(),
+        velocity_mps=ag.velocity_mps[:, :t].copy(),
+        valid=ag.valid[:, :t].copy(),
+        size_m=ag.size_m.copy(),
+    )
+    return scene.replace(scenario_id=scenario_id, agents=agents, timestamps_ns=scene.timestamps_ns[:t].copy())

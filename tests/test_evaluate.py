@@ -96,22 +96,12 @@ def test_forked_sweep_equals_the_one_process_sweep(sample_scenes, predictor, mon
 
 
 def test_forked_sweep_raises_a_scene_error_as_one_process_does(sample_scenes, predictor, monkeypatch):
-    import dataclasses
-
     import pih.evaluate as ev
     from pih.errors import DataFormatError
+    from tests.helpers import cut_scene
 
     s = sample_scenes[0]
-    t = s.num_observed + 5  # five future steps: too few to score
-    ag = s.agents
-    agents = dataclasses.replace(
-        ag,
-        position_m=ag.position_m[:, :t].copy(),
-        heading_rad=ag.heading_rad[:, :t].copy(),
-        velocity_mps=ag.velocity_mps[:, :t].copy(),
-        valid=ag.valid[:, :t].copy(),
-    )
-    cut = s.replace(scenario_id="short", agents=agents, timestamps_ns=s.timestamps_ns[:t].copy())
+    cut = cut_scene(s, s.num_observed + 5, "short")  # five future steps: too few to score
     monkeypatch.setattr(ev, "SWEEP_CHUNK", 2)
     scenes = list(sample_scenes[1:5]) + [cut]
     for workers in (0, 2):

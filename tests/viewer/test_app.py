@@ -48,23 +48,12 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
 
 def _no_future_scene(src: Path, out_root: Path) -> Path:
     """A copy of a sample scene cut at its current step (no ground-truth future)."""
-    import dataclasses
-
     from pih.data.av2 import write_scenario
     from tests.conftest import read_quiet
+    from tests.helpers import cut_scene
 
     s = read_quiet(src)
-    t = s.num_observed
-    ag = s.agents
-    agents = dataclasses.replace(
-        ag,
-        position_m=ag.position_m[:, :t].copy(),
-        heading_rad=ag.heading_rad[:, :t].copy(),
-        velocity_mps=ag.velocity_mps[:, :t].copy(),
-        valid=ag.valid[:, :t].copy(),
-        size_m=ag.size_m.copy(),
-    )
-    cut = s.replace(scenario_id="nofuture_000", agents=agents, timestamps_ns=s.timestamps_ns[:t].copy())
+    cut = cut_scene(s, s.num_observed, "nofuture_000")
     return write_scenario(cut, out_root)
 
 

@@ -200,16 +200,21 @@ def test_tab_shows_dataset_and_sorted_scenes_and_a_button_opens_one(app, tab):  
     assert not s.open_table_row(0) and s.index == before and "unreadable" in s.g_status.content
 
 
-def test_second_start_reads_the_results_cache(scenes_dir, checkpoints, tmp_path):  # noqa: F811
-    cache = tmp_path / "cache"
-    kw = dict(
-        checkpoint=checkpoints["full"],
-        compare_checkpoint=checkpoints["road_only"],
+def _cached_app_kw(ckpts: dict, tmp_path) -> dict:
+    """ViewerApp settings of the cache tests: both models, a results cache under ``tmp_path``."""
+    return dict(
+        checkpoint=ckpts["full"],
+        compare_checkpoint=ckpts["road_only"],
         port=0,
         record_dir=tmp_path / "rec",
         session_recording=False,
-        results_cache=cache,
+        results_cache=tmp_path / "cache",
     )
+
+
+def test_second_start_reads_the_results_cache(scenes_dir, checkpoints, tmp_path):  # noqa: F811
+    cache = tmp_path / "cache"
+    kw = _cached_app_kw(checkpoints, tmp_path)
     a = ViewerApp(scenes_dir, **kw).start()
     try:
         assert a.table.wait(120) and not a.table.from_cache
@@ -292,15 +297,7 @@ def test_a_table_scored_by_pih_eval_opens_from_the_cache(checkpoints, tmp_path, 
         )
         assert not hit and len(rows) == 3
     monkeypatch.chdir(SAMPLE_SCENES.parent)
-    b = ViewerApp(
-        root,
-        checkpoint=checkpoints["full"],
-        compare_checkpoint=checkpoints["road_only"],
-        port=0,
-        record_dir=tmp_path / "rec",
-        session_recording=False,
-        results_cache=cache,
-    )
+    b = ViewerApp(root, **_cached_app_kw(checkpoints, tmp_path))
     b.table.scorer = lambda idx: (_ for _ in ()).throw(AssertionError("scored again"))
     b.start()
     try:

@@ -59,12 +59,21 @@ class ContextGating(nn.Module):
         mask_bias: torch.Tensor | None,
         any_valid: torch.Tensor,
         scale: float = 1.0,
+        mask_state: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(s' [..., S, H], c' [..., H]). ``mask_state`` (inference only): the mask is added to s'
+        in place, so invalid states come back at about -1e9 (for a caller that never reads them:
+        the valid ones are the same, as the mask is 0 there)."""
         gate = self.context_mlp(context, scale).unsqueeze(-2)  # [..., 1, H]
         gated = self.state_mlp(state, scale)  # [..., S, H]
         # In place on the fresh matmul output when autograd is off (mul would keep a copy).
         gated = gated.mul_(gate) if not torch.is_grad_enabled() else gated * gate
-        pool = gated if mask_bias is None else gated + mask_bias
+        if mask_bias is None:
+            pool = gated
+        elif mask_state and not torch.is_grad_enabled():
+            pool = gated = gated.add_(mask_bias)
+        else:
+            pool = gated + mask_bias
         return gated, pool.amax(dim=-2) * any_valid
 
 
@@ -114,10 +123,16 @@ class MCG(nn.Module):
         s_sum, c_sum = state, context
         last = len(self.blocks) - 1
         for k, block in enumerate(self.blocks):
-            # Block k sees the running means (sum of input and k outputs) / (k + 1).
-            s_out, c_out = block(s_sum, c_sum, mask_bias, any_valid, scale=1.0 / (k + 1))
+            # Block k sees the running means (sum of input and k outputs) / (k + 1). Without
+            # need_state no padding state is ever read: its block outputs may carry the mask.
+            s_out, c_out = block(s_sum, c_sum, mask_bias, any_valid, scale=1.0 / (k + 1), mask_state=not need_state)
             c_sum = c_sum + c_out
             if k < last or need_state:
-                s_sum = s_sum.add_(s_out) if inplace and k > 0 else s_sum + s_out
+                if not inplace:
+                    s_sum = s_sum + s_out
+                else:
+                    # Into the running sum, or at block 0 into the block's fresh output (the
+                    # input state is the caller's); a + b is b + a, bit for bit.
+                    s_sum = s_sum.add_(s_out) if k > 0 else s_out.add_(s_sum)
         count = len(self.blocks) + 1  # original input plus one output per block
         return c_sum / count, (s_sum / count if need_state else None)

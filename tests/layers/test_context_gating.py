@@ -54,11 +54,16 @@ def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch
         "empty": torch.zeros(2, 5, 6, dtype=torch.bool),
         "uniform": torch.tensor([True, False, True, True, False]).view(1, 5, 1).expand(2, 5, 6),
     }
+    cases["ragged, padding far off"] = cases["ragged"]
     for name, valid in cases.items():
+        if name.endswith("far off"):
+            state = torch.where(valid.unsqueeze(-1), state, torch.full_like(state, 1e6))
         c_ref, s_ref = plain_mcg(mcg, ctx, state, valid)
+        before = state.clone()
         with torch.no_grad():
             c_out, s_out = mcg(ctx, state, valid)
             c_only = mcg.fuse_context(ctx, state, valid)
+        assert torch.equal(state, before), name  # the caller's states are left as they were
         torch.testing.assert_close(c_out, c_ref, msg=name)
         torch.testing.assert_close(c_only, c_ref, msg=name)
         torch.testing.assert_close(s_out, s_ref, msg=name)

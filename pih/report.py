@@ -382,7 +382,7 @@ def run_report(cfg: ReportConfig, out: Path, progress: bool = True) -> dict:
     aug_names = [v + AUG for v in cfg.augment_variants]
     rob_models = [models[v] for v in ROBUST if v in models] + [models[v] for v in aug_names] + ["cv-k6"]
     log("map-drop sweep")
-    sweep_all = robustness_sweep(ss.scenes, rob_models, seed=cfg.drop_seed, progress=False)
+    sweep_all = robustness_sweep(ss.scenes, rob_models, seed=cfg.drop_seed, progress=False, workers=cfg.workers)
     sweep = {k: v for k, v in sweep_all.items() if k not in aug_names}
     plot_sweep(sweep, out / "robustness.png", title=f"map-drop robustness, {len(ss.scenes)} held-out scenes")
     sweep_aug = {}

@@ -311,7 +311,9 @@ def run_real_report(cfg: RealReportConfig, out: Path, progress: bool = True) -> 
     for b in BASELINES:
         synthetic[b] = score(b, feats)
     sweeps = {
-        mode: robustness_sweep(ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False, drop_mode=mode)
+        mode: robustness_sweep(
+            ss.scenes, list(models.values()), seed=cfg.drop_seed, progress=False, drop_mode=mode, workers=cfg.workers
+        )
         for mode in ("near-future", "off-route")
     }
     rel = {mode: relative_increase(sw) for mode, sw in sweeps.items()}

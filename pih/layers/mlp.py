@@ -24,10 +24,10 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, scale: flo
     added in place to a bias-free matmul's output, while it is still in the cache (addmm first
     copies the broadcast bias into its fresh output, a pass over cold memory)."""
     if not torch.is_grad_enabled():
-        x2 = x.reshape(-1, x.shape[-1])  # [N, I]
-        out = torch.mm(x2, weight.t())  # [N, O]
-        out = out.add_(bias) if scale == 1.0 else torch.add(bias, out, alpha=scale, out=out)
-        return out.view(*x.shape[:-1], weight.shape[0])
+        # One bias-free F.linear (its reshapes and transpose run inside ATen, not as Python
+        # calls: a few microseconds each, ~200 linears a batch), then the bias in place.
+        out = F.linear(x, weight)  # [..., O]
+        return out.add_(bias) if scale == 1.0 else torch.add(bias, out, alpha=scale, out=out)
     if scale == 1.0:
         return F.linear(x, weight, bias)
     x2 = x.reshape(-1, x.shape[-1])  # [N, I]

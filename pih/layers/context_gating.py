@@ -43,8 +43,9 @@ class ContextGating(nn.Module):
 
     ``mask_bias`` [..., S, 1] is 0 for valid states and -inf-like for invalid ones, or None when
     every set is all valid or all invalid; ``any_valid`` [..., 1] is 1.0 where the set has a
-    valid state: the MCG stack computes both once for all its blocks. ``scale`` multiplies both
-    inputs (the stack passes running sums and 1 / count; folded into the first matmuls).
+    valid state, or None when every set has one: the MCG stack computes both once for all its
+    blocks. ``scale`` multiplies both inputs (the stack passes running sums and 1 / count; folded
+    into the first matmuls).
     """
 
     def __init__(self, hidden: int) -> None:
@@ -57,7 +58,7 @@ class ContextGating(nn.Module):
         state: torch.Tensor,
         context: torch.Tensor,
         mask_bias: torch.Tensor | None,
-        any_valid: torch.Tensor,
+        any_valid: torch.Tensor | None,
         scale: float = 1.0,
         mask_state: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -74,7 +75,8 @@ class ContextGating(nn.Module):
             pool = gated = gated.add_(mask_bias)
         else:
             pool = gated + mask_bias
-        return gated, pool.amax(dim=-2) * any_valid
+        pooled = pool.amax(dim=-2)
+        return gated, pooled if any_valid is None else pooled * any_valid
 
 
 class MCG(nn.Module):
@@ -119,7 +121,8 @@ class MCG(nn.Module):
             # [..., S, 1]; finite so that 0 * max stays 0
             mask_bias = torch.zeros(valid.shape + (1,), dtype=state.dtype, device=state.device)
             mask_bias.masked_fill_(~valid.unsqueeze(-1), -1e9)
-        any_valid = any_v.to(state.dtype)
+        # No empty set (the usual case at inference): nothing to zero, no multiply per block.
+        any_valid = None if inplace and bool(any_v.all()) else any_v.to(state.dtype)
         s_sum, c_sum = state, context
         last = len(self.blocks) - 1
         for k, block in enumerate(self.blocks):
@@ -135,4 +138,7 @@ class MCG(nn.Module):
                     # input state is the caller's); a + b is b + a, bit for bit.
                     s_sum = s_sum.add_(s_out) if k > 0 else s_out.add_(s_sum)
         count = len(self.blocks) + 1  # original input plus one output per block
-        return c_sum / count, (s_sum / count if need_state else None)
+        if not need_state:
+            return c_sum / count, None
+        # The running sum is this stack's own tensor at inference (block 0 summed into its output).
+        return c_sum / count, (s_sum.div_(count) if inplace else s_sum / count)

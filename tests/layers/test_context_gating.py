@@ -53,6 +53,8 @@ def test_inference_path_equals_the_formulas_in_chunks_and_with_masks(monkeypatch
         "ragged": (torch.rand(2, 5, 6) < 0.6) & (torch.arange(6) < 4),  # last two slots padding
         "empty": torch.zeros(2, 5, 6, dtype=torch.bool),
         "uniform": torch.tensor([True, False, True, True, False]).view(1, 5, 1).expand(2, 5, 6),
+        "all valid": torch.ones(2, 5, 6, dtype=torch.bool),  # no mask, no empty set to zero
+        "no empty set": (torch.rand(2, 5, 6) < 0.5) | (torch.arange(6) == 0),
     }
     cases["ragged, padding far off"] = cases["ragged"]
     for name, valid in cases.items():

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Annotated, NoReturn
@@ -378,6 +379,8 @@ def eval_cmd(
 
     n_workers = workers if workers is not None else _usable_cpus()
     model = resolve_model(checkpoint, variant, baseline)
+    t_start = time.perf_counter()
+    hit = False
     if per_scene is not None:
         from pih.results import per_scene_results, scored, summary_from_rows, write_rows
 
@@ -412,7 +415,9 @@ def eval_cmd(
             file=sys.stderr,
         )
     else:
-        res = evaluate(data, model, drop_rate=drop_rate, seed=seed, limit=limit, workers=n_workers)
+        res = evaluate(
+            data, model, drop_rate=drop_rate, seed=seed, limit=limit, workers=n_workers, progress=sys.stderr.isatty()
+        )
     if json_out:
         write_json(res, json_out)
     k6, k1 = res["K6"], res["K1"]
@@ -427,6 +432,13 @@ def eval_cmd(
     print(f"lateral DE: {lat}")
     if res["skipped"]:
         print(f"skipped {len(res['skipped'])} unreadable scenes", file=sys.stderr)
+    took = time.perf_counter() - t_start
+    n_all = res["num_scenes"] + len(res["skipped"])
+    print(
+        f"{n_all} scenes in {took:.1f} s"
+        + (" (from the results cache)" if hit else f" ({n_all / max(took, 1e-9):.0f} scenes/s)"),
+        file=sys.stderr,
+    )
 
 
 def _usable_cpus() -> int:

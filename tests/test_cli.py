@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -55,6 +56,10 @@ def test_eval_json_format(tmp_path):
     assert set(res["K6"]) == {"minADE", "minFDE", "MR", "brier_minFDE"}
     assert all(len(v) == 2 for v in res["lateral_DE"].values())
     assert res["model"] == "cv-k6" and res["num_scenes"] > 0
+    # The run's size and speed on stderr (no progress bar when stderr is not a terminal).
+    tail = r.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(rf"{res['num_scenes']} scenes in [\d.]+ s \(\d+ scenes/s\)", tail), r.stderr
+    assert "%|" not in r.stderr
 
 
 def test_help_explains_every_command():

@@ -83,6 +83,7 @@ Z: dict[str, float] = {
     "goals": 0.24,
     "compare": 0.30,
     "final": 0.32,
+    "target_outline": 0.34,  # the target's box again, above every prediction (scrubbed frames)
     "future_gt": 0.36,
     "lane_ids": 0.4,
     "labels": 0.5,

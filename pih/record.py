@@ -334,6 +334,14 @@ def _log_boxes(ctx: LogContext) -> None:
             draw_order=draw_order("agents"),
         ),
     )
+    # The target's box again above every prediction layer, as the viewer draws it: on the frame
+    # timeline the target moves away from where the prediction starts and would hide under it.
+    # Logged every frame, empty where the target is not valid, so no stale outline lingers.
+    focal = [np.concatenate([c, c[:1]]) for c, f in zip(corners, b.is_focal) if f]
+    ctx.rec.log(
+        f"{ctx.root}/agents/target_outline",
+        _rr().LineStrips2D(focal, radii=0.12, colors=[FOCAL] * len(focal), draw_order=draw_order("target_outline")),
+    )
 
 
 def _log_track_part(

@@ -174,6 +174,10 @@ def test_record_scenes_layout(recordings, scene_dirs, kind):
         # The map is static; boxes play every frame; the prediction appears at the current frame.
         assert all(static for _, static, _ in rb.rows[f"/{root}/map/lanes"])
         assert rb.values(f"{root}/agents/boxes", "frame") == set(range(scene.num_timesteps))
+        # The target's outline, above the prediction: logged every frame, one strip where it is valid.
+        assert rb.values(f"{root}/agents/target_outline", "frame") == set(range(scene.num_timesteps))
+        t = scene.current_step
+        assert len(strips(rb.at(f"{root}/agents/target_outline", frame=t))) == 1
         assert rb.values(f"{root}/pih/prediction", "frame") == {scene.current_step}
         # Blueprint: a 2-D map, metric plots and a text panel for this scene.
         kinds = {(v["class"], v["origin"]) for v in rb.views}

@@ -493,6 +493,11 @@ class SceneDrawing:
         if len(fc):
             faces = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * k for k in range(len(fc))])
             out.append(mesh_node("/agents/focal", fc.reshape(-1, 2), faces, Z["agents_fill"], FOCAL))
+            # Its outline once more above the prediction layers: at a scrubbed frame the target
+            # moves away from where the (unchanged) prediction starts and would hide under it.
+            outline = pts[focal_mask].copy()  # its edges and heading tick
+            outline[..., 2] = Z["target_outline"]
+            out.append(segments_node("/agents/target_outline", outline, FOCAL, 2.6))
         return [n for n in out if n is not None]
 
     def history_nodes(self, step: int | None = None, focal: int | None = None) -> list[NodeSpec]:

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from pih.display import Z
 from pih.scene import map_drop_lane_ids
 from tests.viewer.test_app import app, checkpoints, index_of, scenes_dir, wait_for  # noqa: F401 - fixtures
 from viewer import draw
@@ -156,6 +157,10 @@ def test_scrubbing_moves_the_drawn_agents_without_predicting(tab, calls):
     assert np.linalg.norm(focal_mesh_centre(s) - pos(s, 7, 70)) < 0.5  # the target's box at frame 70
     want = s.drawing.agent_nodes(70, 7)[0].args["points"]
     assert np.array_equal(moved, want)
+    # The target's outline is drawn again above every prediction layer, at its frame-70 box.
+    outline = s.nodes["/agents/target_outline"].points
+    assert (outline[..., 2] > Z["final"]).all() and (outline[..., 2] > Z["goals"]).all()
+    assert np.linalg.norm(outline[..., :2].reshape(-1, 2).mean(0) + s.drawing.origin - pos(s, 7, 70)) < 1.5
     # Ground-truth future from the frame, history up to it.
     end = s.nodes["/agents/future_gt_end"].points[0, :2] + s.drawing.origin
     assert np.allclose(end, pos(s, 7, 100), atol=1e-3)

@@ -25,12 +25,19 @@ class Selection:
     assignment: torch.Tensor
 
 
-def _sq_dist(x: torch.Tensor, x_sq: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+def _sq_dist(x: torch.Tensor, x_sq: torch.Tensor, centres: torch.Tensor, no_centre: torch.Tensor) -> torch.Tensor:
     """Squared distances [B, N, K] of points ``x`` [B, N, D] (``x_sq`` [B, N, 1] their squared
     norms) to ``centres`` [B, K, D], as |x|^2 + |c|^2 - 2 x.c in one batched matmul (what
-    ``cdist`` does for sets this size, without its concatenations and square root)."""
-    c_sq = centres.square().sum(-1).unsqueeze(1)  # [B, 1, K]
+    ``cdist`` does for sets this size, without its concatenations and square root); +inf to the
+    centres where ``no_centre`` [B, 1, K] (set on the [B, 1, K] norms, not on the [B, N, K] result)."""
+    c_sq = centres.square().sum(-1).unsqueeze(1).masked_fill_(no_centre, float("inf"))  # [B, 1, K]
     return torch.baddbmm(x_sq + c_sq, x, centres.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
+
+
+def _nearest(d2: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest centre [B, N] from distances [B, N, K]; the first on ties, as
+    ``argmin`` (``min`` with indices runs ~4x faster than ``argmin`` over a last axis this short)."""
+    return d2.min(-1).indices
 
 
 def _members(assign: torch.Tensor, valid: torch.Tensor, k: int, dtype: torch.dtype) -> torch.Tensor:
@@ -63,12 +70,12 @@ def select_trajectories(
     no_centre = ~centre_ok.unsqueeze(1)  # [B, 1, K]
     x_sq = x.square().sum(-1, keepdim=True)  # [B, N, 1]
     for _ in range(iterations):
-        assign = _sq_dist(x, x_sq, centres).masked_fill_(no_centre, float("inf")).argmin(-1)  # [B, N]
+        assign = _nearest(_sq_dist(x, x_sq, centres, no_centre))  # [B, N]
         onehot = _members(assign, valid, k, x.dtype)  # [B, N, K]
         count = onehot.sum(1)  # [B, K]
         means = torch.bmm(onehot.transpose(1, 2), x) / count.clamp(min=1).unsqueeze(-1)  # [B, K, F*2]
         centres = torch.where(count.unsqueeze(-1) > 0, means, centres)
-    assign = _sq_dist(x, x_sq, centres).masked_fill_(no_centre, float("inf")).argmin(-1)
+    assign = _nearest(_sq_dist(x, x_sq, centres, no_centre))
     onehot = _members(assign, valid, k, x.dtype)
     count = onehot.sum(1)
     means = torch.bmm(onehot.transpose(1, 2), x) / count.clamp(min=1).unsqueeze(-1)

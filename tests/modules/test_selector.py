@@ -79,3 +79,21 @@ def test_matches_the_cdist_formulation():
                 torch.testing.assert_close(sel.trajectories[i, mode].reshape(-1), means[i, c])
     torch.testing.assert_close(sel.scores.sum(-1), torch.ones(16))
     torch.testing.assert_close(sel.scores.sort(-1).values, (scores / scores.sum(-1, keepdim=True)).sort(-1).values)
+
+
+def test_a_tie_goes_to_the_first_centre():
+    """Inputs exactly halfway between two clusters join the lower-numbered one (argmin's rule),
+    and inputs copied exactly (distance 0 to two equal centres) are not split between them."""
+    line = torch.stack([torch.arange(1, 31.0), torch.zeros(30)], -1)  # [30, 2]
+    up, down = line + torch.tensor([0.0, 2.0]), line - torch.tensor([0.0, 2.0])
+    # Centres seed at the heaviest input (up), then at the farthest weighted one (down).
+    trajs = torch.stack([up, down, line])[None]  # [1, 3, 30, 2]; the middle is 2 m from both
+    w = torch.tensor([[0.5, 0.4, 0.1]])
+    sel = select_trajectories(trajs, w, torch.ones(1, 3, dtype=torch.bool), k=2, iterations=0)
+    a = sel.assignment[0].tolist()
+    assert a[2] == a[0] != a[1]  # the tie went to cluster 0 (seeded at "up")
+    torch.testing.assert_close(sel.trajectories[0, 0], (up + line) / 2)
+    # Two identical inputs and k = 2: both seeds are the same point; all members land on the first.
+    same = torch.stack([line, line])[None]
+    sel = select_trajectories(same, torch.tensor([[0.6, 0.4]]), torch.ones(1, 2, dtype=torch.bool), k=2)
+    assert sel.valid[0].tolist() == [True, False] and sel.scores[0, 0] == 1.0

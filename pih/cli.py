@@ -571,6 +571,14 @@ def view_cmd(
         Path | None,
         typer.Option(help="Per-scene results cache folder (default ~/.cache/pih/results or $PIH_RESULTS_CACHE)."),
     ] = None,
+    table_workers: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            help="Worker processes that fill the scenes table (default: one per core from 256 scenes on; "
+            "0: in the viewer's process).",
+        ),
+    ] = None,
 ) -> None:
     """Open the interactive debugger: browse scenes, inspect each PiH stage, break the map live."""
     from viewer.app import serve
@@ -588,6 +596,7 @@ def view_cmd(
         session_recording_max_mb=session_recording_max_mb,
         scenes_table=scenes_table,
         results_cache=results_cache,
+        table_workers=table_workers,
     )
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -29,6 +30,7 @@ from pih.predictor import Prediction, Predictor, SelectorSettings
 from pih.scene import Scene
 from viewer import draw
 from viewer.catalog import SceneCatalog, one_line
+from viewer.fill_pool import TableFillPool
 from viewer.guard import WILDCARD_HOSTS, ConnectionGuard, guarded
 from viewer.layers import LAYERS
 from viewer.mdsafe import md_text
@@ -59,6 +61,8 @@ PREDICTION_CACHE = 128
 DRAWING_CACHE = 32
 TABLE_PAGE_SIZE = 20
 TABLE_SELECTOR = SelectorSettings(6, 8, 6)  # the scenes table scores at the benchmark sizes
+#: From this many readable scenes the table fills in worker processes (viewer.fill_pool).
+TABLE_POOL_MIN_SCENES = 256
 
 
 def _quiet(fn: Callable[[], Any]) -> Any:
@@ -91,6 +95,7 @@ class ViewerApp:
         scenes_table: bool = True,
         results_cache: Path | str | None | Literal[False] = None,
         table_page_size: int = TABLE_PAGE_SIZE,
+        table_workers: int | None = None,
     ) -> None:
         self.catalog = SceneCatalog(scenes_dir)
         # Batch-1 inference is a few ms of small matmuls: one intra-op thread is as fast and,
@@ -132,6 +137,10 @@ class ViewerApp:
         self.share_requests_refused = 0
         self.results_cache = results_cache
         self.table_page_size = int(table_page_size)
+        self.table_workers = table_workers
+        self.table_workers_note = ""
+        self.table_workers_used = 0  # worker processes the table fill was given (0: this process)
+        self._table_pool: TableFillPool | Literal[False] | None = None  # False: fill in this process
         self.table: ScenesTable | None = self._make_table() if scenes_table else None
 
     # ------------------------------------------------------------------ the scenes table (whole dataset)
@@ -146,7 +155,10 @@ class ViewerApp:
         raw: dict[tuple[str, int], dict] = {}
         models = [("main", self.predictor)] + ([("cmp", self.compare_predictor)] if self.compare_predictor else [])
 
-        def scorer(indices: list[int]) -> list[dict]:
+        # Workers load the models from their files: a model built in memory fills in this process.
+        workers = self._table_workers_for(len(todo)) if all(m.checkpoint for _, m in models) else 0
+
+        def score_here(indices: list[int]) -> dict[str, list[dict]]:
             items: list[tuple[str, Scene | str]] = []
             for i in indices:
                 path = str(self.catalog.entries[i].path)
@@ -154,7 +166,32 @@ class ViewerApp:
                     items.append((path, self.catalog.scene(i)))
                 except PiHError as e:
                     items.append((path, str(e)))
-            out = results.score_scenes_by_model(items, dict(models), sel=TABLE_SELECTOR)
+            return results.score_scenes_by_model(items, dict(models), sel=TABLE_SELECTOR)
+
+        def score_in_pool(indices: list[int]) -> dict[str, list[dict]] | None:
+            """Rows from the worker processes, or None when they cannot run (then the fill goes
+            on in this process and the table says why)."""
+            try:
+                pool = self._table_pool
+                if pool is None:
+                    files = [(tag, str(m.checkpoint)) for tag, m in models]
+                    pool = self._table_pool = TableFillPool(files, self.catalog.root, workers, TABLE_SELECTOR)
+                assert pool
+                entries = self.catalog.entries
+                items = [(str(entries[i].path), entries[i].name, self.catalog.refusal(i)) for i in indices]
+                out, errors = pool.score(items)
+            except Exception as e:  # noqa: BLE001 - a broken pool must not stop the fill
+                self.table_workers_note = f"table workers stopped ({one_line(e)}); filling in this process"
+                self._close_table_pool()
+                return None
+            for i, err in zip(indices, errors):
+                self.catalog.mark_failed(i, err)
+            return out
+
+        def scorer(indices: list[int]) -> list[dict]:
+            out = score_in_pool(indices) if self._table_pool is not False else None
+            if out is None:
+                out = score_here(indices)
             for tag, _ in models:
                 for i, r in zip(indices, out[tag]):
                     raw[(tag, i)] = r
@@ -180,7 +217,38 @@ class ViewerApp:
             for tag, k in keys().items():
                 store.put(k, [raw[(tag, i)] for i in todo])
 
-        return ScenesTable(entries, scorer, load=load, save=save, chunk=16)
+        if not workers:
+            self._table_pool = False  # in this process
+        self.table_workers_used = workers
+        table = ScenesTable(entries, scorer, load=load, save=save, chunk=32 * workers if workers else 16)
+
+        def close_pool_when_done(done: int, total: int) -> None:
+            if table.finished:  # the workers' memory goes back once every row is in
+                self._close_table_pool()
+
+        table.listeners.append(close_pool_when_done)
+        return table
+
+    def _table_workers_for(self, num_scenes: int) -> int:
+        """Worker processes for a table of ``num_scenes`` readable entries: the setting, or (None)
+        one per core from TABLE_POOL_MIN_SCENES scenes on (below, starting them costs more than
+        they save); 0 = fill in this process."""
+        if self.table_workers is not None:
+            return max(0, int(self.table_workers))
+        if num_scenes < TABLE_POOL_MIN_SCENES:
+            return 0
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return cores if cores > 1 else 0
+
+    @property
+    def table_pool_workers(self) -> int:
+        """Worker processes filling the table now (0: none)."""
+        return self._table_pool.workers if self._table_pool else 0
+
+    def _close_table_pool(self) -> None:
+        pool, self._table_pool = self._table_pool, False
+        if pool:
+            pool.close()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -252,6 +320,7 @@ class ViewerApp:
             s.closed = True
         if self.table is not None:
             self.table.stop()
+        self._close_table_pool()
         if self.server is not None:
             _quiet(self.server.stop)
             self.server = None
@@ -403,6 +472,7 @@ def serve(
     session_recording_max_mb: float = SESSION_RECORDING_MAX_MB,
     scenes_table: bool = True,
     results_cache: Path | str | None = None,
+    table_workers: int | None = None,
 ) -> None:
     """Run the viewer until Ctrl-C or SIGTERM (both close the session recording cleanly, with
     its footer). Bad checkpoints / scene folders raise PiHError (one line)."""
@@ -421,6 +491,7 @@ def serve(
         session_recording_max_mb=session_recording_max_mb,
         scenes_table=scenes_table,
         results_cache=results_cache,
+        table_workers=table_workers,
     )
 
     def on_term(signum, frame):

@@ -34,6 +34,18 @@ def one_line(err: BaseException) -> str:
     return f"{err.__class__.__name__}: {msg}" if msg else err.__class__.__name__
 
 
+def read_entry_scene(path: Path, root: Path) -> Scene:
+    """``read_scene(path)`` with its warnings silenced; any failure (a reader bug included: it
+    must not take the app down) is a PiHError with a one-line message, ``root`` stripped from its
+    paths. The catalog and the scenes table's worker processes read with it."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return read_scene(path)
+    except Exception as e:
+        raise PiHError(one_line(e).replace(str(root) + "/", "")) from None
+
+
 @dataclass
 class SceneEntry:
     path: Path  # resolved
@@ -159,6 +171,22 @@ class SceneCatalog:
                 return i
         return None
 
+    def refusal(self, i: int) -> str:
+        """ "" if entry ``i`` may be read, else why not as the error :meth:`scene` raises ("name:
+        reason"; the entry is marked). What the table's worker processes check before reading."""
+        entry = self.entries[i]
+        outside = self._linked_out(entry)
+        if outside:
+            entry.error = outside
+            return f"{entry.name}: {entry.error}"
+        return ""
+
+    def mark_failed(self, i: int, error: str) -> None:
+        """Entry ``i`` failed to read elsewhere (a table worker) with ``error``: marked as
+        :meth:`scene` marks it."""
+        if error and not self.entries[i].error:
+            self.entries[i].error = error
+
     def scene(self, i: int) -> Scene:
         """The Scene of entry ``i`` (read once, cached); raises PiHError and marks the entry."""
         if not 0 <= i < len(self.entries):
@@ -173,14 +201,9 @@ class SceneCatalog:
             entry.error = outside
             raise PiHError(f"{entry.name}: {entry.error}")
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                s = read_scene(entry.path)
+            s = read_entry_scene(entry.path, self.root)
         except PiHError as e:
-            entry.error = self._short(one_line(e))
-            raise PiHError(f"{entry.name}: {entry.error}") from None
-        except Exception as e:  # a reader bug must not take the app down
-            entry.error = self._short(one_line(e))
+            entry.error = str(e)
             raise PiHError(f"{entry.name}: {entry.error}") from None
         with self._lock:
             self._cache[i] = s
@@ -205,10 +228,6 @@ class SceneCatalog:
         except (OSError, RuntimeError) as e:
             return f"cannot check the folder ({one_line(e)})"
         return ""
-
-    def _short(self, msg: str) -> str:
-        """Strip the root folder from a message (paths in errors are relative to it)."""
-        return msg.replace(str(self.root) + "/", "")
 
     def readable(self, i: int) -> bool:
         if self.entries[i].error:

@@ -84,17 +84,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare", action="store_true", help="also run the compared model on every edit")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the viewer's default: 1)")
+    ap.add_argument(
+        "--table-workers",
+        type=int,
+        default=None,
+        help="Scenes-table worker processes (default: pih view's; 0: the table fills in the viewer's process). "
+        "On a folder of many scenes the table fills while the clicks are measured.",
+    )
     args = ap.parse_args(argv)
 
     from viewer.headless import HeadlessClient, open_scene, start_tool_app
 
-    app = start_tool_app(args.scenes, args.checkpoint, args.compare_checkpoint, torch_threads=args.threads)
+    app = start_tool_app(
+        args.scenes,
+        args.checkpoint,
+        args.compare_checkpoint,
+        torch_threads=args.threads,
+        table_workers=args.table_workers,
+        results_cache=False,
+    )
     client = HeadlessClient(app.url)
     try:
         try:
             s = open_scene(app, args.scene, args.compare)
         except ValueError as e:
             ap.error(str(e))
+        table = app.table
+        if table is not None:  # measure while the table fills, not while its workers start
+            end = time.monotonic() + 60.0
+            while table.done_count == 0 and not table.finished and time.monotonic() < end:
+                time.sleep(0.05)
+        rows_before = table.done_count if table is not None else 0
         if args.warmup:
             measure(app, client, s, edits=2 * args.warmup)  # warm-up: allocator, torch
             s.reset()
@@ -102,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         res = measure(app, client, s, edits=args.edits)
         res["scene"] = s.base.scenario_id
         res["compare"] = bool(args.compare)
+        # Rows the table filled while the clicks were measured (0: it was not filling).
+        res["table_rows_filled_meanwhile"] = (table.done_count if table is not None else 0) - rows_before
+        res["table_workers"] = app.table_workers_used
         print(json.dumps(res, indent=1))
     finally:
         client.close()

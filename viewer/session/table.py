@@ -252,6 +252,12 @@ class TableMixin(SessionState):
             + (" (from the results cache)" if table.from_cache else "")
             + (f" · {failed} failed" if failed else "")
             + (f" · ⚠ {md_text(table.error)}" if table.error else "")
+            + (f" · ⚠ {md_text(self.app.table_workers_note)}" if self.app.table_workers_note else "")
+            + (
+                f" · {self.app.table_pool_workers} worker processes"
+                if self.app.table_pool_workers and not table.finished
+                else ""
+            )
         )
         summary = summary_markdown(
             pooled(rows), pooled(rows, "cmp_") if cmp else None, self.app.predictor.name, cmp.name if cmp else None

@@ -1,5 +1,6 @@
 """Summary of a speed run's output (reports/speed_*.sh): per figure the median of old and new, and
-the median and range of the paired ratios new / old (the two runs of one round).
+the median and range of the paired ratios new / old (the two runs of one round); for the
+viewer's tools (viewer.startup, viewer.latency) the median of each figure per setting.
 
     python reports/speed_summary.py reports/speed_2026-12-15f.txt
 """
@@ -18,10 +19,13 @@ def main(path: str) -> None:
     walls: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     outs: dict[str, set[str]] = defaultdict(set)
     bench: dict[str, list[dict]] = defaultdict(list)
+    viewer: dict[str, list[dict]] = defaultdict(list)  # "startup ..." / "latency ..." label -> runs
     for line in open(path):
         parts = [p.strip() for p in line.split(" | ")]
         if len(parts) == 3 and parts[1] == "bench":
             bench[parts[0]].append(json.loads(parts[2]))
+        elif len(parts) == 3 and parts[1].split()[0] in ("startup", "latency"):
+            viewer[parts[1]].append(json.loads(parts[2]))
         elif len(parts) >= 4 and (m := re.search(r"wall ([\d.]+) s", parts[-1])):
             # tree | label | the command's first output line (may hold " | " itself) | /usr/bin/time
             walls[parts[1]][parts[0]].append(float(m.group(1)))
@@ -59,6 +63,11 @@ def main(path: str) -> None:
             line += "; 1 thread " + " / ".join(f"{r['one_thread']['matmul_share']:.1%}" for r in runs)
         line += "; throughput " + " / ".join(f"{r['throughput_scenes_per_s']:.0f}" for r in runs) + " scenes/s"
         print(line)
+    for label, runs in viewer.items():
+        # Medians over the runs of every numeric figure of viewer.startup / viewer.latency.
+        keys = [k for k, v in runs[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        figures = ", ".join(f"{k} {np.median([r[k] for r in runs]):g}" for k in keys)
+        print(f"{label} ({len(runs)} runs, medians): {figures}")
 
 
 if __name__ == "__main__":

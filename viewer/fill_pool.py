@@ -122,3 +122,17 @@ class TableFillPool:
                 p.terminate()
         for p in procs:
             p.join(5)
+        _stop_forkserver()
+
+
+def _stop_forkserver() -> None:
+    """Stop the forkserver too, so that its memory (torch imported: ~230 MB resident) goes back;
+    a later pool starts a new one. CPython's stop is private: where it is missing, it stays."""
+    from multiprocessing import forkserver
+
+    stop = getattr(getattr(forkserver, "_forkserver", None), "_stop", None)
+    if stop is not None:
+        try:
+            stop()
+        except OSError:
+            pass

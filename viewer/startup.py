@@ -97,7 +97,11 @@ def measure(
         rss_first = rss_mb()
         table = app.table
         filled_first = table.done_count if table is not None else 0
-        time.sleep(fill_s)
+        # Sample the memory of all the viewer's processes (every second) while the table fills.
+        peak_pss, end = tree_pss_mb(), time.monotonic() + fill_s
+        while (left := end - time.monotonic()) > 0:
+            time.sleep(min(1.0, left))
+            peak_pss = max(peak_pss, tree_pss_mb())
         filled = table.done_count if table is not None else 0
         pool = app._table_pool
         workers_mb = [rss_mb(p) for p in pool.pids()] if pool else []
@@ -113,6 +117,10 @@ def measure(
             "rss_mb_after_fill": round(rss_mb(), 0),
             "rss_mb_workers_after_fill": [round(m, 0) for m in workers_mb],
             "pss_mb_all_processes_after_fill": round(tree_pss_mb(), 0),
+            "pss_mb_all_processes_peak": round(peak_pss, 0),
+            "table_finished": bool(table is not None and table.finished),
+            # Seconds from the app's start to the last row, where the table finished within --fill-s.
+            "table_fill_elapsed_s": round(table.elapsed_s, 1) if table is not None and table.finished else None,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0),
         }
     finally:

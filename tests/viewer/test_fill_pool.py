@@ -121,6 +121,9 @@ def test_a_killed_worker_breaks_the_pool_with_an_error(checkpoints, scenes_dir):
     finally:
         pool.close()
     pool.close()  # closing twice, after a break, is fine
+    from multiprocessing import forkserver
+
+    assert forkserver._forkserver._forkserver_pid is None  # its memory went back too
 
 
 def test_how_many_workers(scenes_dir, checkpoints, tmp_path, monkeypatch):  # noqa: F811

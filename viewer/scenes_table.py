@@ -317,6 +317,10 @@ class ScenesTable:
             r.update({m: math.nan for m in METRICS})
             r["d_minFDE"] = math.nan
             self._rows.append(r)
+        # Row of each entry index, and the count of rows no longer pending: a fill of 25,000 rows
+        # must not scan them all for every row it sets (the fill slowed down as it went).
+        self._pos = {r["index"]: k for k, r in enumerate(self._rows)}
+        self._settled = sum(r["state"] != "pending" for r in self._rows)
         self.scorer, self.load, self.save = scorer, load, save
         self.chunk, self.pause_s = max(1, int(chunk)), float(pause_s)
         self.listeners: list[Callable[[int, int], None]] = []
@@ -327,6 +331,11 @@ class ScenesTable:
         self._stop = threading.Event()
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
+        # Listeners run in a thread of their own: a tab's redraw (a sort of every row) must not
+        # hold up the fill, and a slow redraw coalesces the progress calls that came meanwhile.
+        self._news = threading.Event()
+        self._delivered = threading.Event()  # the listeners have heard that the fill finished
+        self._notifier: threading.Thread | None = None
 
     # ------------------------------------------------------------------ reading
 
@@ -342,26 +351,29 @@ class ScenesTable:
     @property
     def done_count(self) -> int:
         with self._lock:
-            return sum(1 for r in self._rows if r["state"] != "pending")
+            return self._settled
 
     @property
     def finished(self) -> bool:
         return self._done.is_set()
 
     def wait(self, timeout: float = 60.0) -> bool:
-        return self._done.wait(timeout)
+        """Wait until the fill has finished and (once started) the listeners have heard so."""
+        if not self._done.wait(timeout):
+            return False
+        return self._notifier is None or self._delivered.wait(timeout)
 
     def row_of(self, index: int) -> dict | None:
         with self._lock:
-            for r in self._rows:
-                if r["index"] == index:
-                    return dict(r)
-        return None
+            k = self._pos.get(index)
+            return None if k is None else dict(self._rows[k])
 
     # ------------------------------------------------------------------ filling
 
     def start(self) -> ScenesTable:
         if self._thread is None:
+            self._notifier = threading.Thread(target=self._deliver, name="pih-scenes-table-news", daemon=True)
+            self._notifier.start()
             self._thread = threading.Thread(target=self._run, name="pih-scenes-table", daemon=True)
             self._thread.start()
         return self
@@ -372,22 +384,37 @@ class ScenesTable:
             self._thread.join(timeout)
 
     def _notify(self) -> None:
-        done, total = self.done_count, self.total
-        for fn in list(self.listeners):
-            try:
-                fn(done, total)
-            except Exception:  # noqa: BLE001 - a closed tab must not stop the fill
-                pass
+        """From the fill thread: the listeners will hear of the progress (soon, in their thread)."""
+        self._news.set()
+
+    def _deliver(self) -> None:
+        """The listeners' thread: calls them with the latest (done, total) after each piece of
+        news, until the news that the fill has finished has been delivered."""
+        while True:
+            self._news.wait()
+            self._news.clear()
+            finished = self._done.is_set()
+            done, total = self.done_count, self.total
+            for fn in list(self.listeners):
+                try:
+                    fn(done, total)
+                except Exception:  # noqa: BLE001 - a closed tab must not stop the others
+                    pass
+            if finished:
+                self._delivered.set()
+                return
 
     def _set(self, index: int, row: dict) -> None:
         with self._lock:
-            for r in self._rows:
-                if r["index"] == index:
-                    keep = {"index": r["index"], "name": r["name"]}
-                    r.update(row)
-                    r.update(keep)
-                    r["state"] = "failed" if r.get("error") else "done"
-                    return
+            k = self._pos.get(index)
+            if k is None:
+                return
+            r = self._rows[k]
+            keep = {"index": r["index"], "name": r["name"]}
+            self._settled += r["state"] == "pending"
+            r.update(row)
+            r.update(keep)
+            r["state"] = "failed" if r.get("error") else "done"
 
     def _run(self) -> None:
         t0 = time.perf_counter()

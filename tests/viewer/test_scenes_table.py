@@ -112,6 +112,7 @@ def test_background_fill_never_blocks_reading_and_lists_failures():
     def scorer(indices):
         calls.append(list(indices))
         if 2 in indices:
+            wait_for(lambda: progress)  # the listeners hear of the first chunk while the fill runs
             raise RuntimeError("reader exploded\nsecond line")
         gate.wait(10)
         return [{"scenario_id": f"s{i}", "minFDE_K6": float(i), "MR_K6": 0.0} for i in indices]
@@ -134,7 +135,7 @@ def test_background_fill_never_blocks_reading_and_lists_failures():
     rows = {r["index"]: r for r in t.rows()}
     assert rows[0]["state"] == rows[1]["state"] == "done" and rows[1]["minFDE_K6"] == 1.0
     assert rows[2]["state"] == "failed" and rows[2]["error"] == "scoring failed: reader exploded"
-    assert progress[-1] == (4, 4) and len(progress) >= 2
+    assert progress[0] == (3, 4) and progress[-1] == (4, 4)  # mid-fill news, then the end (after wait)
     assert len(saved) == 1 and len(saved[0]) == 3  # every entry it scored (not the failed-at-start one)
     # The failed rows sort last and show their error.
     assert ids(sort_rows(t.rows(), "minFDE K6 (worst first)"))[-2:] == [2, 3]

@@ -27,7 +27,7 @@ from viewer.layers import LAYERS
 from viewer.scenes_table import TableQuery
 from viewer.session.camera import aim_camera
 from viewer.session.canvas import LayerCanvas
-from viewer.session.common import UpdateTiming
+from viewer.session.common import TABLE_REFRESH_S, UpdateTiming
 from viewer.session.edits import EditsMixin
 from viewer.session.gui import GuiMixin
 from viewer.session.panels import PanelsMixin
@@ -97,6 +97,7 @@ class ClientSession(
         self.table_page = None  # the TablePage shown (its rows back the open buttons)
         self._table_lock = threading.Lock()
         self._table_shown_at = 0.0
+        self._table_gap_s = TABLE_REFRESH_S  # seconds between redraws while the table fills
         self._hist_lock = threading.Lock()
         self._table_hist_done = -1
         self._build_gui()

@@ -236,7 +236,7 @@ class TableMixin(SessionState):
             return
         now = time.monotonic()
         with self._table_lock:
-            if not force and now - self._table_shown_at < TABLE_REFRESH_S:
+            if not force and now - self._table_shown_at < self._table_gap_s:
                 return
             self._table_shown_at = now
             q = self.table_query
@@ -306,6 +306,9 @@ class TableMixin(SessionState):
                 self._draw_histogram(rows)
                 self._table_hist_done = done
         self.client.flush()
+        # A large table costs ~0.1 s a redraw (25,000 rows): while it fills, redraw at most a
+        # quarter of the time, so the tab's clicks keep the interpreter.
+        self._table_gap_s = max(TABLE_REFRESH_S, 4.0 * (time.monotonic() - now))
 
     def _draw_histogram(self, rows: list[dict]) -> None:
         cmp = self.app.compare_predictor

@@ -104,6 +104,16 @@ def _num(v) -> float:
     return f
 
 
+def _column(rows: Sequence[dict], key: str) -> np.ndarray:
+    """[N] float64 column ``key`` of ``rows`` (NaN where missing or not a number): one numpy
+    conversion of the usual all-float column, the checked per-value path only where it fails."""
+    vals = [r.get(key, math.nan) for r in rows]
+    try:
+        return np.asarray(vals, dtype=np.float64)
+    except (TypeError, ValueError):
+        return np.asarray([_num(v) for v in vals], dtype=np.float64)
+
+
 def merge_rows(main: dict, compare: dict | None) -> dict:
     """A table row from a pih.results row of the main model (and one of the compare model)."""
     row = {c: main.get(c, "") for c in SCENE_COLUMNS}
@@ -182,16 +192,14 @@ def options(rows: Sequence[dict], key: str) -> list[str]:
 def pooled(rows: Sequence[dict], prefix: str = "") -> dict | None:
     """Means over the scored rows of one model (``prefix`` "" or "cmp_"): n, minADE/minFDE/MR
     at K6 and K1, brier-minFDE K6 and lateral DE (mean of the rows that have one)."""
-    good = [
-        r
-        for r in rows
-        if r.get("state") == "done" and not r.get("error") and math.isfinite(_num(r.get(f"{prefix}minFDE_K6")))
-    ]
+    scored = [r for r in rows if r.get("state") == "done" and not r.get("error")]
+    keep = np.isfinite(_column(scored, f"{prefix}minFDE_K6"))
+    good = [r for r, k in zip(scored, keep) if k]
     if not good:
         return None
     out: dict[str, float] = {"n": len(good)}
     for m in ("minADE_K6", "minFDE_K6", "MR_K6", "brier_minFDE_K6", "minADE_K1", "minFDE_K1", "MR_K1", "lateral_DE"):
-        v = np.asarray([_num(r.get(f"{prefix}{m}")) for r in good])
+        v = _column(good, f"{prefix}{m}")
         v = v[np.isfinite(v)]
         out[m] = float(v.mean()) if len(v) else math.nan
     return out
@@ -201,7 +209,8 @@ def histogram(
     rows: Sequence[dict], column: str = "minFDE_K6", bins: int = 12, prefixes: Sequence[str] = ("",)
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """(bin edges, counts per prefix) of ``column`` over the done rows, shared edges."""
-    vals = {p: np.asarray([_num(r.get(f"{p}{column}")) for r in rows if r.get("state") == "done"]) for p in prefixes}
+    done = [r for r in rows if r.get("state") == "done"]
+    vals = {p: _column(done, f"{p}{column}") for p in prefixes}
     vals = {p: v[np.isfinite(v)] for p, v in vals.items()}
     allv = np.concatenate([v for v in vals.values()]) if vals else np.zeros(0)
     hi = float(allv.max()) if len(allv) else 1.0

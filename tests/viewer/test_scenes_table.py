@@ -103,6 +103,12 @@ def test_pooled_and_histogram_ignore_failed_and_pending():
     assert pooled(ROWS, "cmp_")["minFDE_K6"] == pytest.approx((1.0 + 9.0 + 4.0 + 1.4) / 4)
     edges, (counts,) = histogram(ROWS, bins=4)
     assert counts.sum() == 4 and edges[0] == 0 and edges[-1] >= 8.0
+    # A value that is not a number (a hand-edited cache, say) counts as missing, not as an error.
+    odd = [dict(r) for r in ROWS]
+    odd[0]["minADE_K6"], odd[1]["minADE_K6"] = "n/a", None
+    assert pooled(odd)["minADE_K6"] == pytest.approx((0.25 + 0.75) / 2)
+    odd[2]["minFDE_K6"] = "bad"  # its row drops out of the pool
+    assert pooled(odd)["n"] == 3 and histogram(odd, bins=4)[1][0].sum() == 3
 
 
 def test_background_fill_never_blocks_reading_and_lists_failures():

@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+import sys
+import threading
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 from pih.errors import PiHError
@@ -74,6 +77,30 @@ def _score(items: Sequence[Item], root: str, sel) -> tuple[dict[str, list[dict]]
     return results.score_scenes_by_model(scenes, _MODELS, sel=sel), errors
 
 
+_MAIN_LOCK = threading.Lock()
+
+
+@contextmanager
+def _main_unnamed() -> Iterator[None]:
+    """While a worker starts: the parent's ``__main__`` without its file and spec. multiprocessing
+    would otherwise run the parent's script again in every worker (a script without a
+    ``__name__ == "__main__"`` guard would open a second viewer there); the workers need only
+    this module."""
+    main = sys.modules.get("__main__")
+    with _MAIN_LOCK:
+        keys: tuple[str, ...] = ("__file__", "__spec__")
+        saved: dict[str, object] = {k: main.__dict__[k] for k in keys if main is not None and k in main.__dict__}
+        try:
+            if main is not None:
+                main.__dict__.pop("__file__", None)
+                main.__dict__["__spec__"] = None
+            yield
+        finally:
+            if main is not None:
+                main.__dict__.pop("__spec__", None)
+                main.__dict__.update(saved)
+
+
 class TableFillPool:
     """``workers`` processes that score table rows with the models of ``checkpoints``
     ((tag, checkpoint file) pairs), reading scenes under the catalog folder ``root``."""
@@ -98,7 +125,10 @@ class TableFillPool:
             return {tag: [] for tag in self.tags}, []
         per = -(-n // self.workers)
         parts = [list(items[i : i + per]) for i in range(0, n, per)]
-        futures = [self._ex.submit(_score, p, self.root, self.sel) for p in parts]
+        futures: list[Future] = []
+        for p in parts:
+            with _main_unnamed():  # a submit may start a worker
+                futures.append(self._ex.submit(_score, p, self.root, self.sel))
         rows: dict[str, list[dict]] = {tag: [] for tag in self.tags}
         errors: list[str] = []
         for f in futures:

@@ -9,6 +9,7 @@ import os
 import shutil
 import signal
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 import pytest
 
@@ -140,3 +141,32 @@ def test_how_many_workers(scenes_dir, checkpoints, tmp_path, monkeypatch):  # no
     assert a._table_workers_for(10 * TABLE_POOL_MIN_SCENES) == 0
     with pytest.raises(ValueError):
         TableFillPool([], scenes_dir, 0, TABLE_SELECTOR)
+
+
+def test_a_script_without_a_main_guard_runs_once(checkpoints, scenes_dir, tmp_path):  # noqa: F811
+    """multiprocessing runs the parent's __main__ again in each worker unless told otherwise: a
+    user's script that opens the viewer without an ``if __name__ == "__main__"`` guard must not
+    run again (and open a second viewer) in the table's workers."""
+    import subprocess
+    import sys
+
+    marks = tmp_path / "marks.txt"
+    script = tmp_path / "no_guard.py"
+    script.write_text(
+        "import os\n"
+        f"open({str(marks)!r}, 'a').write(f'{{os.getpid()}}\\n')\n"
+        "from viewer.app import TABLE_SELECTOR\n"
+        "from pathlib import Path\n"
+        "from viewer.fill_pool import TableFillPool\n"
+        f"files = [('main', {str(checkpoints['full'])!r})]\n"
+        f"pool = TableFillPool(files, Path({str(scenes_dir)!r}), 2, TABLE_SELECTOR)\n"
+        f"rows, errors = pool.score([({str(scenes_dir / 'synth_101_000000')!r}, 'synth_101_000000', '')] * 3)\n"
+        "pool.close()\n"
+        "print(len(rows['main']), errors, bool(rows['main'][0].get('error')))\n"
+    )
+    repo = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=repo, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[0] == "3 ['', '', ''] False"
+    assert len(marks.read_text().split()) == 1  # the script's top level ran in its own process only

@@ -575,8 +575,8 @@ def view_cmd(
         int | None,
         typer.Option(
             min=0,
-            help="Worker processes that fill the scenes table (default: one per core from 256 scenes on; "
-            "0: in the viewer's process).",
+            help="Worker processes that fill the scenes table (default: one per core, at most 4, from 256 scenes "
+            "on; 0: in the viewer's process).",
         ),
     ] = None,
 ) -> None:

@@ -61,8 +61,10 @@ PREDICTION_CACHE = 128
 DRAWING_CACHE = 32
 TABLE_PAGE_SIZE = 20
 TABLE_SELECTOR = SelectorSettings(6, 8, 6)  # the scenes table scores at the benchmark sizes
-#: From this many readable scenes the table fills in worker processes (viewer.fill_pool).
+#: From this many readable scenes the table fills in worker processes (viewer.fill_pool), one
+#: per core up to TABLE_POOL_MAX_WORKERS (each holds torch and both models: ~280 MB).
 TABLE_POOL_MIN_SCENES = 256
+TABLE_POOL_MAX_WORKERS = 4
 
 
 def _quiet(fn: Callable[[], Any]) -> Any:
@@ -231,14 +233,14 @@ class ViewerApp:
 
     def _table_workers_for(self, num_scenes: int) -> int:
         """Worker processes for a table of ``num_scenes`` readable entries: the setting, or (None)
-        one per core from TABLE_POOL_MIN_SCENES scenes on (below, starting them costs more than
-        they save); 0 = fill in this process."""
+        one per core (at most TABLE_POOL_MAX_WORKERS) from TABLE_POOL_MIN_SCENES scenes on (below,
+        starting them costs more than they save); 0 = fill in this process."""
         if self.table_workers is not None:
             return max(0, int(self.table_workers))
         if num_scenes < TABLE_POOL_MIN_SCENES:
             return 0
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        return cores if cores > 1 else 0
+        return min(cores, TABLE_POOL_MAX_WORKERS) if cores > 1 else 0
 
     @property
     def table_pool_workers(self) -> int:

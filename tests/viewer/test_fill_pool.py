@@ -15,7 +15,7 @@ import pytest
 
 from tests.viewer.test_app import checkpoints, scenes_dir  # noqa: F401 - fixtures
 from viewer import app as app_module
-from viewer.app import TABLE_POOL_MIN_SCENES, TABLE_SELECTOR, ViewerApp
+from viewer.app import TABLE_POOL_MAX_WORKERS, TABLE_POOL_MIN_SCENES, TABLE_SELECTOR, ViewerApp
 from viewer.fill_pool import TableFillPool
 
 METRIC_KEYS = ("minFDE_K6", "minADE_K6", "MR_K6", "minFDE_K1", "top_score", "cmp_minFDE_K6", "target_speed_mps")
@@ -133,6 +133,8 @@ def test_how_many_workers(scenes_dir, checkpoints, tmp_path, monkeypatch):  # no
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
     assert a._table_workers_for(TABLE_POOL_MIN_SCENES - 1) == 0
     assert a._table_workers_for(TABLE_POOL_MIN_SCENES) == 2
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)))
+    assert a._table_workers_for(TABLE_POOL_MIN_SCENES) == TABLE_POOL_MAX_WORKERS  # not 64 copies of torch
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
     assert a._table_workers_for(10 * TABLE_POOL_MIN_SCENES) == 0  # one core: nothing to gain
     a.table_workers = 3

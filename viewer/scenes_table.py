@@ -228,6 +228,15 @@ def step_series(edges: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.n
 # ------------------------------------------------------------------------------ markdown
 
 
+def eta_text(seconds: float) -> str:
+    """A rough time left: "~40 s", "~3 min", "~2 h"."""
+    if seconds < 90:
+        return f"~{max(1, round(seconds))} s"
+    if seconds < 90 * 60:
+        return f"~{round(seconds / 60)} min"
+    return f"~{round(seconds / 3600)} h"
+
+
 def _f(v, nd: int = 2) -> str:
     v = _num(v)
     return f"{v:.{nd}f}" if math.isfinite(v) else "–"
@@ -336,6 +345,7 @@ class ScenesTable:
         self.from_cache = False
         self.error = ""
         self.elapsed_s = 0.0
+        self._rate_from: tuple[float, int] | None = None  # (time, rows done) when the first chunk came in
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._done = threading.Event()
@@ -361,6 +371,18 @@ class ScenesTable:
     def done_count(self) -> int:
         with self._lock:
             return self._settled
+
+    def eta_s(self, now: float | None = None) -> float | None:
+        """Seconds left at the fill's rate since its first chunk (start-up, such as the table's
+        worker processes starting, left out), or None before a second chunk or once finished."""
+        if self._rate_from is None or self.finished:
+            return None
+        t1, n1 = self._rate_from
+        now = time.perf_counter() if now is None else now
+        done = self.done_count
+        if done <= n1 or now <= t1:
+            return None
+        return (self.total - done) * (now - t1) / (done - n1)
 
     @property
     def finished(self) -> bool:
@@ -454,6 +476,8 @@ class ScenesTable:
                     out = [{"error": f"scoring failed: {msg}"} for _ in part]
                 for i, row in zip(part, out):
                     self._set(i, row)
+                if self._rate_from is None:
+                    self._rate_from = (time.perf_counter(), self.done_count)
                 self._notify()
                 if self.pause_s:
                     time.sleep(self.pause_s)

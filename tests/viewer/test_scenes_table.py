@@ -312,3 +312,30 @@ def test_a_table_scored_by_pih_eval_opens_from_the_cache(checkpoints, tmp_path, 
         assert all(r["state"] == "done" and r["minFDE_K6"] == r["minFDE_K6"] for r in b.table.rows())
     finally:
         b.stop()
+
+
+def test_time_left_follows_the_rate_after_the_first_chunk():
+    from viewer.scenes_table import eta_text
+
+    gate = threading.Event()
+    seen = []
+
+    def scorer(indices):
+        seen.append(indices[0])
+        if indices[0] >= 4:  # the third chunk waits: the table is caught mid-fill
+            gate.wait(10)
+        return [{"scenario_id": f"s{i}", "minFDE_K6": 1.0} for i in indices]
+
+    t = ScenesTable([(i, f"d/{i}", "") for i in range(10)], scorer, chunk=2).start()
+    try:
+        wait_for(lambda: len(seen) >= 3)
+        assert t.done_count == 4
+        t1, n1 = t._rate_from
+        assert n1 == 2  # counted from the first chunk on
+        # 2 rows in 1 s since then: 6 rows left take 3 s.
+        assert t.eta_s(now=t1 + 1.0) == pytest.approx(3.0)
+        assert t.eta_s(now=t1) is None  # no time has passed: no rate yet
+    finally:
+        gate.set()
+    assert t.wait(10) and t.eta_s() is None  # finished: nothing left
+    assert [eta_text(x) for x in (0.2, 42, 150, 5400 * 2)] == ["~1 s", "~42 s", "~2 min", "~3 h"]

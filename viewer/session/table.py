@@ -18,7 +18,17 @@ from pih.errors import PiHError
 from pih.paths import inside
 from viewer.catalog import one_line
 from viewer.mdsafe import md_code, md_text
-from viewer.scenes_table import ALL, SORTS, THRESHOLDS, histogram, page_markdown, pooled, step_series, summary_markdown
+from viewer.scenes_table import (
+    ALL,
+    SORTS,
+    THRESHOLDS,
+    eta_text,
+    histogram,
+    page_markdown,
+    pooled,
+    step_series,
+    summary_markdown,
+)
 from viewer.session.common import TABLE_REFRESH_S, SessionState, has_full_future
 
 #: "Record these" records at most this many of the matching scenes (in the table's order): a
@@ -258,6 +268,7 @@ class TableMixin(SessionState):
                 if self.app.table_pool_workers and not table.finished
                 else ""
             )
+            + (f" · {eta_text(eta)} left" if (eta := table.eta_s()) is not None else "")
         )
         summary = summary_markdown(
             pooled(rows), pooled(rows, "cmp_") if cmp else None, self.app.predictor.name, cmp.name if cmp else None

@@ -172,3 +172,24 @@ def test_a_script_without_a_main_guard_runs_once(checkpoints, scenes_dir, tmp_pa
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split("\n")[0] == "3 ['', '', ''] False"
     assert len(marks.read_text().split()) == 1  # the script's top level ran in its own process only
+
+
+def test_rows_from_the_workers_fill_the_results_cache(scenes_dir, checkpoints, tmp_path):  # noqa: F811
+    kw = dict(
+        checkpoint=checkpoints["full"],
+        compare_checkpoint=checkpoints["road_only"],
+        port=0,
+        record_dir=tmp_path / "rec",
+        session_recording=False,
+        results_cache=tmp_path / "cache",
+        table_workers=2,
+    )
+    first = ViewerApp(scenes_dir, **kw)
+    rows = _fill(first)
+    assert not first.table.from_cache and len(list((tmp_path / "cache").glob("*.parquet"))) == 2
+    second = ViewerApp(scenes_dir, **kw)
+    second.table.scorer = lambda idx: pytest.fail("scored again")
+    again = _fill(second)
+    assert second.table.from_cache
+    for name, r in rows.items():
+        assert all(_same(again[name].get(k), r.get(k)) for k in METRIC_KEYS + ("error", "state")), name

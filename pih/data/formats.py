@@ -35,13 +35,53 @@ class SceneFormat:
         return SceneFormat(module.name, module.detect, module.find, module.read, module.select)
 
 
-def walk_files(root: Path | str) -> list[str]:
-    """Every file at or below the folder ``root`` as a path string, in one ``os.walk`` (symlinked
-    folders are listed, not entered, as ``Path.rglob`` does). Strings, not Paths: a tree of
+#: Threads that list a large tree's folders at once: a first listing reads every folder from
+#: disk, and waiting on one folder at a time took 2.0 s for 25,000 scenario folders (0.9 s with
+#: 4 threads; once the folders are cached, 0.2 s in one thread against ~0.35 s in four).
+WALK_THREADS = 4
+#: Folders that must be known before the tree is split among the threads.
+WALK_SPLIT_DIRS = 64
+
+
+def _walk_trees(dirs: list[str]) -> list[str]:
+    out: list[str] = []
+    for d in dirs:
+        for dirpath, _dirs, files in os.walk(d):
+            out += [os.path.join(dirpath, f) for f in files]
+    return out
+
+
+def walk_files(root: Path | str, threads: int = WALK_THREADS) -> list[str]:
+    """Every file at or below the folder ``root`` as a path string, in no particular order, as
+    ``os.walk`` lists them (symlinked folders are listed, not entered, as ``Path.rglob`` does;
+    unreadable folders are skipped). The top levels are read until WALK_SPLIT_DIRS folders are
+    known, then their subtrees are walked by ``threads`` threads. Strings, not Paths: a tree of
     50,000 files is listed in a fraction of the time."""
     out: list[str] = []
-    for dirpath, _dirs, files in os.walk(root):
-        out += [os.path.join(dirpath, f) for f in files]
+    frontier = [str(root)]
+    while frontier and (len(frontier) < WALK_SPLIT_DIRS or threads <= 1):
+        below: list[str] = []
+        for d in frontier:
+            try:
+                with os.scandir(d) as it:
+                    for e in it:
+                        try:
+                            is_dir = e.is_dir()
+                        except OSError:
+                            is_dir = False
+                        if not is_dir:
+                            out.append(e.path)
+                        elif not e.is_symlink():
+                            below.append(e.path)
+            except OSError:
+                continue
+        frontier = below
+    if frontier:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            for got in ex.map(_walk_trees, [frontier[i::threads] for i in range(threads)]):
+                out += got
     return out
 
 

@@ -90,3 +90,32 @@ def test_one_walk_finds_what_each_formats_own_search_finds(mixed_tree, tmp_path)
     got = find_scenes(root)
     assert got == by_format and len(got) == 4
     assert got.index(slash) < got.index(dash)  # path order ("a" < "a-b"), not string order ("/" > "-")
+
+
+def test_walk_files_lists_what_os_walk_lists(tmp_path):
+    """The threaded listing of a tree: the files os.walk gives, whatever the thread count, with
+    symlinked folders listed but not entered, broken and file symlinks listed as files."""
+    import os
+
+    from pih.data.formats import WALK_SPLIT_DIRS, walk_files
+
+    root = tmp_path / "tree"
+    for i in range(WALK_SPLIT_DIRS + 13):  # enough folders to be split among the threads
+        d = root / f"group_{i % 3}" / f"scene_{i:03d}"
+        d.mkdir(parents=True)
+        (d / "scenario.parquet").write_text("x")
+        if i % 7 == 0:
+            (d / "deeper").mkdir()
+            (d / "deeper" / "map.json").write_text("{}")
+    (root / "top.txt").write_text("top")
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "hidden.parquet").write_text("x")
+    os.symlink(outside, root / "group_0" / "linked_dir")  # listed, not entered
+    os.symlink(root / "top.txt", root / "group_1" / "file_link")  # a file
+    os.symlink(tmp_path / "nowhere", root / "group_2" / "broken_link")  # a (broken) file
+    want = sorted(os.path.join(dp, f) for dp, _, fs in os.walk(root) for f in fs)
+    for threads in (1, 2, 4, 16):
+        assert sorted(walk_files(root, threads=threads)) == want, threads
+    assert not any("hidden.parquet" in p for p in want) and any(p.endswith("broken_link") for p in want)
+    assert walk_files(tmp_path / "missing") == []

@@ -35,12 +35,16 @@ class SceneFormat:
         return SceneFormat(module.name, module.detect, module.find, module.read, module.select)
 
 
-#: Threads that list a large tree's folders at once: a first listing reads every folder from
-#: disk, and waiting on one folder at a time took 2.0 s for 25,000 scenario folders (0.9 s with
-#: 4 threads; once the folders are cached, 0.2 s in one thread against ~0.35 s in four).
+#: Threads that list the rest of a tree when its folders come slowly (a first listing reads
+#: every folder from disk: 2.0 s for 25,000 scenario folders in one thread, 0.9-1.3 s in four),
+#: decided after WALK_PROBE_DIRS folders: listing cached folders in threads is slower (0.14 s in
+#: one thread, 0.4-0.7 s in four, as they contend for the interpreter).
 WALK_THREADS = 4
-#: Folders that must be known before the tree is split among the threads.
-WALK_SPLIT_DIRS = 64
+WALK_PROBE_DIRS = 256
+#: Seconds per folder, over the second half of the first WALK_PROBE_DIRS (past the top levels,
+#: whose large folders read in bulk), above which the listing counts as slow: ~6 us with the
+#: folders cached, ~80 us from disk here.
+WALK_SLOW_DIR_S = 25e-6
 
 
 def _walk_trees(dirs: list[str]) -> list[str]:
@@ -51,37 +55,54 @@ def _walk_trees(dirs: list[str]) -> list[str]:
     return out
 
 
-def walk_files(root: Path | str, threads: int = WALK_THREADS) -> list[str]:
+def walk_files(
+    root: Path | str,
+    threads: int = WALK_THREADS,
+    probe_dirs: int = WALK_PROBE_DIRS,
+    slow_dir_s: float = WALK_SLOW_DIR_S,
+) -> list[str]:
     """Every file at or below the folder ``root`` as a path string, in no particular order, as
     ``os.walk`` lists them (symlinked folders are listed, not entered, as ``Path.rglob`` does;
-    unreadable folders are skipped). The top levels are read until WALK_SPLIT_DIRS folders are
-    known, then their subtrees are walked by ``threads`` threads. Strings, not Paths: a tree of
-    50,000 files is listed in a fraction of the time."""
-    out: list[str] = []
-    frontier = [str(root)]
-    while frontier and (len(frontier) < WALK_SPLIT_DIRS or threads <= 1):
-        below: list[str] = []
-        for d in frontier:
-            try:
-                with os.scandir(d) as it:
-                    for e in it:
-                        try:
-                            is_dir = e.is_dir()
-                        except OSError:
-                            is_dir = False
-                        if not is_dir:
-                            out.append(e.path)
-                        elif not e.is_symlink():
-                            below.append(e.path)
-            except OSError:
-                continue
-        frontier = below
-    if frontier:
-        from concurrent.futures import ThreadPoolExecutor
+    unreadable folders are skipped). Folders are read breadth first; once ``probe_dirs`` have
+    been read, if the second half of them took more than ``slow_dir_s`` each, the subtrees still
+    to read are split among ``threads`` threads. Strings, not Paths: a tree of 50,000 files is listed in a fraction
+    of the time."""
+    from collections import deque
+    from time import perf_counter
 
-        with ThreadPoolExecutor(threads) as ex:
-            for got in ex.map(_walk_trees, [frontier[i::threads] for i in range(threads)]):
-                out += got
+    out: list[str] = []
+    queue = deque([str(root)])
+    n, half, t_half = 0, probe_dirs // 2, perf_counter()
+    while queue:
+        if n == half:
+            t_half = perf_counter()
+        if threads > 1 and n == probe_dirs and len(queue) >= threads:
+            slow = perf_counter() - t_half > slow_dir_s * (probe_dirs - half)
+        else:
+            slow = False
+        if slow:
+            from concurrent.futures import ThreadPoolExecutor
+
+            rest = list(queue)
+            with ThreadPoolExecutor(threads) as ex:
+                for got in ex.map(_walk_trees, [rest[i::threads] for i in range(threads)]):
+                    out += got
+            break
+        d = queue.popleft()
+        n += 1
+        try:
+            with os.scandir(d) as it:
+                for e in it:
+                    try:
+                        is_dir = e.is_dir()
+                    except OSError:
+                        is_dir = False
+                    if not is_dir:
+                        out.append(e.path)
+                    elif not e.is_symlink():
+                        queue.append(e.path)
+        except OSError:
+            continue
     return out
 
 

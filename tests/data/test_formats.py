@@ -93,14 +93,15 @@ def test_one_walk_finds_what_each_formats_own_search_finds(mixed_tree, tmp_path)
 
 
 def test_walk_files_lists_what_os_walk_lists(tmp_path):
-    """The threaded listing of a tree: the files os.walk gives, whatever the thread count, with
-    symlinked folders listed but not entered, broken and file symlinks listed as files."""
+    """The listing of a tree, in one thread or split among threads at any point: the files
+    os.walk gives, with symlinked folders listed but not entered, broken and file symlinks
+    listed as files."""
     import os
 
-    from pih.data.formats import WALK_SPLIT_DIRS, walk_files
+    from pih.data.formats import walk_files
 
     root = tmp_path / "tree"
-    for i in range(WALK_SPLIT_DIRS + 13):  # enough folders to be split among the threads
+    for i in range(77):
         d = root / f"group_{i % 3}" / f"scene_{i:03d}"
         d.mkdir(parents=True)
         (d / "scenario.parquet").write_text("x")
@@ -115,7 +116,10 @@ def test_walk_files_lists_what_os_walk_lists(tmp_path):
     os.symlink(root / "top.txt", root / "group_1" / "file_link")  # a file
     os.symlink(tmp_path / "nowhere", root / "group_2" / "broken_link")  # a (broken) file
     want = sorted(os.path.join(dp, f) for dp, _, fs in os.walk(root) for f in fs)
+    assert sorted(walk_files(root)) == want  # cached folders: read in this thread
     for threads in (1, 2, 4, 16):
-        assert sorted(walk_files(root, threads=threads)) == want, threads
+        for probe in (1, 2, 5, 40):  # slow_dir_s 0: every listing counts as slow, split after `probe` folders
+            got = walk_files(root, threads=threads, probe_dirs=probe, slow_dir_s=0.0)
+            assert sorted(got) == want, (threads, probe)
     assert not any("hidden.parquet" in p for p in want) and any(p.endswith("broken_link") for p in want)
     assert walk_files(tmp_path / "missing") == []

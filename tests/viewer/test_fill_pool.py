@@ -175,15 +175,9 @@ def test_a_script_without_a_main_guard_runs_once(checkpoints, scenes_dir, tmp_pa
 
 
 def test_rows_from_the_workers_fill_the_results_cache(scenes_dir, checkpoints, tmp_path):  # noqa: F811
-    kw = dict(
-        checkpoint=checkpoints["full"],
-        compare_checkpoint=checkpoints["road_only"],
-        port=0,
-        record_dir=tmp_path / "rec",
-        session_recording=False,
-        results_cache=tmp_path / "cache",
-        table_workers=2,
-    )
+    from tests.viewer.test_scenes_table import _cached_app_kw
+
+    kw = {**_cached_app_kw(checkpoints, tmp_path), "table_workers": 2}
     first = ViewerApp(scenes_dir, **kw)
     rows = _fill(first)
     assert not first.table.from_cache and len(list((tmp_path / "cache").glob("*.parquet"))) == 2

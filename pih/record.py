@@ -973,10 +973,6 @@ def record_scenes(
     sources = [(str(d), partial(read_scene, d)) for d in dirs]
     bar = tqdm(total=len(dirs), desc="record", unit="scene", disable=not progress, file=sys.stderr)
     try:
-        if not sources:
-            raise NothingToRecord(
-                ", ".join(map(str, scene_dirs)) or "(no scene folders)", "no readable scene to record"
-            )
         result = write_recording(
             sources,
             out,
@@ -989,7 +985,8 @@ def record_scenes(
         )
     except NothingToRecord:
         # Name what the user gave, not every folder found in it.
-        raise NothingToRecord(", ".join(map(str, scene_dirs)), "no readable scene to record") from None
+        given = ", ".join(map(str, scene_dirs)) or "(no scene folders)"
+        raise NothingToRecord(given, "no readable scene to record") from None
     finally:
         bar.close()
     return result.path

@@ -357,19 +357,15 @@ def per_scene_results(
     return rows, False
 
 
-def _score_batch_of_paths(paths: list[str], job: dict) -> list[dict]:
-    """Read, featurise and score ``paths`` as one batch (``job``: model, sel, cfg, name, drop_rate, seed)."""
+def _score_batch_of_paths(job: dict, paths: list[str]) -> list[dict]:
+    """Read, featurise and score ``paths`` as one batch (``job``: model, sel, cfg, name, drop_rate,
+    seed); also the job of a forked worker (:func:`pih.workers.forked_map`)."""
     prepared = [read_and_prepare(p, job["cfg"], job["name"], job["drop_rate"], job["seed"]) for p in paths]
     rows = [row for row, _ in prepared]
     todo = [(i, f) for i, (_, f) in enumerate(prepared) if f is not None]
     if todo:
         _score_todo(rows, todo, job["model"], job["sel"], None)
     return rows
-
-
-def _score_job(job: dict, paths: list[str]) -> list[dict]:
-    """One batch of a forked worker (:func:`pih.workers.forked_map`)."""
-    return _score_batch_of_paths(paths, job)
 
 
 def _score_paths(
@@ -403,7 +399,7 @@ def _score_paths(
 
     if workers > 1 and len(batches) > 2 and can_fork():
         # Each batch is one job of a forked worker; the workers share the loaded model copy-on-write.
-        collect(forked_map(_score_job, batches, job, workers))
+        collect(forked_map(_score_batch_of_paths, batches, job, workers))
     else:
-        collect(_score_batch_of_paths(b, job) for b in batches)
+        collect(_score_batch_of_paths(job, b) for b in batches)
     return rows

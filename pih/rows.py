@@ -131,8 +131,8 @@ def prepare(
             f = scene_features(seen, cfg)
     except Exception as e:  # noqa: BLE001 - one odd scene must not end the run
         return empty_row(path, _one_line(e), name, drop_rate, scene.scenario_id), None
-    row = empty_row(path, "", name, drop_rate, scene.scenario_id)  # the scene's identity over it:
-    row.update(_scene_info(scene, path))
+    row = empty_row(path, "", name, drop_rate, scene.scenario_id)
+    row.update(_scene_info(scene, path))  # the scene's identity over the empty row
     row["lanes_dropped"] = int(scene.lanes.num_lanes - seen.lanes.num_lanes)
     if not f.has_future:
         row["error"] = f"no {cfg.future_steps}-step future to score"

@@ -296,7 +296,7 @@ def test_forked_workers_leave_what_they_inherit_out_of_garbage_collection(monkey
     import gc
 
     monkeypatch.setattr(
-        results, "_score_batch_of_paths", lambda paths, job: [{"frozen": gc.get_freeze_count()}] * len(paths)
+        results, "_score_batch_of_paths", lambda job, paths: [{"frozen": gc.get_freeze_count()}] * len(paths)
     )
 
     class Bar:

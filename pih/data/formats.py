@@ -65,8 +65,8 @@ def walk_files(
     ``os.walk`` lists them (symlinked folders are listed, not entered, as ``Path.rglob`` does;
     unreadable folders are skipped). Folders are read breadth first; once ``probe_dirs`` have
     been read, if the second half of them took more than ``slow_dir_s`` each, the subtrees still
-    to read are split among ``threads`` threads. Strings, not Paths: a tree of 50,000 files is listed in a fraction
-    of the time."""
+    to read are split among ``threads`` threads. Strings, not Paths: a tree of 50,000 files is
+    listed in a fraction of the time."""
     from collections import deque
     from time import perf_counter
 
@@ -76,11 +76,12 @@ def walk_files(
     while queue:
         if n == half:
             t_half = perf_counter()
-        if threads > 1 and n == probe_dirs and len(queue) >= threads:
-            slow = perf_counter() - t_half > slow_dir_s * (probe_dirs - half)
-        else:
-            slow = False
-        if slow:
+        if (
+            threads > 1
+            and n == probe_dirs
+            and len(queue) >= threads
+            and perf_counter() - t_half > slow_dir_s * (probe_dirs - half)
+        ):
             from concurrent.futures import ThreadPoolExecutor
 
             rest = list(queue)
